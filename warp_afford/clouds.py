@@ -1,0 +1,165 @@
+"""Per-env partial point clouds fed to the policy: object points + finger points, with features.
+
+Channels of ``points`` (float32 [E, N + 2F, 6]): ``x, y, z`` in the robot frame, moving-part mask,
+affordance value (filled by the learning code), finger flag.
+
+Modes:
+
+- ``presampled`` (default, fast; the authors' approach): per object, ``num_surface`` surface
+  points are sampled once (trimesh, seeded) on base and moving part, reduced to those visible
+  from ``views`` (hidden-point removal at the closed pose), then ``num_points`` are chosen by
+  farthest-point sampling. Every step a kernel moves the moving part's points with the part pose.
+- ``raycast`` (true occlusion, for evaluation): per step depth from virtual cameras through
+  ``warp_afford.kernels`` ray casting against per-part meshes; see ``RaycastClouds``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class CloudCfg:
+    mode: str = "presampled"
+    """'presampled' or 'raycast'."""
+    num_points: int = 2048
+    """Object points per env (RLAfford: 2048 from 8192)."""
+    num_surface: int = 8192
+    """Surface samples per object before visibility reduction and FPS."""
+    finger_points: int = 32
+    """Points per finger."""
+    views: tuple = ((-1.0, -0.6, 0.8), (-1.0, 0.0, 0.6), (-1.0, 0.6, 0.8))
+    """Camera directions (object frame, pointing from the object towards the camera) for visibility."""
+    view_distance: float = 2.5
+    """Camera distance from the object centre [m]."""
+    seed: int = 0
+
+
+def hidden_point_removal(points: np.ndarray, camera: np.ndarray, radius_factor: float = 3.5) -> np.ndarray:
+    """Indices of ``points`` [M, 3] visible from ``camera`` [3] (Katz et al. 2007, spherical flip)."""
+    from scipy.spatial import ConvexHull
+
+    p = points - camera
+    norm = np.linalg.norm(p, axis=1, keepdims=True).clip(min=1e-9)
+    R = norm.max() * (10.0**radius_factor)
+    flipped = p + 2.0 * (R - norm) * (p / norm)
+    hull = ConvexHull(np.vstack([flipped, np.zeros((1, 3))]))
+    v = hull.vertices
+    return np.sort(v[v < len(points)])
+
+
+def sample_object_cloud(obj, cfg: CloudCfg, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Canonical cloud of one object.
+
+    Returns:
+        points float32 [num_points, 3] (base points in the object frame, moving-part points in the
+        part frame) and is_part bool [num_points].
+    """
+    import trimesh
+
+    from .kernels import farthest_point_sample
+
+    base = obj.base.surface_mesh()
+    part = obj.moving.surface_mesh()
+    T0 = obj.part_pose_at(0.0)
+    part_o = part.copy()
+    part_o.apply_transform(T0)
+    area = np.array([base.area, part.area])
+    n_part = int(round(cfg.num_surface * area[1] / area.sum()))
+    n_part = min(max(n_part, cfg.num_surface // 8), cfg.num_surface - 1)
+    n_base = cfg.num_surface - n_part
+    pb, _ = trimesh.sample.sample_surface(base, n_base, seed=int(rng.integers(2**31)))
+    pp_o, _ = trimesh.sample.sample_surface(part_o, n_part, seed=int(rng.integers(2**31)))
+    pts_o = np.vstack([pb, pp_o])
+    is_part = np.r_[np.zeros(n_base, bool), np.ones(n_part, bool)]
+    centre = pts_o.mean(0)
+    visible = set()
+    for d in cfg.views:
+        d = np.asarray(d, dtype=np.float64)
+        cam = centre + cfg.view_distance * d / np.linalg.norm(d)
+        visible.update(hidden_point_removal(pts_o, cam).tolist())
+    idx = np.array(sorted(visible), dtype=np.int64)
+    if len(idx) < cfg.num_points:  # too few visible points: keep everything
+        idx = np.arange(len(pts_o))
+    pts_v = pts_o[idx].astype(np.float32)
+    part_v = is_part[idx]
+    sel = farthest_point_sample(torch.from_numpy(pts_v)[None], cfg.num_points).numpy()[0].astype(np.int64)
+    pts, part_mask = pts_v[sel].astype(np.float64), part_v[sel]
+    # Moving-part points into the part frame.
+    Tinv = np.linalg.inv(T0)
+    pts[part_mask] = pts[part_mask] @ Tinv[:3, :3].T + Tinv[:3, 3]
+    return pts.astype(np.float32), part_mask
+
+
+def finger_local_points(num: int) -> np.ndarray:
+    """float32 [num, 3]: points on the left finger's pad box (finger frame); mirror y for the right."""
+    # The rubber tip box of example-robot-data's panda finger: centre (0, 7.58e-3, 45.25e-3),
+    # size 17.5e-3 x 15.2e-3 x 18.5e-3.
+    g = np.random.default_rng(1234)
+    c = np.array([0.0, 7.58e-3, 45.25e-3])
+    h = np.array([17.5e-3, 15.2e-3, 18.5e-3]) / 2
+    return (c + (g.random((num, 3)) * 2 - 1) * h).astype(np.float32)
+
+
+class PointClouds:
+    """Builds and updates every env's cloud on the env's device."""
+
+    def __init__(self, env, cfg: CloudCfg | None = None):
+        self.cfg = cfg or CloudCfg()
+        if self.cfg.mode not in ("presampled", "raycast"):
+            raise ValueError(f"Unknown point-cloud mode {self.cfg.mode!r}; use 'presampled' or 'raycast'")
+        dev = env.device
+        rng = np.random.default_rng(self.cfg.seed)
+        pts, masks = [], []
+        for obj in env.scene.objects:
+            p, m = sample_object_cloud(obj, self.cfg, rng)
+            pts.append(p)
+            masks.append(m)
+        self.object_points = torch.as_tensor(np.stack(pts), device=dev)
+        """float32 [K, N, 3]: canonical object clouds (base points: object frame; part points: part frame)."""
+        self.object_part_mask = torch.as_tensor(np.stack(masks), device=dev)
+        """bool [K, N]: True for moving-part points."""
+        fl = finger_local_points(self.cfg.finger_points)
+        fr = fl * np.array([1.0, -1.0, 1.0], dtype=np.float32)
+        self.finger_local = torch.as_tensor(np.stack([fl, fr]), device=dev)
+        """float32 [2, F, 3]: finger points in each finger's frame."""
+        self.num_object_points = self.cfg.num_points
+        self.raycast = None
+        if self.cfg.mode == "raycast":
+            from .raycast import RaycastClouds
+
+            self.raycast = RaycastClouds(env, self.cfg)
+
+    def part_frame_points(self) -> torch.Tensor:
+        """float32 [K, N, 3]: the canonical clouds (what the Contact Predictor sees)."""
+        return self.object_points
+
+    def compute(self, env) -> torch.Tensor:
+        """float32 [E, N + 2F, 6] clouds of the current state."""
+        from .kernels import transform_points_by_part
+
+        E = env.num_envs
+        if self.raycast is not None:
+            obj_world, part_mask = self.raycast.compute(env)
+        else:
+            obj_world = transform_points_by_part(
+                self.object_points, self.object_part_mask, env.object_id, env.part_pose_world
+            )
+            part_mask = self.object_part_mask[env.object_id]
+        fingers = env.finger_pose_world  # [E, 2, 7]
+        from . import tmath
+
+        f_world = tmath.transform_point(fingers[:, :, None, :], self.finger_local[None].expand(E, 2, -1, 3))
+        f_world = f_world.reshape(E, -1, 3)
+        n_f = f_world.shape[1]
+        obj_feat = torch.stack(
+            [part_mask.float(), env.affordance, torch.zeros_like(env.affordance)], dim=-1
+        )
+        f_feat = torch.zeros(E, n_f, 3, device=env.device)
+        f_feat[..., 2] = 1.0
+        xyz = torch.cat([obj_world, f_world], dim=1) - env.mount_world[:, None, :]
+        feat = torch.cat([obj_feat, f_feat], dim=1)
+        return torch.cat([xyz, feat], dim=-1)

@@ -1,0 +1,358 @@
+"""AffordEnv: an rsl-rl VecEnv over k objects x n replicas, all on one device.
+
+``step()`` is the data path of one env step and reads top to bottom; it makes no host round trip
+(no ``.item()``, ``.numpy()``, ``.cpu()``). Frames are in the names: ``*_world`` (the shared world
+frame), ``*_robot`` (the robot mount frame, the frame the policy sees: the world frame translated
+to the slider origin), ``*_part`` (the object's moving-part frame).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+from tensordict import TensorDict
+
+try:
+    from rsl_rl.env import VecEnv
+except ImportError:  # pragma: no cover - rsl-rl is a dependency
+    VecEnv = object
+
+from . import tmath
+from .assets.spec import quat_to_matrix
+from .robot import HAND_QUAT_IN_LINK7, HAND_TIP_IN_LINK7
+from .scene import Scene, SceneCfg, build_scene
+from .tasks import Task, TaskView, get_task
+
+
+@dataclass
+class EnvCfg:
+    """Environment options (SI units). Any field can be overridden through ``make_env(**overrides)``."""
+
+    scene: SceneCfg = field(default_factory=SceneCfg)
+    dt: float = 1.0 / 60.0
+    """Control period [s]."""
+    substeps: int = 2
+    action_scale: float = 20.0
+    """Delta-target scale: target += a * dt * action_scale (RLAfford: 20)."""
+    reset_noise: float = 0.02
+    """Uniform noise on the arm's start joints [rad] (seeded)."""
+    full_obs: bool = False
+    """Add the object's joint state to the policy observation (state-based baselines)."""
+    qd_obs_scale: float = 0.1
+    max_joint_speed: float = 1.0e3
+    """A joint speed above this [rad/s or m/s] counts as exploded physics: the env is reset."""
+    use_cuda_graph: bool = True
+    """Capture the physics substeps in a CUDA graph (CUDA devices only)."""
+    cloud: object = None
+    """Point-cloud options (``warp_afford.clouds.CloudCfg``); None gives the defaults."""
+
+
+class AffordEnv(VecEnv):
+    """Franka + articulated object environments (RLAfford tasks) stepped by MuJoCo Warp."""
+
+    def __init__(self, task: Task, objects: list, num_envs: int, device: str, seed: int = 0, cfg: EnvCfg | None = None):
+        self.cfg = cfg or EnvCfg()
+        self.task = task
+        self.device = torch.device(device)
+        self.wp_device = wp.get_device(str(device))
+        self.seed = seed
+        self.num_envs = num_envs
+        self.max_episode_length = task.episode_length
+        self.scene: Scene = build_scene(objects, num_envs, self.wp_device, self.cfg.scene)
+        sc = self.scene
+        self.model = sc.model
+        self.solver = sc.solver
+        self.state = self.model.state()
+        self.control = self.model.control()
+        self.num_objects = len(objects)
+        r = sc.robot
+        self.num_actions = r.num_dof
+        self.num_pd = r.num_pd
+        E, dev = num_envs, self.device
+        self.generator = torch.Generator(device=dev)
+        self.generator.manual_seed(seed)
+
+        # Zero-copy views of Newton's arrays, [E, per-world].
+        self._q = wp.to_torch(self.state.joint_q).view(E, sc.coords_per_world)
+        self._qd = wp.to_torch(self.state.joint_qd).view(E, sc.dofs_per_world)
+        self._body_q = wp.to_torch(self.state.body_q).view(E, sc.bodies_per_world, 7)
+        self._target_q = wp.to_torch(self.control.joint_target_q).view(E, sc.dofs_per_world)
+        self._joint_f = wp.to_torch(self.control.joint_f).view(E, sc.dofs_per_world)
+        self._observables = self.solver.observables({self.solver.ObservableKind.OVERFLOW})
+        self._overflow = wp.to_torch(self._observables.overflow)
+
+        # Constants on device.
+        f32 = dict(dtype=torch.float32, device=dev)
+        self.object_id = torch.as_tensor(sc.world_object, dtype=torch.long, device=dev)
+        """int64 [E]: object id of each env."""
+        self.mount_world = torch.as_tensor(sc.mount_pos_world, **f32)
+        self.dof_lower = torch.as_tensor(r.dof_lower, **f32)
+        self.dof_upper = torch.as_tensor(r.dof_upper, **f32)
+        self.q_robot_start = torch.as_tensor(r.q_start, **f32)
+        lim = torch.as_tensor(sc.part_q_limits, **f32)[self.object_id]
+        self.part_q_lower, self.part_q_upper = lim[:, 0], lim[:, 1]
+        self.part_q_start = task.start_q(self.part_q_lower, self.part_q_upper)
+        handles, fronts = [], []
+        for o in objects:
+            handles.append(o.handle_center_p if o.handle_center_p is not None else o.moving.surface_mesh().bounds.mean(0))
+            R0 = quat_to_matrix(o.part_pose_o[3:7])
+            fronts.append(R0.T @ np.array([-1.0, 0.0, 0.0]))
+        self.handle_part = torch.as_tensor(np.array(handles), **f32)[self.object_id]
+        """float32 [E, 3]: handle centre in the part frame."""
+        self.front_part = torch.as_tensor(np.array(fronts), **f32)[self.object_id]
+        """float32 [E, 3]: outward front normal of the part in the part frame."""
+        self.hand_tip_link7 = torch.tensor(HAND_TIP_IN_LINK7, **f32)
+        self.hand_quat_link7 = torch.tensor(HAND_QUAT_IN_LINK7, **f32)
+        self._arts_per_world = self.model.articulation_count // E
+
+        # Buffers.
+        self.targets = torch.zeros(E, self.num_pd, **f32)
+        """float32 [E, num_pd]: accumulated joint-position targets of the PD joints."""
+        self.prev_actions = torch.zeros(E, self.num_actions, **f32)
+        self.episode_length_buf = torch.zeros(E, dtype=torch.long, device=dev)
+        self.success_any = torch.zeros(E, dtype=torch.bool, device=dev)
+        """bool [E]: the success criterion held at some step of the current episode."""
+        self.episode_return = torch.zeros(E, **f32)
+        self.num_nonfinite_resets = torch.zeros((), dtype=torch.long, device=dev)
+        self.num_overflow_resets = torch.zeros((), dtype=torch.long, device=dev)
+        self._world_mask = torch.zeros(E + 1, dtype=torch.bool, device=dev)
+        self._world_mask_wp = wp.from_torch(self._world_mask)
+        self._graph = None
+        self.extras: dict = {}
+
+        from .clouds import PointClouds  # after the scene: needs objects and device
+
+        self.clouds = PointClouds(self, self.cfg.cloud)
+        self.affordance = torch.zeros(E, self.clouds.num_object_points, **f32)
+        """float32 [E, N]: per-point affordance of each env's object cloud (filled by the learning code)."""
+        self.mpo_robot = torch.zeros(E, 3, **f32)
+        """float32 [E, 3]: max-affordance point in the robot frame (filled by the learning code)."""
+        self.use_mpo = False
+        self.extra_reward = None
+        """Optional callable(env) -> float32 [E] added to the task reward (the learning code's MPR)."""
+        self.step_hooks = []
+        """Callables(env) run after physics, before rewards (e.g. contact-buffer insertion)."""
+
+        self.reset()
+
+    # ------------------------------------------------------------------------------------------
+    # The data path of one env step.
+    # ------------------------------------------------------------------------------------------
+    def step(self, actions: torch.Tensor):
+        cfg, E = self.cfg, self.num_envs
+        # 1. actions -> accumulated joint targets (clamped to limits) and finger efforts.
+        a = torch.clamp(actions.to(self.device, torch.float32), -1.0, 1.0)
+        a = torch.nan_to_num(a, nan=0.0)
+        self.targets = torch.clamp(
+            self.targets + a[:, : self.num_pd] * (cfg.dt * cfg.action_scale),
+            self.dof_lower[: self.num_pd], self.dof_upper[: self.num_pd],
+        )
+        self._target_q[:, : self.num_pd] = self.targets
+        self._joint_f[:, self.num_pd : self.num_actions] = a[:, self.num_pd :] * cfg.scene.robot.finger_effort
+        self.prev_actions = a
+
+        # 2. physics: substeps of MuJoCo Warp (a CUDA graph on GPU).
+        self._simulate()
+
+        # 3. detect non-finite or exploded physics and capacity overflow, on device.
+        bad_physics = ~(torch.isfinite(self._q).all(1) & torch.isfinite(self._qd).all(1)) | (
+            self._qd.abs().amax(1) > cfg.max_joint_speed
+        )
+        overflow = self._overflow != 0
+        broken = bad_physics | overflow
+        self._sanitize(broken)
+
+        # 4. hooks on the new state (contact extraction -> contact buffer).
+        for hook in self.step_hooks:
+            hook(self)
+
+        # 5. task reward and success.
+        view = self._task_view()
+        rewards = self.task.reward(view)
+        if self.extra_reward is not None:
+            rewards = rewards + self.extra_reward(self)
+        success = self.task.success(view) & ~broken
+        self.success_any |= success
+        rewards = torch.where(broken, torch.zeros_like(rewards), rewards)
+        self.episode_return += rewards
+
+        # 6. episode bookkeeping and resets of finished or broken envs.
+        self.episode_length_buf += 1
+        time_out = self.episode_length_buf >= self.max_episode_length
+        dones = time_out | broken
+        self.extras = {
+            "time_outs": time_out | broken,
+            "success": self.success_any.clone(),
+            "episode_done": dones,
+            "object_id": self.object_id,
+            "log": {
+                "success_rate": (self.success_any & dones).float().sum() / dones.float().sum().clamp(min=1.0),
+                "nonfinite_resets": self.num_nonfinite_resets.float(),
+                "overflow_resets": self.num_overflow_resets.float(),
+            },
+        }
+        self.num_nonfinite_resets += bad_physics.sum()
+        self.num_overflow_resets += overflow.sum()
+        self._reset_envs(dones)
+
+        # 7. observations (point clouds + robot state).
+        obs = self.get_observations()
+        return obs, rewards, dones.to(torch.long), self.extras
+
+    # ------------------------------------------------------------------------------------------
+    def _simulate(self):
+        dt = self.cfg.dt / self.cfg.substeps
+
+        def substeps():
+            for _ in range(self.cfg.substeps):
+                self.solver.step(self.state, self.state, self.control, None, dt, observables=self._observables)
+
+        if self.wp_device.is_cuda and self.cfg.use_cuda_graph:
+            if self._graph is None:
+                substeps()  # warm-up outside the capture (module loads)
+                with wp.ScopedCapture(device=self.wp_device) as cap:
+                    substeps()
+                self._graph = cap.graph
+            wp.capture_launch(self._graph)
+        else:
+            substeps()
+
+    def _sanitize(self, broken: torch.Tensor):
+        """Make broken envs' state finite now (they are reset at the end of this step)."""
+        b = broken[:, None]
+        self._q.copy_(torch.where(b, torch.nan_to_num(self._q, 0.0, 0.0, 0.0), self._q))
+        self._qd.copy_(torch.where(b, torch.zeros_like(self._qd), self._qd))
+        self._body_q.copy_(torch.where(broken[:, None, None], torch.nan_to_num(self._body_q, 0.0, 0.0, 0.0), self._body_q))
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def part_q(self) -> torch.Tensor:
+        """float32 [E]: object joint value."""
+        return self._q[:, self.scene.part_dof_local]
+
+    @property
+    def part_qd(self) -> torch.Tensor:
+        return self._qd[:, self.scene.part_dof_local]
+
+    @property
+    def robot_q(self) -> torch.Tensor:
+        return self._q[:, : self.num_actions]
+
+    @property
+    def part_pose_world(self) -> torch.Tensor:
+        """float32 [E, 7]: moving-part pose (px, py, pz, qx, qy, qz, qw)."""
+        return self._body_q[:, self.scene.part_body_local]
+
+    @property
+    def hand_pose_world(self) -> torch.Tensor:
+        """float32 [E, 7]: pose of link7 (which carries the hand)."""
+        return self._body_q[:, self.scene.robot.hand_body]
+
+    @property
+    def finger_pose_world(self) -> torch.Tensor:
+        """float32 [E, 2, 7]: left and right finger poses."""
+        return self._body_q[:, list(self.scene.robot.finger_bodies)]
+
+    @property
+    def hand_tip_world(self) -> torch.Tensor:
+        """float32 [E, 3]: grasp centre between the fingertips."""
+        return tmath.transform_point(self.hand_pose_world, self.hand_tip_link7.expand(self.num_envs, 3))
+
+    def _task_view(self) -> TaskView:
+        hand = self.hand_pose_world
+        part = self.part_pose_world
+        hand_axis = tmath.quat_rotate(hand[:, 3:7], torch.tensor([0.0, 0.0, 1.0], device=self.device).expand(self.num_envs, 3))
+        return TaskView(
+            part_q=self.part_q,
+            part_qd=self.part_qd,
+            part_q_start=self.part_q_start,
+            part_q_lower=self.part_q_lower,
+            part_q_upper=self.part_q_upper,
+            hand_tip_world=self.hand_tip_world,
+            hand_axis_world=hand_axis,
+            handle_world=tmath.transform_point(part, self.handle_part),
+            part_front_world=tmath.quat_rotate(part[:, 3:7], self.front_part),
+        )
+
+    # ------------------------------------------------------------------------------------------
+    def _reset_envs(self, mask: torch.Tensor):
+        """Reset the envs in ``mask`` (bool [E]) to their start state, on device."""
+        E = self.num_envs
+        m = mask[:, None]
+        noise = (torch.rand(E, self.num_actions, generator=self.generator, device=self.device) * 2 - 1) * self.cfg.reset_noise
+        off = 2 if self.cfg.scene.robot.slider_base else 0
+        noise[:, :off] = 0.0
+        noise[:, self.num_pd :] = 0.0
+        q_robot = torch.clamp(self.q_robot_start + noise, self.dof_lower, self.dof_upper)
+        new_q = self._q.clone()
+        new_q[:, : self.num_actions] = q_robot
+        new_q[:, self.scene.part_dof_local] = self.part_q_start
+        self._q.copy_(torch.where(m, new_q, self._q))
+        self._qd.copy_(torch.where(m, torch.zeros_like(self._qd), self._qd))
+        # Targets reset with the episode (the public RLAfford code forgets to).
+        self.targets = torch.where(m, q_robot[:, : self.num_pd], self.targets)
+        self._target_q[:, : self.num_pd] = self.targets
+        self._target_q[:, self.scene.part_dof_local] = self.part_q_start
+        self._joint_f.copy_(torch.where(m, torch.zeros_like(self._joint_f), self._joint_f))
+        self.prev_actions = torch.where(m, torch.zeros_like(self.prev_actions), self.prev_actions)
+        self.episode_length_buf = torch.where(mask, torch.zeros_like(self.episode_length_buf), self.episode_length_buf)
+        self.success_any &= ~mask
+        self.episode_return = torch.where(mask, torch.zeros_like(self.episode_return), self.episode_return)
+        # Clear MuJoCo's warm start etc. of those worlds, and refresh body poses by FK.
+        self._world_mask[:E] = mask
+        self.solver.reset(self.state, world_mask=self._world_mask_wp, flags=0)
+        art_mask = wp.from_torch(mask.repeat_interleave(self._arts_per_world).contiguous())
+        import newton
+
+        newton.eval_fk(self.model, self.state.joint_q, self.state.joint_qd, self.state, mask=art_mask)
+
+    def reset(self):
+        """Reset every env; returns the observations."""
+        self._reset_envs(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
+        return self.get_observations()
+
+    # ------------------------------------------------------------------------------------------
+    def get_observations(self) -> TensorDict:
+        """TensorDict: ``policy`` float32 [E, S] robot state; ``points`` float32 [E, P, 6] clouds."""
+        E = self.num_envs
+        q = self.robot_q
+        q_norm = 2.0 * (q - self.dof_lower) / (self.dof_upper - self.dof_lower) - 1.0
+        qd = self._qd[:, : self.num_actions] * self.cfg.qd_obs_scale
+        hand = self.hand_pose_world
+        tip_robot = self.hand_tip_world - self.mount_world
+        parts = [q_norm, qd, tip_robot, hand[:, 3:7], self.prev_actions]
+        if self.use_mpo:
+            parts.append(self.mpo_robot)
+        if self.cfg.full_obs:
+            parts += [self.part_q[:, None], self.part_qd[:, None]]
+        policy = torch.cat(parts, dim=1)
+        points = self.clouds.compute(self)
+        return TensorDict({"policy": policy, "points": points}, batch_size=[E], device=self.device)
+
+    # rsl-rl helpers -----------------------------------------------------------------------------
+    def episode_stats(self) -> dict:
+        return {"nonfinite_resets": self.num_nonfinite_resets, "overflow_resets": self.num_overflow_resets}
+
+
+def apply_overrides(cfg: EnvCfg, overrides: dict) -> EnvCfg:
+    """Apply keyword overrides to the env config (nested: ``scene__nconmax=64``, ``robot__finger_effort=10``)."""
+    for key, value in overrides.items():
+        target = cfg
+        path = key.split("__")
+        if path[0] == "robot":
+            path = ["scene", *path]
+        for p in path[:-1]:
+            if not hasattr(target, p):
+                raise ValueError(f"Unknown env option {key!r}: {p!r} is not a field of {type(target).__name__}")
+            target = getattr(target, p)
+        if not dataclasses.is_dataclass(target) or path[-1] not in {f.name for f in dataclasses.fields(target)}:
+            raise ValueError(
+                f"Unknown env option {key!r}; options of {type(target).__name__}: "
+                f"{sorted(f.name for f in dataclasses.fields(target))}"
+            )
+        setattr(target, path[-1], value)
+    return cfg

@@ -1,0 +1,244 @@
+"""k objects x n replicas -> one Newton model of k*n worlds, stepped by SolverMuJoCo (MuJoCo Warp).
+
+World ``w`` holds object ``w // n`` (replicas of one object are contiguous) and one Franka. All
+worlds share one coordinate frame (MuJoCo Warp simulates each world separately, so they may
+overlap): ``p_world`` is also every env's own frame. The object frame of every object is placed at
+the world origin; the robot mount (slider origin) sits in front of the target part, facing +x.
+
+Topology rule of SolverMuJoCo: every world has the same bodies, joints (types and order) and, for
+primitive shapes, the same shapes per body; geometry (box sizes, poses, meshes) differs per world.
+The procedural generators pad box counts to fixed slots per joint type; mesh counts may differ.
+
+Per-shape roles (``shape_role``, int32 [num_shapes]) drive contact extraction:
+``ROLE_OTHER`` (ground, arm links), ``ROLE_HAND`` (hand and fingers), ``ROLE_PART`` (the object's
+moving part), ``ROLE_BASE`` (the object's fixed base).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .assets.spec import ArticulatedObject, pose_to_matrix
+from .robot import RobotCfg, RobotLayout, franka_builder
+
+ROLE_OTHER, ROLE_HAND, ROLE_PART, ROLE_BASE = 0, 1, 2, 3
+
+
+@dataclass
+class SceneCfg:
+    """Scene options."""
+
+    robot: RobotCfg = field(default_factory=RobotCfg)
+    robot_standoff: float = 0.75
+    """Distance from the object's front face to the robot mount along -x [m]."""
+    spring_stiffness: float = 30.0
+    """Return spring of the object joint [N m/rad or N/m] (RLAfford: 30)."""
+    spring_effort: float = 4.0
+    """Maximum spring effort [N m or N] (RLAfford: 4)."""
+    joint_friction: float = 2.0
+    """Object joint friction loss (RLAfford: 2)."""
+    part_damping: float = 1.0
+    """Passive damping of the object joint."""
+    nconmax: int = 96
+    """Contact capacity per world (MuJoCo Warp); overflow is detected every step."""
+    njmax: int | None = None
+    """Constraint-row capacity per world; default 6 * nconmax + 64."""
+    solver_iterations: int = 20
+    ls_iterations: int = 10
+
+
+@dataclass
+class Scene:
+    """A built scene: Newton model, solver, and the index maps the env needs."""
+
+    model: object
+    solver: object
+    objects: list
+    """The k distinct objects (ArticulatedObject), object id = index."""
+    num_replicas: int
+    world_object: np.ndarray
+    """int32 [W]: object id of each world."""
+    robot: RobotLayout
+    """Robot layout of world 0 (local indices are the same in every world)."""
+    bodies_per_world: int
+    dofs_per_world: int
+    coords_per_world: int
+    base_body_local: int
+    part_body_local: int
+    part_dof_local: int
+    """Local DoF (and coordinate) index of the object's joint."""
+    mount_pos_world: np.ndarray
+    """float32 [W, 3]: robot mount (slider origin) per world."""
+    shape_role: np.ndarray
+    """int32 [num_shapes]: ROLE_* of every shape."""
+    part_q_limits: np.ndarray
+    """float32 [K, 2]: object joint limits per object."""
+    nconmax: int
+    njmax: int
+
+    @property
+    def num_worlds(self) -> int:
+        return len(self.world_object)
+
+
+def _add_part_geometry(builder, body: int, part, cfg_shape, role: int, roles: list):
+    import newton
+
+    from .assets.spec import quat_to_matrix  # noqa: F401
+
+    for box in part.boxes:
+        xf = wp.transform(wp.vec3(*box.center), wp.quat(*box.quat_xyzw))
+        s = builder.add_shape_box(body, xform=xf, hx=float(box.half_extents[0]), hy=float(box.half_extents[1]),
+                                  hz=float(box.half_extents[2]), cfg=cfg_shape)
+        roles.append((s, role))
+    for mesh in part.meshes:
+        m = newton.Mesh(np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int32).reshape(-1))
+        s = builder.add_shape_convex_hull(body, mesh=m, cfg=cfg_shape)
+        roles.append((s, role))
+
+
+def object_front_x(obj: ArticulatedObject) -> float:
+    """x of the object's front (most negative x of its geometry at q = 0), object frame [m]."""
+    base_min = obj.base.surface_mesh().bounds[0, 0]
+    part_mesh = obj.moving.surface_mesh().copy()
+    part_mesh.apply_transform(obj.part_pose_at(0.0))
+    return float(min(base_min, part_mesh.bounds[0, 0]))
+
+
+def robot_mount(obj: ArticulatedObject, standoff: float) -> np.ndarray:
+    """Robot mount position (object frame == world frame): in front of the target part, on the ground."""
+    part_mesh = obj.moving.surface_mesh().copy()
+    part_mesh.apply_transform(obj.part_pose_at(0.0))
+    y = float(part_mesh.bounds[:, 1].mean())
+    return np.array([object_front_x(obj) - standoff, y, 0.0])
+
+
+def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: SceneCfg | None = None) -> Scene:
+    """Build the Newton model and SolverMuJoCo for ``num_envs`` worlds over ``objects``.
+
+    Raises:
+        ValueError: if num_envs is not a positive multiple of len(objects), or the objects'
+            topology differs (joint types, box slot counts).
+    """
+    import newton
+
+    cfg = cfg or SceneCfg()
+    k = len(objects)
+    if k == 0:
+        raise ValueError("No objects given: pass at least one object (objects=None uses the shipped set)")
+    if num_envs <= 0 or num_envs % k != 0:
+        raise ValueError(
+            f"num_envs={num_envs} is not a positive multiple of the object count {k}: use num_envs = {k} * replicas "
+            f"(e.g. {k * max(1, round(num_envs / k))})"
+        )
+    n = num_envs // k
+    jt = objects[0].joint_type
+    nb, np_ = len(objects[0].base.boxes), len(objects[0].moving.boxes)
+    for o in objects:
+        if o.joint_type != jt:
+            raise ValueError(
+                f"Object {o.name!r} has a {o.joint_type} joint but {objects[0].name!r} has a {jt} joint: "
+                "all objects of one scene must share topology (one task's joint type)"
+            )
+        if len(o.base.boxes) != nb or len(o.moving.boxes) != np_:
+            raise ValueError(
+                f"Object {o.name!r} has {len(o.base.boxes)} base / {len(o.moving.boxes)} part boxes but "
+                f"{objects[0].name!r} has {nb} / {np_}: box slot counts must match (pad with assets.procedural.pad_boxes)"
+            )
+
+    builder = newton.ModelBuilder()
+    newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+    ground = builder.add_ground_plane()
+    roles: list[tuple[int, int]] = []
+    mounts = np.zeros((num_envs, 3), dtype=np.float32)
+    world_object = np.repeat(np.arange(k, dtype=np.int32), n)
+    robot_tpl, layout = franka_builder(cfg.robot)
+    base_links = set(range(3 if cfg.robot.slider_base else 1))
+    base_local = part_local = part_dof_local = -1
+    mount_per_object = [robot_mount(o, cfg.robot_standoff) for o in objects]
+
+    for w in range(num_envs):
+        obj = objects[world_object[w]]
+        builder.begin_world()
+        body_start = builder.body_count
+        dof_start = builder.joint_dof_count
+        mount = mount_per_object[world_object[w]]
+        mounts[w] = mount
+        shape0 = builder.shape_count
+        builder.add_builder(robot_tpl, xform=wp.transform(wp.vec3(*mount), wp.quat_identity()))
+        for s in range(robot_tpl.shape_count):
+            b = robot_tpl.shape_body[s]
+            is_hand = b == layout.hand_body or b in layout.finger_bodies
+            roles.append((shape0 + s, ROLE_HAND if is_hand else ROLE_OTHER))
+            if b in base_links:
+                builder.add_shape_collision_filter_pair(shape0 + s, ground)
+        # Object: fixed base at the world origin, moving part on its joint.
+        shape_cfg = newton.ModelBuilder.ShapeConfig(density=obj.base.density)
+        base = builder.add_link(xform=wp.transform_identity(), label=f"{obj.name}/base")
+        jb = builder.add_joint_fixed(-1, base, parent_xform=wp.transform_identity(), label=f"{obj.name}/base_fixed")
+        _add_part_geometry(builder, base, obj.base, shape_cfg, ROLE_BASE, roles)
+        T0 = obj.part_pose_o
+        part_xf = wp.transform(wp.vec3(*T0[:3]), wp.quat(*T0[3:7]))
+        part = builder.add_link(xform=part_xf, label=f"{obj.name}/part")
+        lo, hi = obj.joint_limits
+        common = dict(
+            parent_xform=part_xf, child_xform=wp.transform_identity(), axis=wp.vec3(*obj.joint_axis_p),
+            limit_lower=lo, limit_upper=hi, target_ke=cfg.spring_stiffness, target_kd=0.0,
+            effort_limit=cfg.spring_effort, friction=cfg.joint_friction, damping=cfg.part_damping,
+            armature=0.01, label=f"{obj.name}/joint",
+        )
+        if obj.joint_type == "revolute":
+            jp = builder.add_joint_revolute(base, part, **common)
+        else:
+            jp = builder.add_joint_prismatic(base, part, **common)
+        part_shape_cfg = newton.ModelBuilder.ShapeConfig(density=obj.moving.density)
+        _add_part_geometry(builder, part, obj.moving, part_shape_cfg, ROLE_PART, roles)
+        builder.add_articulation([jb, jp], label=f"{obj.name}/articulation")
+        builder.end_world()
+        if w == 0:
+            base_local = base - body_start
+            part_local = part - body_start
+            part_dof_local = builder.joint_dof_count - 1 - dof_start
+
+    model = builder.finalize(device=device)
+    shape_role = np.zeros(model.shape_count, dtype=np.int32)
+    for s, r in roles:
+        shape_role[s] = r
+    njmax = cfg.njmax if cfg.njmax is not None else 6 * cfg.nconmax + 64
+    solver = newton.solvers.SolverMuJoCo(
+        model,
+        nconmax=cfg.nconmax,
+        njmax=njmax,
+        iterations=cfg.solver_iterations,
+        ls_iterations=cfg.ls_iterations,
+        cone="pyramidal",
+        integrator="implicitfast",
+    )
+    limits = np.array([o.joint_limits for o in objects], dtype=np.float32)
+    return Scene(
+        model=model,
+        solver=solver,
+        objects=list(objects),
+        num_replicas=n,
+        world_object=world_object,
+        robot=layout,
+        bodies_per_world=model.body_count // num_envs,
+        dofs_per_world=model.joint_dof_count // num_envs,
+        coords_per_world=model.joint_coord_count // num_envs,
+        base_body_local=base_local,
+        part_body_local=part_local,
+        part_dof_local=part_dof_local,
+        mount_pos_world=mounts,
+        shape_role=shape_role,
+        part_q_limits=limits,
+        nconmax=cfg.nconmax,
+        njmax=njmax,
+    )
+
+
+def part_pose_matrix(obj: ArticulatedObject, q: float) -> np.ndarray:
+    """4x4 pose of the moving part in the world frame (object frame == world frame)."""
+    return pose_to_matrix(np.r_[0, 0, 0, 0, 0, 0, 1.0]) @ obj.part_pose_at(q)
