@@ -127,6 +127,9 @@ class PointClouds:
         self.finger_local = torch.as_tensor(np.stack([fl, fr]), device=dev)
         """float32 [2, F, 3]: finger points in each finger's frame."""
         self.num_object_points = self.cfg.num_points
+        self._part_index = self.object_part_mask.to(torch.int32)
+        self._obj_xyz = torch.empty(env.num_envs, self.cfg.num_points, 3, device=dev)
+        self._obj_mask = self.object_part_mask[env.object_id].float()
         self.raycast = None
         if self.cfg.mode == "raycast":
             from .raycast import RaycastClouds
@@ -138,28 +141,25 @@ class PointClouds:
         return self.object_points
 
     def compute(self, env) -> torch.Tensor:
-        """float32 [E, N + 2F, 6] clouds of the current state."""
-        from .kernels import transform_points_by_part
+        """float32 [E, N + 2F, 6] clouds of the current state (xyz in the robot frame)."""
+        from .kernels import finger_points, transform_points_by_part
 
-        E = env.num_envs
+        E, N = env.num_envs, self.num_object_points
+        out = torch.empty(E, N + self.finger_local.shape[0] * self.finger_local.shape[1], 6, device=env.device)
         if self.raycast is not None:
-            obj_world, part_mask = self.raycast.compute(env)
+            xyz, part_mask = self.raycast.compute(env)
+            out[:, :N, :3] = xyz
+            out[:, :N, 3] = part_mask.float()
         else:
-            obj_world = transform_points_by_part(
-                self.object_points, self.object_part_mask, env.object_id, env.part_pose_world
+            transform_points_by_part(
+                self.object_points, self._part_index, env.object_id32, env.object_poses_world,
+                out=self._obj_xyz, frame_pose_world=env.mount_pose_world,
             )
-            part_mask = self.object_part_mask[env.object_id]
-        fingers = env.finger_pose_world  # [E, 2, 7]
-        from . import tmath
-
-        f_world = tmath.transform_point(fingers[:, :, None, :], self.finger_local[None].expand(E, 2, -1, 3))
-        f_world = f_world.reshape(E, -1, 3)
-        n_f = f_world.shape[1]
-        obj_feat = torch.stack(
-            [part_mask.float(), env.affordance, torch.zeros_like(env.affordance)], dim=-1
-        )
-        f_feat = torch.zeros(E, n_f, 3, device=env.device)
-        f_feat[..., 2] = 1.0
-        xyz = torch.cat([obj_world, f_world], dim=1) - env.mount_world[:, None, :]
-        feat = torch.cat([obj_feat, f_feat], dim=1)
-        return torch.cat([xyz, feat], dim=-1)
+            out[:, :N, :3] = self._obj_xyz
+            out[:, :N, 3] = self._obj_mask
+        out[:, N:, :3] = finger_points(self.finger_local, env.finger_pose_world, frame_pose_world=env.mount_pose_world)
+        out[:, :N, 4] = env.affordance
+        out[:, N:, 3:5] = 0.0
+        out[:, :N, 5] = 0.0
+        out[:, N:, 5] = 1.0
+        return out

@@ -89,7 +89,11 @@ class AffordEnv(VecEnv):
         f32 = dict(dtype=torch.float32, device=dev)
         self.object_id = torch.as_tensor(sc.world_object, dtype=torch.long, device=dev)
         """int64 [E]: object id of each env."""
+        self.object_id32 = self.object_id.to(torch.int32)
         self.mount_world = torch.as_tensor(sc.mount_pos_world, **f32)
+        """float32 [E, 3]: robot mount (origin of the robot frame) in the world frame."""
+        self.mount_pose_world = torch.cat([self.mount_world, torch.tensor([0.0, 0.0, 0.0, 1.0], **f32).expand(E, 4)], 1)
+        """float32 [E, 7]: robot frame pose in the world (translation only)."""
         self.dof_lower = torch.as_tensor(r.dof_lower, **f32)
         self.dof_upper = torch.as_tensor(r.dof_upper, **f32)
         self.q_robot_start = torch.as_tensor(r.q_start, **f32)
@@ -246,6 +250,11 @@ class AffordEnv(VecEnv):
     def part_pose_world(self) -> torch.Tensor:
         """float32 [E, 7]: moving-part pose (px, py, pz, qx, qy, qz, qw)."""
         return self._body_q[:, self.scene.part_body_local]
+
+    @property
+    def object_poses_world(self) -> torch.Tensor:
+        """float32 [E, 2, 7]: poses of the object's base and moving part."""
+        return self._body_q[:, [self.scene.base_body_local, self.scene.part_body_local]]
 
     @property
     def hand_pose_world(self) -> torch.Tensor:

@@ -36,8 +36,8 @@ HAND_TIP_IN_LINK7 = (0.0, 0.0, 0.107 + 0.1034)
 #: Rotation of the hand frame in link7 (-45 deg about z), quaternion (x, y, z, w).
 HAND_QUAT_IN_LINK7 = (0.0, 0.0, float(np.sin(-np.pi / 8)), float(np.cos(-np.pi / 8)))
 
-#: A neutral arm pose with the hand in front of the base at about 0.5 m height, pointing forward (+x).
-DEFAULT_ARM_Q = (0.0, -0.4, 0.0, -2.3, 0.0, 3.4, 0.785)
+#: A neutral arm pose: hand tip 0.59 m in front of the mount at 0.53 m height, pointing forward and 45 deg down; joints well inside their limits.
+DEFAULT_ARM_Q = (0.0, -0.3, 0.0, -2.2, 0.0, 2.7, 0.785)
 
 
 def find_panda_urdf() -> Path:
@@ -73,7 +73,13 @@ class RobotCfg:
     """Maximum finger effort [N]: finger action a in [-1, 1] applies a * finger_effort."""
     armature: float = 0.1
     """Armature of the arm joints [kg m^2]."""
-    finger_armature: float = 0.01
+    finger_armature: float = 0.05
+    finger_damping: float = 100.0
+    """Finger joint damping [N s/m]: bounds the finger speed to about finger_effort / finger_damping."""
+    contact_gap: float = 0.01
+    gravity_compensation: bool = True
+    """Cancel gravity on the robot's bodies (MuJoCo gravcomp; Isaac Gym's disable_gravity in RLAfford)."""
+    """Contact detection gap of the robot's shapes [m]."""
     arm_q: tuple = DEFAULT_ARM_Q
     """Arm joint start values [rad]."""
     finger_q: float = 0.04
@@ -136,6 +142,7 @@ def franka_builder(cfg: RobotCfg | None = None):
     cfg = cfg or RobotCfg()
     builder = newton.ModelBuilder()
     newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+    builder.rigid_gap = cfg.contact_gap
     text, package_dirs = _panda_urdf_text(cfg)
 
     parent = -1
@@ -192,6 +199,7 @@ def franka_builder(cfg: RobotCfg | None = None):
             builder.joint_target_kd[d] = 0.0
             builder.joint_effort_limit[d] = cfg.finger_effort
             builder.joint_armature[d] = cfg.finger_armature
+            builder.joint_damping[d] = cfg.finger_damping
     q_start = np.zeros(num_dof, dtype=np.float32)
     off = 2 if cfg.slider_base else 0
     q_start[off : off + 7] = np.asarray(cfg.arm_q, dtype=np.float32)
@@ -202,6 +210,13 @@ def franka_builder(cfg: RobotCfg | None = None):
     for d in range(num_dof):
         builder.joint_q[d] = float(q_start[d])
         builder.joint_target_q[d] = float(q_start[d])
+
+    if cfg.gravity_compensation:
+        attr = builder.custom_attributes["mujoco:gravcomp"]
+        if attr.values is None:
+            attr.values = {}
+        for b in range(builder.body_count):
+            attr.values[b] = 1.0
 
     layout = RobotLayout(
         num_dof=num_dof,

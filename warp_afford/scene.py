@@ -42,6 +42,8 @@ class SceneCfg:
     """Object joint friction loss (RLAfford: 2)."""
     part_damping: float = 1.0
     """Passive damping of the object joint."""
+    contact_gap: float = 0.01
+    """Contact detection gap of the object's shapes [m]."""
     nconmax: int = 96
     """Contact capacity per world (MuJoCo Warp); overflow is detected every step."""
     njmax: int | None = None
@@ -84,7 +86,7 @@ class Scene:
         return len(self.world_object)
 
 
-def _add_part_geometry(builder, body: int, part, cfg_shape, role: int, roles: list):
+def _add_part_geometry(builder, body: int, part, cfg_shape, role: int, roles: list, ground: int | None = None):
     import newton
 
     from .assets.spec import quat_to_matrix  # noqa: F401
@@ -94,10 +96,14 @@ def _add_part_geometry(builder, body: int, part, cfg_shape, role: int, roles: li
         s = builder.add_shape_box(body, xform=xf, hx=float(box.half_extents[0]), hy=float(box.half_extents[1]),
                                   hz=float(box.half_extents[2]), cfg=cfg_shape)
         roles.append((s, role))
+        if ground is not None:
+            builder.add_shape_collision_filter_pair(s, ground)
     for mesh in part.meshes:
         m = newton.Mesh(np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int32).reshape(-1))
         s = builder.add_shape_convex_hull(body, mesh=m, cfg=cfg_shape)
         roles.append((s, role))
+        if ground is not None:
+            builder.add_shape_collision_filter_pair(s, ground)
 
 
 def object_front_x(obj: ArticulatedObject) -> float:
@@ -151,6 +157,7 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
 
     builder = newton.ModelBuilder()
     newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+    builder.rigid_gap = cfg.contact_gap
     ground = builder.add_ground_plane()
     roles: list[tuple[int, int]] = []
     mounts = np.zeros((num_envs, 3), dtype=np.float32)
@@ -179,7 +186,7 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
         shape_cfg = newton.ModelBuilder.ShapeConfig(density=obj.base.density)
         base = builder.add_link(xform=wp.transform_identity(), label=f"{obj.name}/base")
         jb = builder.add_joint_fixed(-1, base, parent_xform=wp.transform_identity(), label=f"{obj.name}/base_fixed")
-        _add_part_geometry(builder, base, obj.base, shape_cfg, ROLE_BASE, roles)
+        _add_part_geometry(builder, base, obj.base, shape_cfg, ROLE_BASE, roles, ground)  # fixed: never vs ground
         T0 = obj.part_pose_o
         part_xf = wp.transform(wp.vec3(*T0[:3]), wp.quat(*T0[3:7]))
         part = builder.add_link(xform=part_xf, label=f"{obj.name}/part")
