@@ -60,7 +60,7 @@ def make_env(task: str, num_envs: int, *, device: str | None = None, seed: int =
 
         objs = shipped_split(t.category, split)
     else:
-        objs = load_objects(objects, category=t.category)
+        objs = load_objects(objects)  # no category filter: a wrong object is an error below, never dropped
     for o in objs:
         want = t.joint_type
         if o.joint_type != want:

@@ -9,6 +9,7 @@ step into the env's delta-target actions. Runs on any device; each call evaluate
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import warp as wp
 
@@ -113,7 +114,7 @@ class ScriptedPolicy:
         for o in env.scene.objects:
             h = o.handle_half_extents if o.handle_half_extents is not None else [0.01, 0.01, 0.05]
             he.append(h)
-        he = torch.as_tensor(he, dtype=torch.float32, device=env.device)[env.object_id]
+        he = torch.as_tensor(np.array(he), dtype=torch.float32, device=env.device)[env.object_id]
         # The handle's long axis in the part frame: fingers close across it.
         self.handle_long_part = torch.nn.functional.one_hot(he.argmax(1), 3).float()
 

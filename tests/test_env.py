@@ -1,0 +1,233 @@
+"""Behaviour tests of the simulation core on CPU Warp: scenes, tasks, resets, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import shipped, small_env
+
+
+def run_scripted(env, steps=None):
+    from warp_afford.scripted import ScriptedPolicy
+
+    pol = ScriptedPolicy(env)
+    env.reset()
+    q_min = env.part_q.clone()
+    q_max = env.part_q.clone()
+    success = torch.zeros(env.num_envs, dtype=torch.bool)
+    for _ in range((steps or env.max_episode_length) - 1):
+        _, _, _, extras = env.step(pol())
+        q_min = torch.minimum(q_min, env.part_q)
+        q_max = torch.maximum(q_max, env.part_q)
+        success |= extras["success"]
+    return q_min, q_max, success
+
+
+# --- scene ------------------------------------------------------------------------------------
+def test_scene_two_objects_two_replicas(door_env):
+    sc = door_env.scene
+    assert door_env.num_envs == 4 and sc.model.world_count == 4
+    assert sc.world_object.tolist() == [0, 0, 1, 1]
+    assert door_env.num_actions == 11  # 2 slider + 7 arm + 2 fingers
+    assert sc.model.body_count == 4 * sc.bodies_per_world
+    obs = door_env.get_observations()
+    assert obs["policy"].shape[0] == 4 and obs["points"].shape == (4, 256 + 64, 6)
+    assert torch.isfinite(obs["policy"]).all() and torch.isfinite(obs["points"]).all()
+
+
+def test_each_world_simulates_its_own_geometry(door_env):
+    """MuJoCo Warp's per-world geom sizes equal each world's own object (Newton #2314 guard)."""
+    sc = door_env.scene
+    sizes = sc.solver.mjw_model.geom_size.numpy()  # [worlds, ngeom, 3]
+    assert sizes.shape[0] == 4
+    for w, k in enumerate(sc.world_object):
+        obj = sc.objects[k]
+        want = np.array([b.half_extents for b in obj.base.boxes + obj.moving.boxes])
+        got = sizes[w, -len(want):]
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(sizes[0, -4:], sizes[2, -4:])
+    # Behaviour: each world's hand starts in front of its own object's door (different mounts).
+    np.testing.assert_allclose(door_env.mount_world[0], door_env.mount_world[1])
+    assert not torch.allclose(door_env.mount_world[0], door_env.mount_world[2])
+
+
+def test_same_seed_same_scene_and_rollout():
+    a = small_env("push_drawer", [0], replicas=2, seed=3)
+    b = small_env("push_drawer", [0], replicas=2, seed=3)
+    g = torch.Generator().manual_seed(0)
+    acts = [torch.rand(2, 11, generator=g) * 2 - 1 for _ in range(5)]
+    for act in acts:
+        oa, ra, _, _ = a.step(act)
+        ob, rb, _, _ = b.step(act)
+    torch.testing.assert_close(oa["policy"], ob["policy"])
+    torch.testing.assert_close(oa["points"], ob["points"])
+    torch.testing.assert_close(ra, rb)
+
+
+# --- tasks: the robot really opens and closes ---------------------------------------------------
+def test_scripted_robot_closes_doors():
+    env = small_env("close_door", [0, 1])
+    q_min, _, success = run_scripted(env)
+    torch.testing.assert_close(env.part_q_start, torch.full((2,), 0.3))
+    assert success.all(), q_min
+    assert (q_min < 0.01).all()
+
+
+def test_scripted_robot_opens_a_door():
+    env = small_env("open_door", [1])
+    _, q_max, success = run_scripted(env)
+    assert success.all() and q_max[0] > 0.15, q_max  # well past the 0.09 rad threshold
+
+
+def test_scripted_robot_pushes_and_pulls_drawers():
+    push = small_env("push_drawer", [0, 1])
+    q_min, _, success = run_scripted(push)
+    assert success.all() and (q_min < 0.01).all(), q_min
+    pull = small_env("pull_drawer", [0, 2])
+    _, q_max, success = run_scripted(pull)
+    assert success.all() and (q_max >= 0.09).all(), q_max
+
+
+def test_success_flips_exactly_at_threshold():
+    from warp_afford.tasks import TaskView, get_task
+
+    def view(q):
+        q = torch.tensor(q, dtype=torch.float32)
+        z = torch.zeros(len(q), 3)
+        return TaskView(q, q * 0, q * 0, q * 0, q * 0 + 1.5, z, z, z, z)
+
+    thr = torch.tensor(0.09, dtype=torch.float32).item()
+    below = float(np.nextafter(np.float32(thr), np.float32(0)))
+    opening = get_task("open_door")
+    assert opening.success(view([below, thr])).tolist() == [False, True]
+    closing = get_task("push_drawer")
+    c = torch.tensor(0.01, dtype=torch.float32).item()
+    above = float(np.nextafter(np.float32(c), np.float32(1)))
+    assert closing.success(view([c, above])).tolist() == [True, False]
+    strict = get_task("pull_drawer", success_fraction=0.75)  # 75 % of the 1.5 range
+    assert strict.success(view([1.12, 1.125])).tolist() == [False, True]
+
+
+# --- resets -----------------------------------------------------------------------------------
+def test_reset_restores_start_state_and_targets(door_env):
+    env = door_env
+    env.reset()
+    q0 = env._q.clone()
+    t0 = env.targets.clone()
+    g = torch.Generator().manual_seed(1)
+    for _ in range(10):
+        env.step(torch.rand(4, 11, generator=g) * 2 - 1)
+    assert not torch.allclose(env.targets, t0)
+    env.reset()
+    # Start state: object at its start value, robot at the start pose (+ seeded noise within bounds).
+    torch.testing.assert_close(env.part_q, env.part_q_start)
+    assert torch.all((env._q[:, 2:9] - q0[:, 2:9]).abs() <= 2 * env.cfg.reset_noise + 1e-6)
+    torch.testing.assert_close(env.targets, env._q[:, : env.num_pd])
+    assert torch.all(env.prev_actions == 0) and torch.all(env.episode_length_buf == 0)
+    assert torch.all(env._qd == 0)
+
+
+def test_time_out_resets_targets_and_reports_done():
+    env = small_env("pull_drawer", [0], replicas=2, episode_length=4)
+    for i in range(4):
+        _, _, dones, extras = env.step(torch.ones(2, 11))
+    assert dones.tolist() == [1, 1] and extras["time_outs"].all()
+    torch.testing.assert_close(env.targets, env._q[:, : env.num_pd])
+    assert torch.all(env.episode_length_buf == 0)
+    assert extras["object_id"].tolist() == [0, 0]
+
+
+def test_nonfinite_physics_is_reset_and_counted():
+    env = small_env("pull_drawer", [0], replicas=2)
+    env.step(torch.zeros(2, 11))
+    env._qd[0, 3] = float("nan")
+    obs, rew, dones, extras = env.step(torch.zeros(2, 11))
+    assert dones.tolist() == [1, 0]
+    assert int(env.num_nonfinite_resets) == 1
+    assert torch.isfinite(rew).all() and rew[0] == 0
+    assert torch.isfinite(obs["policy"]).all() and torch.isfinite(obs["points"]).all()
+    torch.testing.assert_close(env.part_q[0], env.part_q_start[0])
+
+
+def test_contact_capacity_overflow_is_counted_not_silent():
+    env = small_env("close_door", [0], scene__nconmax=1)
+    from warp_afford.scripted import ScriptedPolicy
+
+    pol = ScriptedPolicy(env)
+    for _ in range(60):
+        env.step(pol())
+    assert int(env.num_overflow_resets) > 0
+
+
+def test_step_makes_no_host_round_trip(monkeypatch, door_env):
+    env = door_env
+    env.step(torch.zeros(4, 11))  # warm
+
+    def boom(*a, **k):
+        raise AssertionError("host round trip inside step()")
+
+    for name in ("item", "cpu", "numpy", "tolist"):
+        monkeypatch.setattr(torch.Tensor, name, boom)
+    env.step(torch.zeros(4, 11))
+
+
+# --- bad input ----------------------------------------------------------------------------------
+def test_unknown_task():
+    from warp_afford import make_env
+
+    with pytest.raises(ValueError, match="Unknown task 'open_window'"):
+        make_env("open_window", 4, device="cpu")
+
+
+def test_num_envs_not_multiple_of_objects():
+    from warp_afford import make_env
+
+    with pytest.raises(ValueError, match="num_envs=3 is not a positive multiple of the object count 2"):
+        make_env("close_door", 3, device="cpu", objects=list(shipped("door")[:2]))
+
+
+def test_topology_mismatch_names_the_object():
+    from warp_afford import make_env
+
+    with pytest.raises(ValueError, match="needs a revolute joint"):
+        make_env("open_door", 1, device="cpu", objects=[shipped("drawer")[0]])
+
+
+def test_cuda_without_gpu():
+    import warp as wp
+
+    from warp_afford import make_env
+
+    if wp.is_cuda_available():
+        pytest.skip("this machine has a GPU")
+    with pytest.raises(RuntimeError, match="device='cuda:0' was asked for, but this machine has no CUDA GPU"):
+        make_env("open_door", 1, device="cuda:0")
+
+
+def test_missing_and_malformed_usd(tmp_path):
+    from warp_afford import make_env
+
+    with pytest.raises((FileNotFoundError, ValueError), match="nope.usda"):
+        make_env("open_door", 1, device="cpu", objects=[str(tmp_path / "nope.usda")])
+    bad = tmp_path / "bad.usda"
+    bad.write_text("#usda 1.0\n(\n)\ndef Xform \"Thing\" {}\n")
+    with pytest.raises(ValueError, match="bad.usda"):
+        make_env("open_door", 1, device="cpu", objects=[str(bad)])
+
+
+def test_malformed_or_missing_urdf(tmp_path):
+    from warp_afford.robot import RobotCfg, franka_builder
+
+    with pytest.raises(FileNotFoundError, match="missing.urdf"):
+        franka_builder(RobotCfg(urdf_path=str(tmp_path / "missing.urdf")))
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<notarobot/>")
+    with pytest.raises(ValueError, match="bad.urdf"):
+        franka_builder(RobotCfg(urdf_path=str(bad)))
+
+
+def test_unknown_env_option():
+    with pytest.raises(ValueError, match="Unknown env option 'scene__ncon'"):
+        small_env("open_door", [0], scene__ncon=3)

@@ -1,0 +1,111 @@
+"""Benchmark: full env step vs bare physics step of the same scene, build time, GPU memory.
+
+    python train/bench_env.py --task pull_drawer --num-envs 4096 [--objects 44] [--steps 200] --out bench.json
+
+Measures, in one process and one scene:
+- ``env_sps``: env steps/s of ``AffordEnv.step`` with a random policy (clouds, rewards, resets, obs),
+- ``physics_sps``: env steps/s of the bare Newton/MuJoCo Warp substeps alone (same CUDA graph),
+- ``ratio`` = physics_sps / env_sps (goal <= 1.2 for the task env; the cloud mode is reported),
+- scene build time (Newton model + SolverMuJoCo, and the whole make_env),
+- GPU memory in use on the device after the build (``torch.cuda.mem_get_info``: includes Warp's pool).
+``--distinct N`` uses N procedural objects (``generate_set``) instead of the shipped set, e.g.
+``--distinct 1024 --num-envs 4096`` for the memory test at 1024 distinct objects x 4 replicas.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="pull_drawer")
+    p.add_argument("--num-envs", type=int, default=4096)
+    p.add_argument("--objects", type=int, default=44, help="number of shipped train objects to use")
+    p.add_argument("--distinct", type=int, default=0, help="use this many procedural objects instead")
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--device", default=None)
+    p.add_argument("--cloud-mode", default="presampled")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+
+    import torch
+    import warp as wp
+
+    from warp_afford import make_env, resolve_device
+    from warp_afford.tasks import get_task
+
+    device = resolve_device(args.device)
+    cuda = device.startswith("cuda")
+    task = get_task(args.task)
+    if args.distinct:
+        from warp_afford.assets.procedural import generate_set
+
+        objs = generate_set(task.category, args.distinct, seed=12345)
+    else:
+        from warp_afford.assets import shipped_split
+
+        objs = shipped_split(task.category, "train")[: args.objects]
+    k = len(objs)
+    n = max(1, args.num_envs // k)
+    E = k * n
+    if cuda:
+        torch.cuda.synchronize()
+        free0, total = torch.cuda.mem_get_info()
+    t0 = time.perf_counter()
+    env = make_env(args.task, E, device=device, objects=objs, cloud__mode=args.cloud_mode)
+    if cuda:
+        torch.cuda.synchronize()
+    t_build = time.perf_counter() - t0
+    mem_used = None
+    if cuda:
+        free1, _ = torch.cuda.mem_get_info()
+        mem_used = (free0 - free1) / 2**30
+
+    gen = torch.Generator(device=env.device).manual_seed(0)
+
+    def run_env(steps):
+        for _ in range(steps):
+            a = torch.rand(E, env.num_actions, generator=gen, device=env.device) * 2 - 1
+            env.step(a)
+
+    def run_physics(steps):
+        for _ in range(steps):
+            env._simulate()
+
+    def timed(fn, steps):
+        fn(5)  # warm-up (graph capture, module loads)
+        if cuda:
+            torch.cuda.synchronize()
+        t = time.perf_counter()
+        fn(steps)
+        if cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter() - t
+
+    t_phys = timed(run_physics, args.steps)
+    t_env = timed(run_env, args.steps)
+    res = dict(
+        task=args.task, device=device, card=torch.cuda.get_device_name() if cuda else "cpu",
+        num_envs=E, objects=k, replicas=n, cloud_mode=args.cloud_mode, steps=args.steps,
+        build_s=t_build, gpu_mem_gib=mem_used,
+        env_sps=E * args.steps / t_env, physics_sps=E * args.steps / t_phys,
+        ratio=t_env / t_phys,
+        nonfinite_resets=int(env.num_nonfinite_resets), overflow_resets=int(env.num_overflow_resets),
+        warp=wp.__version__, torch=torch.__version__,
+    )
+    print(json.dumps(res, indent=1))
+    if args.out:
+        with open(args.out, "a") as f:
+            f.write(json.dumps(res) + "\n")
+    return res
+
+
+if __name__ == "__main__":
+    main()
