@@ -49,6 +49,13 @@ class EnvCfg:
     """Capture the physics substeps in a CUDA graph (CUDA devices only)."""
     cloud: object = None
     """Point-cloud options (``warp_afford.clouds.CloudCfg``); None gives the defaults."""
+    contact_source: str = "physics"
+    """Contacts for the contact buffer: 'physics' (MuJoCo's robot-part contacts with force above
+    ``contact_force_threshold``), 'proxy' (the authors' hand-tip-near-moving-part proxy) or 'none'."""
+    contact_capacity: int = 8
+    """Contacts kept per env per step."""
+    contact_force_threshold: float = 0.5
+    """[N] minimum normal-force magnitude of a real contact (MuJoCo also reports zero-force margin contacts)."""
 
 
 class AffordEnv(VecEnv):
@@ -82,8 +89,23 @@ class AffordEnv(VecEnv):
         self._body_q = wp.to_torch(self.state.body_q).view(E, sc.bodies_per_world, 7)
         self._target_q = wp.to_torch(self.control.joint_target_q).view(E, sc.dofs_per_world)
         self._joint_f = wp.to_torch(self.control.joint_f).view(E, sc.dofs_per_world)
-        self._observables = self.solver.observables({self.solver.ObservableKind.OVERFLOW})
-        self._overflow = wp.to_torch(self._observables.overflow)
+        import newton
+
+        if self.cfg.contact_source not in ("physics", "proxy", "none"):
+            raise ValueError(f"Unknown contact_source {self.cfg.contact_source!r}; use 'physics', 'proxy' or 'none'")
+        kinds = self.solver.ObservableKind
+        self.contacts = None
+        if self.cfg.contact_source == "physics":
+            self.contacts = newton.Contacts(self.solver.get_max_contact_count(), 0, device=self.wp_device)
+        # One observables container per substep: the overflow bitmask is per step, so OR them all;
+        # the last substep also exports contacts and their forces.
+        self._observables = []
+        for i in range(self.cfg.substeps):
+            want = {kinds.OVERFLOW}
+            if self.contacts is not None and i == self.cfg.substeps - 1:
+                want.add(kinds.CONTACT_F)
+            self._observables.append(self.solver.observables(want, contacts=self.contacts if kinds.CONTACT_F in want else None))
+        self._overflows = [wp.to_torch(o.overflow) for o in self._observables]
 
         # Constants on device.
         f32 = dict(dtype=torch.float32, device=dev)
@@ -112,6 +134,12 @@ class AffordEnv(VecEnv):
         self.hand_tip_link7 = torch.tensor(HAND_TIP_IN_LINK7, **f32)
         self.hand_quat_link7 = torch.tensor(HAND_QUAT_IN_LINK7, **f32)
         self._arts_per_world = self.model.articulation_count // E
+        self._shape_role = torch.as_tensor(sc.shape_role, dtype=torch.int32, device=dev)
+        self._world_part_body = (
+            torch.arange(E, dtype=torch.int32, device=dev) * sc.bodies_per_world + sc.part_body_local
+        )
+        self.contacts_part = None
+        """Contacts of the last step (see ``_extract_contacts``), or None."""
 
         # Buffers.
         self.targets = torch.zeros(E, self.num_pd, **f32)
@@ -166,11 +194,12 @@ class AffordEnv(VecEnv):
         bad_physics = ~(torch.isfinite(self._q).all(1) & torch.isfinite(self._qd).all(1)) | (
             self._qd.abs().amax(1) > cfg.max_joint_speed
         )
-        overflow = self._overflow != 0
+        overflow = torch.stack(self._overflows).amax(0) != 0
         broken = bad_physics | overflow
         self._sanitize(broken)
 
-        # 4. hooks on the new state (contact extraction -> contact buffer).
+        # 4. robot-part contacts in the part frame (-> the learning code's contact buffer).
+        self.contacts_part = self._extract_contacts(broken)
         for hook in self.step_hooks:
             hook(self)
 
@@ -212,8 +241,8 @@ class AffordEnv(VecEnv):
         dt = self.cfg.dt / self.cfg.substeps
 
         def substeps():
-            for _ in range(self.cfg.substeps):
-                self.solver.step(self.state, self.state, self.control, None, dt, observables=self._observables)
+            for obs in self._observables:
+                self.solver.step(self.state, self.state, self.control, self.contacts, dt, observables=obs)
 
         if self.wp_device.is_cuda and self.cfg.use_cuda_graph:
             if self._graph is None:
@@ -224,6 +253,26 @@ class AffordEnv(VecEnv):
             wp.capture_launch(self._graph)
         else:
             substeps()
+
+    def _extract_contacts(self, broken: torch.Tensor) -> dict | None:
+        """Contacts of this step: dict of points [E, C, 3] (part frame), valid [E, C], object_ids [E, C]."""
+        from .kernels import extract_contacts, proxy_contacts
+
+        cfg = self.cfg
+        if cfg.contact_source == "none":
+            return None
+        if cfg.contact_source == "physics":
+            out = extract_contacts(
+                self.contacts, self._shape_role, self.model.shape_body, self.model.shape_world, self.state.body_q,
+                self._world_part_body, self.object_id32, capacity=cfg.contact_capacity,
+                contact_force=self._observables[-1].contact_f, force_threshold=cfg.contact_force_threshold,
+            )
+        else:
+            # Base points moved far away so that only moving-part points count as "near the part".
+            part_only = torch.where(self.clouds.object_part_mask[..., None], self.clouds.object_points, 1.0e3)
+            out = proxy_contacts(self.hand_tip_world, self.part_pose_world, self.part_qd, self.object_id32, part_only)
+        out["valid"] = out["valid"] & ~broken[:, None]
+        return out
 
     def _sanitize(self, broken: torch.Tensor):
         """Make broken envs' state finite now (they are reset at the end of this step)."""
