@@ -140,9 +140,18 @@ class PointClouds:
         """float32 [K, N, 3]: the canonical clouds (what the Contact Predictor sees)."""
         return self.object_points
 
+    def object_points_robot(self, env) -> torch.Tensor:
+        """float32 [E, N, 3]: each env's object points at the current state, robot frame (pre-sampled order)."""
+        from .kernels import transform_points_by_part
+
+        return transform_points_by_part(
+            self.object_points, self._part_index, env.object_id32, env.object_poses_world,
+            out=self._obj_xyz, frame_pose_world=env.mount_pose_world,
+        )
+
     def compute(self, env) -> torch.Tensor:
         """float32 [E, N + 2F, 6] clouds of the current state (xyz in the robot frame)."""
-        from .kernels import finger_points, transform_points_by_part
+        from .kernels import finger_points
 
         E, N = env.num_envs, self.num_object_points
         out = torch.empty(E, N + self.finger_local.shape[0] * self.finger_local.shape[1], 6, device=env.device)
@@ -151,11 +160,7 @@ class PointClouds:
             out[:, :N, :3] = xyz
             out[:, :N, 3] = part_mask.float()
         else:
-            transform_points_by_part(
-                self.object_points, self._part_index, env.object_id32, env.object_poses_world,
-                out=self._obj_xyz, frame_pose_world=env.mount_pose_world,
-            )
-            out[:, :N, :3] = self._obj_xyz
+            out[:, :N, :3] = self.object_points_robot(env)
             out[:, :N, 3] = self._obj_mask
         out[:, N:, :3] = finger_points(self.finger_local, env.finger_pose_world, frame_pose_world=env.mount_pose_world)
         out[:, :N, 4] = env.affordance

@@ -164,6 +164,9 @@ class AffordEnv(VecEnv):
         self.mpo_robot = torch.zeros(E, 3, **f32)
         """float32 [E, 3]: max-affordance point in the robot frame (filled by the learning code)."""
         self.use_mpo = False
+        """Append the max-affordance point (robot frame) to the policy observation."""
+        self.extra_obs = None
+        """Optional float32 [E, X] appended to the policy observation (e.g. the multitask one-hot)."""
         self.extra_reward = None
         """Optional callable(env) -> float32 [E] added to the task reward (the learning code's MPR)."""
         self.step_hooks = []
@@ -387,13 +390,49 @@ class AffordEnv(VecEnv):
             parts.append(self.mpo_robot)
         if self.cfg.full_obs:
             parts += [self.part_q[:, None], self.part_qd[:, None]]
+        if self.extra_obs is not None:
+            parts.append(self.extra_obs)
         policy = torch.cat(parts, dim=1)
         points = self.clouds.compute(self)
         return TensorDict({"policy": policy, "points": points}, batch_size=[E], device=self.device)
 
-    # rsl-rl helpers -----------------------------------------------------------------------------
-    def episode_stats(self) -> dict:
-        return {"nonfinite_resets": self.num_nonfinite_resets, "overflow_resets": self.num_overflow_resets}
+    # Checkpoints --------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The env's full dynamic state (simulation, solver warm start, episode buffers, RNG)."""
+        d = {
+            "joint_q": self._q.clone(), "joint_qd": self._qd.clone(), "body_q": self._body_q.clone(),
+            "target_q": self._target_q.clone(), "joint_f": self._joint_f.clone(),
+            "targets": self.targets.clone(), "prev_actions": self.prev_actions.clone(),
+            "episode_length_buf": self.episode_length_buf.clone(), "success_any": self.success_any.clone(),
+            "episode_return": self.episode_return.clone(),
+            "nonfinite_resets": self.num_nonfinite_resets.clone(), "overflow_resets": self.num_overflow_resets.clone(),
+            "generator": self.generator.get_state(),
+            "affordance": self.affordance.clone(), "mpo_robot": self.mpo_robot.clone(),
+        }
+        data = self.solver.mjw_data
+        d["mjw"] = {k: wp.to_torch(getattr(data, k)).clone() for k in ("qacc_warmstart", "act", "qfrc_applied")}
+        return d
+
+    def load_state_dict(self, d: dict):
+        for name, dst in (("joint_q", self._q), ("joint_qd", self._qd), ("body_q", self._body_q),
+                          ("target_q", self._target_q), ("joint_f", self._joint_f)):
+            if d[name].shape != dst.shape:
+                raise ValueError(f"checkpoint env state {name} has shape {tuple(d[name].shape)}, this env {tuple(dst.shape)}: "
+                                 "resume with the same task, objects and num_envs")
+            dst.copy_(d[name])
+        self.targets = d["targets"].to(self.device).clone()
+        self.prev_actions = d["prev_actions"].to(self.device).clone()
+        self.episode_length_buf = d["episode_length_buf"].to(self.device).clone()
+        self.success_any = d["success_any"].to(self.device).clone()
+        self.episode_return = d["episode_return"].to(self.device).clone()
+        self.num_nonfinite_resets = d["nonfinite_resets"].to(self.device).clone()
+        self.num_overflow_resets = d["overflow_resets"].to(self.device).clone()
+        self.generator.set_state(d["generator"])
+        self.affordance.copy_(d["affordance"])
+        self.mpo_robot.copy_(d["mpo_robot"])
+        data = self.solver.mjw_data
+        for k, v in d["mjw"].items():
+            wp.to_torch(getattr(data, k)).copy_(v)
 
 
 def apply_overrides(cfg: EnvCfg, overrides: dict) -> EnvCfg:

@@ -122,6 +122,55 @@ def robot_mount(obj: ArticulatedObject, standoff: float) -> np.ndarray:
     return np.array([object_front_x(obj) - standoff, y, 0.0])
 
 
+def _object_world(obj: ArticulatedObject, robot_tpl, layout: RobotLayout, base_links: set, cfg: SceneCfg):
+    """A ModelBuilder holding one world: ground plane, the robot at its mount, the object.
+
+    Returns (builder, shape roles int32 [shapes], mount position [3], (base body, part body, part DoF) local).
+    """
+    import newton
+
+    b = newton.ModelBuilder()
+    newton.solvers.SolverMuJoCo.register_custom_attributes(b)
+    b.rigid_gap = cfg.contact_gap
+    ground = b.add_ground_plane()
+    roles: list[tuple[int, int]] = [(ground, ROLE_OTHER)]
+    mount = robot_mount(obj, cfg.robot_standoff)
+    shape0 = b.shape_count
+    b.add_builder(robot_tpl, xform=wp.transform(wp.vec3(*mount), wp.quat_identity()))
+    for s in range(robot_tpl.shape_count):
+        body = robot_tpl.shape_body[s]
+        is_hand = body == layout.hand_body or body in layout.finger_bodies
+        roles.append((shape0 + s, ROLE_HAND if is_hand else ROLE_OTHER))
+        if body in base_links:  # the slider carriage and link0 rest on the ground
+            b.add_shape_collision_filter_pair(shape0 + s, ground)
+    # Object: fixed base at the world origin, moving part on its joint.
+    base = b.add_link(xform=wp.transform_identity(), label=f"{obj.name}/base")
+    jb = b.add_joint_fixed(-1, base, parent_xform=wp.transform_identity(), label=f"{obj.name}/base_fixed")
+    _add_part_geometry(b, base, obj.base, newton.ModelBuilder.ShapeConfig(density=obj.base.density), ROLE_BASE,
+                       roles, ground)  # the fixed base never needs ground contacts
+    T0 = obj.part_pose_o
+    part_xf = wp.transform(wp.vec3(*T0[:3]), wp.quat(*T0[3:7]))
+    part = b.add_link(xform=part_xf, label=f"{obj.name}/part")
+    lo, hi = obj.joint_limits
+    common = dict(
+        parent_xform=part_xf, child_xform=wp.transform_identity(), axis=wp.vec3(*obj.joint_axis_p),
+        limit_lower=lo, limit_upper=hi, target_ke=cfg.spring_stiffness, target_kd=0.0,
+        effort_limit=cfg.spring_effort, friction=cfg.joint_friction, damping=cfg.part_damping,
+        armature=0.01, label=f"{obj.name}/joint",
+    )
+    if obj.joint_type == "revolute":
+        jp = b.add_joint_revolute(base, part, **common)
+    else:
+        jp = b.add_joint_prismatic(base, part, **common)
+    _add_part_geometry(b, part, obj.moving, newton.ModelBuilder.ShapeConfig(density=obj.moving.density), ROLE_PART,
+                       roles)
+    b.add_articulation([jb, jp], label=f"{obj.name}/articulation")
+    role_arr = np.zeros(b.shape_count, dtype=np.int32)
+    for s, r in roles:
+        role_arr[s] = r
+    return b, role_arr, mount, (base, part, b.joint_dof_count - 1)
+
+
 def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: SceneCfg | None = None) -> Scene:
     """Build the Newton model and SolverMuJoCo for ``num_envs`` worlds over ``objects``.
 
@@ -155,65 +204,27 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
                 f"{objects[0].name!r} has {nb} / {np_}: box slot counts must match (pad with assets.procedural.pad_boxes)"
             )
 
-    builder = newton.ModelBuilder()
-    newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
-    builder.rigid_gap = cfg.contact_gap
-    ground = builder.add_ground_plane()
-    roles: list[tuple[int, int]] = []
-    mounts = np.zeros((num_envs, 3), dtype=np.float32)
-    world_object = np.repeat(np.arange(k, dtype=np.int32), n)
     robot_tpl, layout = franka_builder(cfg.robot)
     base_links = set(range(3 if cfg.robot.slider_base else 1))
+    world_object = np.repeat(np.arange(k, dtype=np.int32), n)
+    mounts = np.zeros((num_envs, 3), dtype=np.float32)
+    builder = newton.ModelBuilder()
+    newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+    roles = np.zeros(0, dtype=np.int32)
     base_local = part_local = part_dof_local = -1
-    mount_per_object = [robot_mount(o, cfg.robot_standoff) for o in objects]
-
-    for w in range(num_envs):
-        obj = objects[world_object[w]]
-        builder.begin_world()
-        body_start = builder.body_count
-        dof_start = builder.joint_dof_count
-        mount = mount_per_object[world_object[w]]
-        mounts[w] = mount
-        shape0 = builder.shape_count
-        builder.add_builder(robot_tpl, xform=wp.transform(wp.vec3(*mount), wp.quat_identity()))
-        for s in range(robot_tpl.shape_count):
-            b = robot_tpl.shape_body[s]
-            is_hand = b == layout.hand_body or b in layout.finger_bodies
-            roles.append((shape0 + s, ROLE_HAND if is_hand else ROLE_OTHER))
-            if b in base_links:
-                builder.add_shape_collision_filter_pair(shape0 + s, ground)
-        # Object: fixed base at the world origin, moving part on its joint.
-        shape_cfg = newton.ModelBuilder.ShapeConfig(density=obj.base.density)
-        base = builder.add_link(xform=wp.transform_identity(), label=f"{obj.name}/base")
-        jb = builder.add_joint_fixed(-1, base, parent_xform=wp.transform_identity(), label=f"{obj.name}/base_fixed")
-        _add_part_geometry(builder, base, obj.base, shape_cfg, ROLE_BASE, roles, ground)  # fixed: never vs ground
-        T0 = obj.part_pose_o
-        part_xf = wp.transform(wp.vec3(*T0[:3]), wp.quat(*T0[3:7]))
-        part = builder.add_link(xform=part_xf, label=f"{obj.name}/part")
-        lo, hi = obj.joint_limits
-        common = dict(
-            parent_xform=part_xf, child_xform=wp.transform_identity(), axis=wp.vec3(*obj.joint_axis_p),
-            limit_lower=lo, limit_upper=hi, target_ke=cfg.spring_stiffness, target_kd=0.0,
-            effort_limit=cfg.spring_effort, friction=cfg.joint_friction, damping=cfg.part_damping,
-            armature=0.01, label=f"{obj.name}/joint",
-        )
-        if obj.joint_type == "revolute":
-            jp = builder.add_joint_revolute(base, part, **common)
-        else:
-            jp = builder.add_joint_prismatic(base, part, **common)
-        part_shape_cfg = newton.ModelBuilder.ShapeConfig(density=obj.moving.density)
-        _add_part_geometry(builder, part, obj.moving, part_shape_cfg, ROLE_PART, roles)
-        builder.add_articulation([jb, jp], label=f"{obj.name}/articulation")
-        builder.end_world()
-        if w == 0:
-            base_local = base - body_start
-            part_local = part - body_start
-            part_dof_local = builder.joint_dof_count - 1 - dof_start
+    for i, obj in enumerate(objects):
+        # One world template per object (its own ground plane, robot and object), replicated n times
+        # in one batched pass: worlds of object i are contiguous.
+        tpl, tpl_roles, mount, (base_local, part_local, part_dof_local) = _object_world(obj, robot_tpl, layout,
+                                                                                        base_links, cfg)
+        builder.replicate(tpl, n)
+        roles = np.concatenate([roles, np.tile(tpl_roles, n)])
+        mounts[i * n : (i + 1) * n] = mount
 
     model = builder.finalize(device=device)
-    shape_role = np.zeros(model.shape_count, dtype=np.int32)
-    for s, r in roles:
-        shape_role[s] = r
+    if len(roles) != model.shape_count:
+        raise RuntimeError(f"shape roles ({len(roles)}) do not cover the model's {model.shape_count} shapes")
+    shape_role = roles.astype(np.int32)
     njmax = cfg.njmax if cfg.njmax is not None else 6 * cfg.nconmax + 64
     solver = newton.solvers.SolverMuJoCo(
         model,

@@ -1,0 +1,269 @@
+"""PointNet encoder / actor-critic model with rsl-rl 5.5 (unchanged) on CPU."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rsl_rl.env import VecEnv
+from rsl_rl.runners import OnPolicyRunner
+from warp_afford.models import PointNetEncoder, PointNetModel, default_train_cfg, export_policy
+
+E, A, S, P, C = 8, 3, 5, 32, 6
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    """Tiny ops: one intra-op thread is faster and robust to a busy machine (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+# torch 2.13 marks TorchScript and the TorchScript-based ONNX path as deprecated; they still work.
+_quiet_export = pytest.mark.filterwarnings(
+    "ignore:.*torch.jit.*:DeprecationWarning", "ignore::DeprecationWarning:torch.onnx", "ignore::FutureWarning"
+)
+
+
+class FakePointEnv(VecEnv):
+    """Random observations {"policy": [E, S], "points": [E, P, C]}, random rewards, 10-step episodes."""
+
+    def __init__(self, num_envs: int = E, seed: int = 0):
+        self.num_envs = num_envs
+        self.num_actions = A
+        self.max_episode_length = 10
+        self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long)
+        self.device = "cpu"
+        self.cfg = {}
+        self.gen = torch.Generator().manual_seed(seed)
+        self.obs = self._sample()
+
+    def _sample(self) -> TensorDict:
+        return TensorDict(
+            {
+                "policy": torch.randn(self.num_envs, S, generator=self.gen),
+                "points": torch.randn(self.num_envs, P, C, generator=self.gen),
+            },
+            batch_size=[self.num_envs],
+        )
+
+    def get_observations(self) -> TensorDict:
+        return self.obs
+
+    def step(self, actions: torch.Tensor):
+        assert actions.shape == (self.num_envs, A)
+        self.episode_length_buf += 1
+        dones = self.episode_length_buf >= self.max_episode_length
+        self.episode_length_buf[dones] = 0
+        self.obs = self._sample()
+        rewards = torch.randn(self.num_envs, generator=self.gen)
+        return self.obs, rewards, dones.long(), {"time_outs": dones.clone(), "log": {"/fake": 1.0}}
+
+
+def _obs(n: int = E, seed: int = 0) -> TensorDict:
+    return FakePointEnv(n, seed).get_observations()
+
+
+def _groups() -> dict[str, list[str]]:
+    return {"actor": ["policy", "points"], "critic": ["policy", "points"]}
+
+
+def _actor(**kw) -> PointNetModel:
+    cfg = default_train_cfg()["actor"]
+    cfg.pop("class_name")
+    cfg.update(kw)
+    torch.manual_seed(0)
+    return PointNetModel(_obs(), _groups(), "actor", A, **cfg)
+
+
+# ----------------------------------------------------------------------------- encoder / model
+
+
+def test_encoder_shapes_and_permutation_invariance():
+    enc = PointNetEncoder(C)
+    assert enc.output_dim == 128
+    # per-point [C + 3 (mean xyz), 256, 256]; global 256 -> 256 -> 128
+    lin = [m for m in enc.point_mlp if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in lin] == [(C + 3, 256), (256, 256)]
+    glin = [m for m in enc.global_mlp if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in glin] == [(256, 256), (256, 128)]
+    x = torch.randn(4, 50, C)
+    y = enc(x)
+    assert y.shape == (4, 128)
+    assert torch.allclose(enc(x[:, torch.randperm(50)]), y, atol=1e-5)
+    # max part and mean part are both used
+    plain_max = PointNetEncoder(C, max_channels=256)
+    assert plain_max(x).shape == (4, 128)
+
+
+def test_model_shapes_and_latent():
+    actor = _actor()
+    torch.manual_seed(1)
+    critic = PointNetModel(_obs(), _groups(), "critic", 1, hidden_dims=[512, 512, 64])
+    obs = _obs()
+    assert actor.obs_groups == ["policy"] and actor.obs_groups_pc == ["points"]
+    assert actor.get_latent(obs).shape == (E, S + 128)
+    assert actor(obs).shape == (E, A)
+    assert actor(obs, stochastic_output=True).shape == (E, A)
+    assert critic(obs).shape == (E, 1)
+    widths = [m.out_features for m in actor.mlp if isinstance(m, torch.nn.Linear)]
+    assert widths == [512, 512, 64, A]
+    assert all(isinstance(m, torch.nn.ELU) for m in actor.mlp if not isinstance(m, torch.nn.Linear))
+
+
+def test_points_only_and_two_point_groups():
+    obs = _obs()
+    obs["fingers"] = torch.randn(E, 8, 4)
+    groups = {"actor": ["points", "fingers"], "critic": ["points"]}
+    actor = PointNetModel(obs, groups, "actor", A, obs_normalization=True)
+    assert actor.get_latent(obs).shape == (E, 256)
+    assert actor(obs).shape == (E, A)
+    actor.update_normalization(obs)  # no 1-D groups: no-op
+    with pytest.raises(ValueError):
+        PointNetModel(obs, {"actor": ["policy"]}, "actor", A)  # no point cloud
+
+
+def test_obs_normalization_only_1d():
+    actor = _actor(obs_normalization=True)
+    obs = _obs()
+    obs["policy"] = obs["policy"] * 3.0 + 5.0
+    actor.train()
+    actor.update_normalization(obs)
+    assert torch.allclose(actor.obs_normalizer.mean, obs["policy"].mean(0), atol=1e-5)
+    assert actor.obs_normalizer.mean.shape == (S,)
+
+
+def test_std_is_not_squared():
+    actor = _actor()
+    obs = _obs()
+    actor(obs, stochastic_output=True)
+    assert torch.allclose(actor.output_std, torch.ones(E, A))  # init noise std 1.0
+    with torch.no_grad():
+        actor.distribution.log_std_param.copy_(torch.log(torch.tensor([0.5, 0.2, 0.8])))
+    actions = actor(obs, stochastic_output=True)
+    std = actor.output_std
+    assert torch.allclose(std[0], torch.tensor([0.5, 0.2, 0.8]))  # exp(param), not exp(param)^2
+    assert torch.allclose(std.log(), actor.distribution.log_std_param.expand(E, A))
+    mean = actor(obs)
+    ref = torch.distributions.Normal(mean, torch.tensor([0.5, 0.2, 0.8])).log_prob(actions).sum(-1)
+    assert torch.allclose(actor.get_output_log_prob(actions), ref, atol=1e-5)
+    # scalar parameterisation: std equals the parameter itself
+    scalar = _actor(distribution_cfg={"class_name": "GaussianDistribution", "init_std": 0.3, "std_type": "scalar"})
+    scalar(obs, stochastic_output=True)
+    assert torch.allclose(scalar.output_std, torch.full((E, A), 0.3))
+
+
+def test_default_train_cfg_reference_values():
+    cfg = default_train_cfg()
+    alg = cfg["algorithm"]
+    assert cfg["num_steps_per_env"] == 16
+    assert (alg["num_learning_epochs"], alg["num_mini_batches"]) == (2, 8)
+    assert (alg["clip_param"], alg["gamma"], alg["lam"], alg["value_loss_coef"]) == (0.2, 0.99, 0.95, 2.0)
+    assert (alg["learning_rate"], alg["schedule"], alg["desired_kl"]) == (3e-4, "adaptive", 0.008)
+    assert (alg["max_grad_norm"], alg["entropy_coef"]) == (1.0, 0.0)
+    assert cfg["actor"]["distribution_cfg"]["init_std"] == 1.0
+    assert cfg["actor"]["hidden_dims"] == [512, 512, 64] and cfg["actor"]["activation"] == "elu"
+    assert cfg["obs_groups"] == _groups()
+    assert cfg["actor"]["class_name"] == "warp_afford.models.actor_critic:PointNetModel"
+    assert default_train_cfg(num_steps_per_env=4)["num_steps_per_env"] == 4
+
+
+# ----------------------------------------------------------------------------- rsl-rl runner
+
+
+def _runner(seed: int = 0, share: bool = True) -> OnPolicyRunner:
+    torch.manual_seed(seed)
+    return OnPolicyRunner(FakePointEnv(seed=seed), default_train_cfg(share_encoder=share), log_dir=None, device="cpu")
+
+
+@pytest.mark.parametrize("share", [True, False])
+def test_on_policy_runner_learn(share):
+    runner = _runner(share=share)
+    alg = runner.alg
+    assert isinstance(alg.actor, PointNetModel) and isinstance(alg.critic, PointNetModel)
+    assert (alg.critic.cnns is alg.actor.cnns) is share
+    params = alg.optimizer.param_groups[0]["params"]
+    assert len(params) == len({id(p) for p in params})  # no parameter twice in the optimiser
+    enc_before = [p.detach().clone() for p in alg.actor.cnns.parameters()]
+    head_before = [p.detach().clone() for p in alg.critic.mlp.parameters()]
+    runner.learn(2)
+    assert runner.current_learning_iteration == 1
+    assert any(not torch.equal(a, b) for a, b in zip(enc_before, alg.actor.cnns.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(head_before, alg.critic.mlp.parameters()))
+    assert all(torch.isfinite(p).all() for p in alg.actor.parameters())
+    assert math.isfinite(alg.learning_rate)
+
+
+def test_runner_save_load_identical_actions(tmp_path):
+    runner = _runner(0)
+    runner.learn(1)
+    path = str(tmp_path / "model.pt")
+    runner.save(path)
+    obs = _obs(seed=7)
+    with torch.no_grad():
+        a1 = runner.get_inference_policy()(obs)
+        v1 = runner.alg.critic(obs)
+
+    other = _runner(1)
+    with torch.no_grad():
+        assert not torch.allclose(other.get_inference_policy()(obs), a1)
+    other.load(path)
+    with torch.no_grad():
+        assert torch.equal(other.get_inference_policy()(obs), a1)
+        assert torch.equal(other.alg.critic(obs), v1)  # shared encoder restored via the actor
+    assert other.current_learning_iteration == runner.current_learning_iteration
+
+
+@_quiet_export
+def test_export_torchscript_matches(tmp_path):
+    runner = _runner(0)
+    runner.learn(1)
+    policy = runner.get_inference_policy()
+    obs = _obs(seed=3)
+    path = export_policy(policy, str(tmp_path / "policy.pt"), obs)
+    loaded = torch.jit.load(path)
+    obs_1d, points = policy.export_inputs(obs)
+    with torch.no_grad():
+        expected = policy(obs)
+        assert torch.allclose(loaded(obs_1d, points), expected, atol=1e-6)
+    # rsl-rl's own exporter works with the model as well
+    runner.export_policy_to_jit(str(tmp_path), "rsl_policy.pt")
+    with torch.no_grad():
+        assert torch.allclose(torch.jit.load(str(tmp_path / "rsl_policy.pt"))(obs_1d, points), expected, atol=1e-6)
+
+
+@_quiet_export
+def test_export_torchscript_with_normalizer_and_points_only(tmp_path):
+    obs = _obs(seed=5)
+    actor = _actor(obs_normalization=True)
+    shifted = obs.clone()
+    shifted["policy"] = shifted["policy"] * 2.0 + 1.0
+    actor.update_normalization(shifted)
+    actor.eval()
+    loaded = torch.jit.load(export_policy(actor, str(tmp_path / "norm.pt"), obs))
+    with torch.no_grad():
+        assert torch.allclose(loaded(*actor.export_inputs(obs)), actor(obs), atol=1e-6)
+    points_only = PointNetModel(obs, {"actor": ["points"]}, "actor", A).eval()
+    loaded = torch.jit.load(export_policy(points_only, str(tmp_path / "pts.pt"), obs))
+    obs_1d, points = points_only.export_inputs(obs)
+    assert obs_1d.shape == (E, 0)
+    with torch.no_grad():
+        assert torch.allclose(loaded(obs_1d, points), points_only(obs), atol=1e-6)
+
+
+@_quiet_export
+def test_export_onnx_matches(tmp_path):
+    pytest.importorskip("onnx")
+    from onnx.reference import ReferenceEvaluator
+
+    policy = _actor().eval()
+    obs = _obs(seed=4)
+    path = export_policy(policy, str(tmp_path / "policy.onnx"), obs, format="onnx")
+    obs_1d, points = policy.export_inputs(obs)
+    out = ReferenceEvaluator(path).run(None, {"obs": obs_1d.numpy(), "points": points[0].numpy()})[0]
+    with torch.no_grad():
+        assert torch.allclose(torch.from_numpy(out), policy(obs), atol=1e-5)

@@ -1,0 +1,157 @@
+"""Train a policy with end-to-end affordance learning (RLAfford) or one of its baselines.
+
+    python train/run.py                                   # pull_drawer, variant 'ours', device default
+    python train/run.py --task open_door --variant rl --num-envs 4096 --max-iterations 500
+    python train/run.py --resume runs/pull_drawer_ours_s0/latest.pt --max-iterations 100
+
+On a GPU the defaults are thousands of envs (the 44 shipped train objects x 93 replicas); on a
+machine without one, a small CPU run (2 objects x 2 replicas, small clouds and Contact Predictor)
+that says so. Checkpoints (atomic) go to ``--log-dir`` every ``--checkpoint-every`` iterations and
+hold everything needed to resume; ``--resume`` continues a run (same task, objects and num_envs).
+
+Variants: ours (E2E affordance: map in the points, MPO in the observation, MPR in the reward),
+rl (point-cloud PPO), no_mpo, no_mpr, two_stage (w/o E2E: CP trained on the contacts of a fixed
+pretrained policy ``--pretrained CKPT``, then frozen while PPO trains), multitask (one-hot object id).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="pull_drawer")
+    p.add_argument("--variant", default="ours")
+    p.add_argument("--num-envs", type=int, default=None, help="total envs (a multiple of the object count)")
+    p.add_argument("--num-objects", type=int, default=None, help="use the first N objects of the set")
+    p.add_argument("--replicas", type=int, default=None, help="envs per object (alternative to --num-envs)")
+    p.add_argument("--objects", nargs="*", default=None, help="USD files / dirs / PartNet folders (default: shipped)")
+    p.add_argument("--device", default=None, help="cuda, cuda:N or cpu (default: cuda if present)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-iterations", type=int, default=None)
+    p.add_argument("--steps-per-env", type=int, default=16, help="rollout length per PPO iteration")
+    p.add_argument("--log-dir", default=None, help="default runs/<task>_<variant>_s<seed>")
+    p.add_argument("--checkpoint-every", type=int, default=50)
+    p.add_argument("--resume", default=None, help="checkpoint to continue from")
+    p.add_argument("--pretrained", default=None, help="two_stage: checkpoint of a trained 'rl' policy")
+    p.add_argument("--stage1-iterations", type=int, default=20, help="two_stage: contact-collection iterations")
+    p.add_argument("--cloud-mode", default="presampled", choices=["presampled", "raycast"])
+    p.add_argument("--contact-source", default="physics", choices=["physics", "proxy"])
+    p.add_argument("--num-points", type=int, default=None, help="object points per env (default 2048; CPU 256)")
+    p.add_argument("--small-cp", action="store_true", help="narrow Contact Predictor (default on CPU)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def build(args):
+    """Env, affordance loop and runner cfg from parsed args (shared with eval.py and the tests)."""
+    import torch
+
+    from warp_afford import make_env, resolve_device
+    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
+    from warp_afford.assets import load_objects, shipped_split
+    from warp_afford.models import default_train_cfg
+    from warp_afford.tasks import get_task
+
+    device = resolve_device(args.device)
+    cpu = device == "cpu"
+    task = get_task(args.task)
+    AffordanceCfg(variant=args.variant)  # validates the variant name early
+    objs = load_objects(args.objects) if args.objects else shipped_split(task.category, "train")
+    if args.num_objects:
+        objs = objs[: args.num_objects]
+    elif cpu and not args.objects:
+        objs = objs[:2]
+    k = len(objs)
+    if args.num_envs is not None:
+        num_envs = args.num_envs
+    elif args.replicas is not None:
+        num_envs = k * args.replicas
+    else:
+        num_envs = k * (2 if cpu else max(1, 4096 // k))
+    num_points = args.num_points or (256 if cpu else 2048)
+    if cpu:
+        print(f"[warp-afford] no GPU in use: small CPU run ({k} objects, {num_envs} envs, {num_points} points, "
+              "small Contact Predictor). Pass --device cuda on a GPU machine for real training.", flush=True)
+    overrides = dict(cloud__num_points=num_points, cloud__mode=args.cloud_mode, contact_source=args.contact_source)
+    if cpu:
+        overrides["cloud__num_surface"] = 4 * num_points
+    env = make_env(args.task, num_envs, device=device, seed=args.seed, objects=objs, **overrides)
+    acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu)
+    if cpu:
+        acfg.objects_per_batch = min(acfg.objects_per_batch, k)
+    loop = AffordanceLoop(env, acfg, seed=args.seed)
+    torch.manual_seed(args.seed)
+    train_cfg = default_train_cfg(num_steps_per_env=args.steps_per_env, save_interval=args.checkpoint_every)
+    if cpu:
+        train_cfg["algorithm"]["num_mini_batches"] = 2
+    info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device,
+                objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode,
+                contact_source=args.contact_source)
+    return env, loop, train_cfg, info
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    from warp_afford.runner import AffordRunner
+
+    env, loop, train_cfg, info = build(args)
+    cpu = info["device"] == "cpu"
+    iters = args.max_iterations if args.max_iterations is not None else (3 if cpu else 1500)
+    log_dir = args.log_dir or os.path.join("runs", f"{args.task}_{args.variant}_s{args.seed}")
+    os.makedirs(log_dir, exist_ok=True)
+    with open(os.path.join(log_dir, "run_info.json"), "w") as f:
+        json.dump(info, f, indent=1)
+
+    if args.variant == "two_stage" and args.resume is None:
+        if not args.pretrained:
+            raise SystemExit("--variant two_stage needs --pretrained CHECKPOINT (a policy trained with --variant rl "
+                             "on the same task): its contacts train the Contact Predictor in stage 1")
+        _two_stage_collect(env, loop, train_cfg, args)
+
+    runner = AffordRunner(env, train_cfg, loop=loop, log_dir=log_dir, device=info["device"],
+                          checkpoint_every=args.checkpoint_every, run_info=info, progress=not args.no_progress)
+    if args.resume:
+        runner.load(args.resume)
+        print(f"[warp-afford] resumed from {args.resume} at iteration {runner.completed_iterations}", flush=True)
+    runner.learn(iters)
+    print(f"[warp-afford] done: {runner.completed_iterations} iterations; checkpoints and logs in {log_dir}")
+    return runner
+
+
+def _two_stage_collect(env, loop, train_cfg, args):
+    """Stage 1 of w/o E2E: roll out a fixed pretrained 'rl' policy, fill the buffers, train the CP."""
+    import torch
+
+    from warp_afford.runner import AffordRunner
+
+    use_mpo, extra_reward = env.use_mpo, env.extra_reward
+    env.use_mpo, env.extra_reward = False, None  # the pretrained policy's observation
+    saved_affordance = loop.cfg.uses_affordance
+    pre = AffordRunner(env, train_cfg, loop=None, log_dir=None, device=str(env.device), progress=False)
+    d = torch.load(args.pretrained, weights_only=False, map_location=str(env.device))
+    pre.alg.load(d, {"actor": True}, strict=True)
+    policy = pre.get_inference_policy(str(env.device))
+    obs = env.get_observations()
+    stats = {}
+    for it in range(args.stage1_iterations):
+        with torch.inference_mode():
+            for _ in range(train_cfg["num_steps_per_env"]):
+                obs, _, dones, extras = env.step(policy(obs))
+                loop.on_episode_end(dones, extras["success"])
+        stats = loop.update(it)
+    print(f"[warp-afford] two_stage: stage 1 done ({args.stage1_iterations} iterations), {stats}", flush=True)
+    assert saved_affordance
+    loop.freeze()
+    env.use_mpo, env.extra_reward = use_mpo, extra_reward
+    env.reset()
+
+
+if __name__ == "__main__":
+    main()

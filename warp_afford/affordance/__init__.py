@@ -1,0 +1,19 @@
+"""Visual affordance module: Contact Predictor (CP) and its trainer."""
+
+from .predictor import (
+    ContactPredictor,
+    ContactPredictorConfig,
+    ball_query_torch,
+    farthest_point_sample_torch,
+)
+from .trainer import ContactPredictorTrainer, affordance_concentration, weighted_dgt_loss
+
+__all__ = [
+    "ContactPredictor",
+    "ContactPredictorConfig",
+    "ContactPredictorTrainer",
+    "affordance_concentration",
+    "ball_query_torch",
+    "farthest_point_sample_torch",
+    "weighted_dgt_loss",
+]

@@ -1,0 +1,220 @@
+"""The end-to-end affordance loop of RLAfford (Algorithm 1) wired into an ``AffordEnv``.
+
+Per env step (a step hook of the env, on device):
+  contacts of the step (part frame) -> ContactBuffer.insert (one launch for all envs);
+  per-env affordance map gathered from the per-object CP scores; max-affordance point (MPO) in the
+  robot frame -> observation; MPR = weight * (1/(1+d^2))^2 (doubled within 0.1 m) -> reward.
+Between PPO iterations (``update``):
+  DGT = dynamic_ground_truth(canonical clouds, buffers) per object; the Contact Predictor is trained
+  with the success-weighted loss (gated until mean success passes the threshold); CP scores are
+  recomputed once per object (k objects, not k*n envs).
+
+Frames: the CP sees each object's canonical cloud in the object frame at the closed pose
+(``points_obj0``); contact records are stored in the moving-part frame and mapped to
+``points_obj0`` through the part's closed pose before the radius count.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+VARIANTS = ("ours", "rl", "no_mpo", "no_mpr", "two_stage", "multitask")
+
+
+@dataclass
+class AffordanceCfg:
+    variant: str = "ours"
+    buffer_capacity: int = 512
+    """Contact records per object (RLAfford: 512)."""
+    dgt_radius: float = 0.1
+    """Radius of the DGT count [m] (RLAfford: 0.1)."""
+    dgt_moving_only: bool = True
+    """DGT counts only on moving-part points (contacts are recorded on the moving part)."""
+    cp_lr: float | None = None
+    """Adam lr; None picks the reference (1e-4 doors, 1e-3 drawers)."""
+    cp_rounds: int | None = None
+    """Rounds per update; None picks the reference (6 doors, 2 drawers)."""
+    cp_every: int = 1
+    """Update the CP every k PPO iterations."""
+    success_gate: float = 0.1
+    objects_per_batch: int = 22
+    cp_small: bool = False
+    """Use the narrow CP (CPU tests)."""
+    mpr_near: float = 0.1
+    mpo_delta: float = 0.1
+    success_ema: float = 0.9
+    """EMA factor of the per-object success rate used to weight the CP loss."""
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"Unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+
+    @property
+    def uses_affordance(self) -> bool:
+        return self.variant in ("ours", "no_mpo", "no_mpr", "two_stage")
+
+    @property
+    def uses_mpo(self) -> bool:
+        return self.variant in ("ours", "no_mpr", "two_stage")
+
+    @property
+    def uses_mpr(self) -> bool:
+        return self.variant in ("ours", "no_mpo", "two_stage")
+
+
+class AffordanceLoop:
+    """Owns the contact buffers, the Contact Predictor and its trainer for one env."""
+
+    def __init__(self, env, cfg: AffordanceCfg | None = None, seed: int = 0):
+        from ..kernels import ContactBuffer
+        from . import ContactPredictor, ContactPredictorTrainer
+
+        self.env = env
+        self.cfg = cfg or AffordanceCfg()
+        c = self.cfg
+        dev = env.device
+        K = env.num_objects
+        self.num_objects = K
+        drawers = env.task.category == "drawer"
+        self.buffer = ContactBuffer(K, c.buffer_capacity, device=dev, seed=seed)
+        # Canonical clouds in the object frame at the closed pose, and the part's closed pose.
+        pts = env.clouds.object_points  # base: object frame, part: part frame
+        mask = env.clouds.object_part_mask
+        T0 = torch.as_tensor(np.stack([o.part_pose_at(o.joint_limits[0]) for o in env.scene.objects]),
+                             dtype=torch.float32, device=dev)  # [K, 4, 4]
+        self.part_closed_obj = T0
+        p_obj0 = torch.einsum("kij,knj->kni", T0[:, :3, :3], pts) + T0[:, None, :3, 3]
+        self.points_obj0 = torch.where(mask[..., None], p_obj0, pts).contiguous()
+        """float32 [K, N, 3]: canonical clouds, object frame, closed pose (CP input)."""
+        self.dgt_mask = mask if c.dgt_moving_only else None
+        self.handle_obj0 = torch.as_tensor(
+            np.stack([(o.part_pose_at(o.joint_limits[0]) @ np.r_[o.handle_center_p if o.handle_center_p is not None
+                                                                 else o.moving.surface_mesh().bounds.mean(0), 1.0])[:3]
+                      for o in env.scene.objects]), dtype=torch.float32, device=dev)
+        self.scores = torch.zeros(K, pts.shape[1], device=dev)
+        """float32 [K, N]: current CP scores per object point."""
+        self.success_rate = torch.zeros(K, device=dev)
+        """float32 [K]: EMA of each object's episode success."""
+        self.predictor = None
+        self.trainer = None
+        self.frozen = False
+        if c.uses_affordance:
+            self.predictor = (ContactPredictor.small() if c.cp_small else ContactPredictor()).to(dev)
+            lr = c.cp_lr if c.cp_lr is not None else (1e-3 if drawers else 1e-4)
+            rounds = c.cp_rounds if c.cp_rounds is not None else (2 if drawers else 6)
+            self.trainer = ContactPredictorTrainer(self.predictor, lr=lr, rounds=rounds,
+                                                   objects_per_batch=c.objects_per_batch,
+                                                   success_gate=c.success_gate, seed=seed)
+            self._refresh_scores()
+        self.last_stats: dict = {}
+        self._ep_success = torch.zeros(K, device=dev)
+        self._ep_count = torch.zeros(K, device=dev)
+        env.use_mpo = c.uses_mpo
+        if c.variant == "multitask":
+            env.extra_obs = torch.nn.functional.one_hot(env.object_id, K).float()
+        if c.uses_mpr:
+            env.extra_reward = self.mpr
+        env.step_hooks.append(self.on_step)
+        self._update_env_maps()
+
+    # ---------------------------------------------------------------- per step (device only)
+    def on_step(self, env):
+        c = env.contacts_part
+        if c is not None and self.cfg.uses_affordance and not self.frozen:
+            self.buffer.insert(c["object_ids"], c["points"], c["valid"])
+        self._update_env_maps()
+
+    def on_episode_end(self, dones: torch.Tensor, success: torch.Tensor):
+        """Accumulate per-object episode outcomes (device tensors, no sync)."""
+        d = dones.bool()
+        self._ep_success.index_add_(0, self.env.object_id, (success & d).float())
+        self._ep_count.index_add_(0, self.env.object_id, d.float())
+
+    def _update_env_maps(self):
+        from ..kernels import max_affordance_point
+
+        env = self.env
+        if not self.cfg.uses_affordance:
+            return
+        env.affordance.copy_(self.scores[env.object_id])
+        if self.cfg.uses_mpo or self.cfg.uses_mpr:
+            pts_robot = env.clouds.object_points_robot(env)
+            env.mpo_robot.copy_(max_affordance_point(pts_robot, env.affordance, delta=self.cfg.mpo_delta))
+
+    def mpr(self, env) -> torch.Tensor:
+        """float32 [E]: max-affordance point reward, weighted by the task's MPR weight."""
+        from ..kernels import mpr_reward
+
+        tip_robot = env.hand_tip_world - env.mount_world
+        return env.task.mpr_weight * mpr_reward(tip_robot, env.mpo_robot, near=self.cfg.mpr_near)
+
+    # ---------------------------------------------------------------- between iterations
+    def _refresh_scores(self):
+        if self.trainer is not None:
+            self.scores = self.trainer.predict(self.points_obj0).float().contiguous()
+
+    def dgt(self) -> torch.Tensor:
+        """float32 [K, N]: the dynamic ground truth of every object from its buffer."""
+        from ..kernels import dynamic_ground_truth
+
+        rec = self.buffer.records  # part frame
+        T = self.part_closed_obj
+        rec_obj0 = torch.einsum("kij,klj->kli", T[:, :3, :3], rec) + T[:, None, :3, 3]
+        return dynamic_ground_truth(self.points_obj0, rec_obj0.contiguous(), self.buffer.counts, self.cfg.dgt_radius,
+                                    mask=self.dgt_mask)
+
+    def update(self, iteration: int) -> dict:
+        """Per-object success EMA, then (every cp_every iterations) a gated CP update."""
+        from . import affordance_concentration
+
+        a = self.cfg.success_ema
+        seen = self._ep_count > 0
+        rate = self._ep_success / self._ep_count.clamp(min=1.0)
+        self.success_rate = torch.where(seen, a * self.success_rate + (1 - a) * rate, self.success_rate)
+        self._ep_success.zero_()
+        self._ep_count.zero_()
+        stats = {"Affordance/mean_success": float(self.success_rate.mean()),
+                 "Affordance/buffer_fill": float(self.buffer.counts.float().mean() / self.buffer.capacity)}
+        if self.trainer is not None and not self.frozen and iteration % self.cfg.cp_every == 0:
+            out = self.trainer.update(self.points_obj0, self.dgt(), self.success_rate)
+            if out.get("updated"):
+                self._refresh_scores()
+                self._update_env_maps()
+            stats["Affordance/cp_loss"] = float(out.get("loss") or 0.0)
+            stats["Affordance/cp_updated"] = float(bool(out.get("updated")))
+        if self.predictor is not None:
+            conc = affordance_concentration(self.points_obj0, self.scores, self.handle_obj0)
+            stats["Affordance/concentration"] = float(conc.mean())
+        self.last_stats = stats
+        return stats
+
+    def freeze(self):
+        """Stop buffer inserts and CP updates (two-stage variant, second stage)."""
+        self.frozen = True
+
+    # ---------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        d = {"buffer": self.buffer.state_dict(), "scores": self.scores, "success_rate": self.success_rate,
+             "ep_success": self._ep_success, "ep_count": self._ep_count, "frozen": self.frozen,
+             "variant": self.cfg.variant}
+        if self.trainer is not None:
+            d["predictor"] = self.predictor.state_dict()
+            d["trainer"] = self.trainer.state_dict()
+        return d
+
+    def load_state_dict(self, d: dict):
+        if d.get("variant") != self.cfg.variant:
+            raise ValueError(f"checkpoint variant {d.get('variant')!r} differs from this run's {self.cfg.variant!r}")
+        self.buffer.load_state_dict(d["buffer"])
+        self.scores = d["scores"].to(self.env.device)
+        self.success_rate = d["success_rate"].to(self.env.device)
+        self._ep_success = d["ep_success"].to(self.env.device)
+        self._ep_count = d["ep_count"].to(self.env.device)
+        self.frozen = bool(d["frozen"])
+        if self.trainer is not None:
+            self.predictor.load_state_dict(d["predictor"])
+            self.trainer.load_state_dict(d["trainer"])
+        self._update_env_maps()

@@ -1,0 +1,300 @@
+"""Training of the Contact Predictor (CP) on the dynamic ground truth (DGT), paper eq. 2.
+
+Paper eq. 2:  ``CP* = argmin_CP  sum_i  sr_i * || CP(p | P_i) - DGT_i(p) ||_2``  (the norm over the points
+``p`` of object ``i``; ``sr_i`` = current success rate on object ``i``).
+
+Loss used here (``loss="mse"``, default): per object the mean squared per-point error
+``L_i = mean_p (CP(p) - DGT_i(p))^2`` (the squared norm of eq. 2 divided by N: same per-object minimiser,
+smooth gradient at zero error, independent of N). ``loss="l2"`` is the literal eq. 2 norm divided by
+sqrt(N) (an RMSE), ``loss="bce"`` binary cross-entropy with the DGT as soft target (computed on logits).
+
+Success weighting: objects with ``sr_i <= 0`` are removed before anything else (they contribute no
+gradient and, with batch norm, do not even influence the batch statistics). The remaining weights are
+normalised by their mean, ``w_i = sr_i / mean_j(sr_j)``, and a minibatch of objects ``B`` has loss
+``mean_{i in B} w_i L_i``; summed over the minibatches of one round this is proportional to eq. 2.
+
+Schedule (reference): once the mean success over *all* objects exceeds ``success_gate`` (0.1),
+every call to :meth:`ContactPredictorTrainer.update` runs ``rounds`` passes over the (positive-weight)
+objects in random minibatches of ``objects_per_batch`` (22) objects. Each minibatch gets an independent
+random per-axis scale in ``scale_aug`` (0.85-1.15) per object, applied about the object's centroid; the
+DGT is left unchanged (scores are invariant to the augmentation).
+
+Batch-norm recalibration (``recalibrate_bn=True``, default): the reference net uses batch norm, and after
+a few quick optimiser steps its running statistics lag behind the weights, so eval-mode predictions
+(:meth:`ContactPredictorTrainer.predict`) can be much worse than train-mode ones. After every update the
+running statistics are therefore recomputed (cumulative average, no gradient) from one train-mode forward
+pass over the un-augmented clouds of *all* K objects - the clouds the CP is then asked to score. This only
+touches the batch-norm buffers, never the parameters.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .predictor import ContactPredictor
+
+__all__ = ["ContactPredictorTrainer", "affordance_concentration", "weighted_dgt_loss"]
+
+_LOSSES = ("mse", "l2", "bce")
+
+
+def weighted_dgt_loss(
+    logits: torch.Tensor, dgt: torch.Tensor, weights: torch.Tensor, loss: str = "mse"
+) -> torch.Tensor:
+    """Success-weighted per-object DGT loss.
+
+    Args:
+        logits: ``[K, N]`` pre-sigmoid CP outputs.
+        dgt: ``[K, N]`` dynamic ground truth in [0, 1].
+        weights: ``[K]`` per-object weights (already normalised, see module doc).
+        loss: ``"mse"`` | ``"l2"`` | ``"bce"``.
+
+    Returns:
+        scalar ``mean_i weights_i * L_i``.
+    """
+    if loss == "bce":
+        per_obj = F.binary_cross_entropy_with_logits(logits, dgt, reduction="none").mean(-1)
+    else:
+        err2 = (torch.sigmoid(logits) - dgt).pow(2).mean(-1)
+        per_obj = err2 if loss == "mse" else torch.sqrt(err2 + 1e-12)
+    return (weights * per_obj).mean()
+
+
+class ContactPredictorTrainer:
+    """Success-weighted, gated, augmented training of a :class:`ContactPredictor`.
+
+    Args:
+        predictor: the CP network (trained in place).
+        lr: Adam learning rate (reference: 1e-4 doors, 1e-3 drawers).
+        weight_decay: Adam weight decay (1e-5).
+        rounds: passes over the objects per :meth:`update` (reference: 6 doors, 2 drawers).
+        objects_per_batch: objects per minibatch (22).
+        scale_aug: ``(low, high)`` per-axis scale range, or ``None`` to disable augmentation.
+        success_gate: no update unless ``mean(success_rate) > success_gate``.
+        loss: ``"mse"`` (default) | ``"l2"`` | ``"bce"`` (see module doc).
+        predict_batch_size: objects per forward pass in :meth:`predict`.
+        max_grad_norm: optional gradient clipping (reference: none).
+        recalibrate_bn: recompute batch-norm running statistics after every update (see module doc).
+        seed: seed of the trainer's own CPU generator (minibatch order, augmentation scales).
+    """
+
+    def __init__(
+        self,
+        predictor: ContactPredictor,
+        lr: float = 1e-4,
+        weight_decay: float = 1e-5,
+        rounds: int = 6,
+        objects_per_batch: int = 22,
+        scale_aug: tuple[float, float] | None = (0.85, 1.15),
+        success_gate: float = 0.1,
+        loss: str = "mse",
+        predict_batch_size: int = 64,
+        max_grad_norm: float | None = None,
+        recalibrate_bn: bool = True,
+        seed: int = 0,
+    ) -> None:
+        if loss not in _LOSSES:
+            raise ValueError(f"loss must be one of {_LOSSES}, got '{loss}'")
+        if rounds < 1 or objects_per_batch < 1:
+            raise ValueError("rounds and objects_per_batch must be >= 1")
+        if scale_aug is not None and not (0 < scale_aug[0] <= scale_aug[1]):
+            raise ValueError(f"invalid scale_aug {scale_aug}")
+        self.predictor = predictor
+        self.lr = float(lr)
+        self.weight_decay = float(weight_decay)
+        self.rounds = int(rounds)
+        self.objects_per_batch = int(objects_per_batch)
+        self.scale_aug = None if scale_aug is None else (float(scale_aug[0]), float(scale_aug[1]))
+        self.success_gate = float(success_gate)
+        self.loss = loss
+        self.predict_batch_size = int(predict_batch_size)
+        self.max_grad_norm = max_grad_norm
+        self.recalibrate_bn = bool(recalibrate_bn)
+        self.optimizer = torch.optim.Adam(predictor.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+        self.generator = torch.Generator(device="cpu")
+        self.generator.manual_seed(int(seed))
+        self.num_updates = 0  # calls of update() that trained
+        self.num_steps = 0  # optimiser steps
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.predictor.parameters()).device
+
+    # ------------------------------------------------------------------ augmentation
+    def augment(self, points: torch.Tensor) -> torch.Tensor:
+        """Random per-object, per-axis scaling about the object's centroid. ``[K, N, 3] -> [K, N, 3]`` (new tensor)."""
+        if self.scale_aug is None:
+            return points.clone()
+        lo, hi = self.scale_aug
+        k = points.shape[0]
+        scale = lo + (hi - lo) * torch.rand(k, 1, 3, generator=self.generator)
+        scale = scale.to(device=points.device, dtype=points.dtype)
+        centre = points.mean(dim=1, keepdim=True)
+        return (points - centre) * scale + centre
+
+    # ------------------------------------------------------------------ training
+    def gate_open(self, success_rate: torch.Tensor) -> bool:
+        """Whether the mean success over all objects exceeds the gate."""
+        return bool(torch.as_tensor(success_rate, dtype=torch.float32).mean() > self.success_gate)
+
+    def update(
+        self,
+        points: torch.Tensor,
+        dgt: torch.Tensor,
+        success_rate: torch.Tensor,
+        features: torch.Tensor | None = None,
+    ) -> dict[str, Any]:
+        """Train on one snapshot of the DGT.
+
+        Args:
+            points: ``[K, N, 3]`` one point cloud per object (object or world frame, as the policy sees it).
+            dgt: ``[K, N]`` dynamic ground truth in [0, 1] (per-object normalised, paper eq. 1).
+            success_rate: ``[K]`` current success rate per object.
+            features: optional ``[K, N, C]`` extra per-point CP inputs (not augmented).
+
+        Returns:
+            ``dict(loss=mean minibatch loss (nan if no update), updated=bool, steps=int,
+            mean_success=float, objects=int)``; ``objects`` = objects with positive success.
+        """
+        device = self.device
+        sr = torch.as_tensor(success_rate, dtype=torch.float32).detach().cpu().reshape(-1)
+        if points.dim() != 3 or points.shape[-1] != 3:
+            raise ValueError(f"points must be [K, N, 3], got {tuple(points.shape)}")
+        if dgt.shape != points.shape[:2] or sr.shape[0] != points.shape[0]:
+            raise ValueError("dgt must be [K, N] and success_rate [K] for points [K, N, 3]")
+        mean_sr = float(sr.mean()) if sr.numel() else 0.0
+        result: dict[str, Any] = dict(loss=math.nan, updated=False, steps=0, mean_success=mean_sr, objects=0)
+        if not self.gate_open(sr):
+            return result
+
+        keep = torch.nonzero(sr > 0).squeeze(-1)
+        weights_all = sr[keep] / sr[keep].mean()
+        pts_all = points.detach()[keep.to(points.device)].to(device=device, dtype=torch.float32)
+        dgt_all = dgt.detach()[keep.to(dgt.device)].to(device=device, dtype=torch.float32)
+        feat_all = None
+        if features is not None:
+            feat_all = features.detach()[keep.to(features.device)].to(device=device, dtype=torch.float32)
+        weights_all = weights_all.to(device)
+
+        was_training = self.predictor.training
+        self.predictor.train()
+        losses: list[float] = []
+        k = keep.numel()
+        for _ in range(self.rounds):
+            perm = torch.randperm(k, generator=self.generator)
+            for batch in perm.split(self.objects_per_batch):
+                b = batch.to(device)
+                pts = self.augment(pts_all[b])
+                feats = None if feat_all is None else feat_all[b]
+                logits = self.predictor.logits(pts, feats)
+                loss = weighted_dgt_loss(logits, dgt_all[b], weights_all[b], self.loss)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if self.max_grad_norm is not None:
+                    nn.utils.clip_grad_norm_(self.predictor.parameters(), self.max_grad_norm)
+                self.optimizer.step()
+                losses.append(float(loss.detach()))
+        if self.recalibrate_bn:
+            self.recalibrate_batchnorm(points, features)
+        self.predictor.train(was_training)
+        self.num_updates += 1
+        self.num_steps += len(losses)
+        result.update(loss=sum(losses) / len(losses), updated=True, steps=len(losses), objects=k)
+        return result
+
+    @torch.no_grad()
+    def recalibrate_batchnorm(self, points: torch.Tensor, features: torch.Tensor | None = None) -> None:
+        """Recompute the batch-norm running statistics from ``points [K, N, 3]`` (no augmentation, no grad)."""
+        bns = [m for m in self.predictor.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        if not bns or points.shape[0] == 0:
+            return
+        momenta = [m.momentum for m in bns]
+        for m in bns:
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average over the chunks
+        was_training = self.predictor.training
+        self.predictor.train()
+        device = self.device
+        try:
+            for start in range(0, points.shape[0], self.objects_per_batch):
+                sl = slice(start, start + self.objects_per_batch)
+                pts = points[sl].detach().to(device=device, dtype=torch.float32)
+                feats = None if features is None else features[sl].detach().to(device=device, dtype=torch.float32)
+                self.predictor.logits(pts, feats)
+        finally:
+            for m, mom in zip(bns, momenta):
+                m.momentum = mom
+            self.predictor.train(was_training)
+
+    @torch.no_grad()
+    def predict(self, points: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
+        """Scores ``[K, N]`` in (0, 1) for ``points [K, N, 3]`` (eval mode, no grad, chunked over objects)."""
+        was_training = self.predictor.training
+        self.predictor.eval()
+        try:
+            device = self.device
+            out = []
+            for start in range(0, points.shape[0], self.predict_batch_size):
+                sl = slice(start, start + self.predict_batch_size)
+                pts = points[sl].to(device=device, dtype=torch.float32)
+                feats = None if features is None else features[sl].to(device=device, dtype=torch.float32)
+                out.append(self.predictor(pts, feats))
+            scores = torch.cat(out, dim=0) if out else points.new_zeros(points.shape[:2])
+        finally:
+            self.predictor.train(was_training)
+        return scores.to(points.device)
+
+    # ------------------------------------------------------------------ checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        """Predictor weights, optimiser state, counters and the trainer's RNG state."""
+        return {
+            "predictor": self.predictor.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "num_updates": self.num_updates,
+            "num_steps": self.num_steps,
+            "generator": self.generator.get_state(),
+            "config": dict(
+                lr=self.lr,
+                weight_decay=self.weight_decay,
+                rounds=self.rounds,
+                objects_per_batch=self.objects_per_batch,
+                scale_aug=self.scale_aug,
+                success_gate=self.success_gate,
+                loss=self.loss,
+                recalibrate_bn=self.recalibrate_bn,
+            ),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.predictor.load_state_dict(state["predictor"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.num_updates = int(state.get("num_updates", 0))
+        self.num_steps = int(state.get("num_steps", 0))
+        if "generator" in state:
+            self.generator.set_state(state["generator"])
+
+
+def affordance_concentration(
+    points: torch.Tensor, scores: torch.Tensor, handle_center: torch.Tensor, radius: float = 0.05
+) -> torch.Tensor:
+    """Share of the affordance mass within ``radius`` of the annotated handle.
+
+    Args:
+        points: ``[K, N, 3]``.
+        scores: ``[K, N]`` non-negative scores.
+        handle_center: ``[K, 3]``.
+        radius: 0.05 m.
+
+    Returns:
+        ``[K]`` in [0, 1]: ``sum(scores[|p - c| <= r]) / sum(scores)`` (0 where all scores are 0).
+    """
+    near = (points - handle_center.unsqueeze(1)).norm(dim=-1) <= radius
+    s = scores.clamp_min(0)
+    total = s.sum(-1)
+    inside = (s * near).sum(-1)
+    return torch.where(total > 0, inside / total.clamp_min(1e-12), torch.zeros_like(total))

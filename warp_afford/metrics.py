@@ -1,0 +1,267 @@
+"""Evaluation metrics of RLAfford: per-object success, ASR, MP, aggregation over seeds, tables.
+
+* ASR (average success rate): mean over objects of the per-object success rate (each object counts once,
+  however many episodes it had).
+* MP (master percentage): share of objects whose success rate is >= 50 %.
+* Over seeds: mean and sample standard deviation (``ddof=1``; 0 for a single seed) of a per-seed metric.
+
+Rates are fractions in [0, 1]; tables print percentages by default.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Hashable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "MeanStd",
+    "ObjectSuccess",
+    "aggregate_seeds",
+    "asr",
+    "episode_success_table",
+    "format_markdown_table",
+    "mp",
+    "object_rows",
+    "rates_by_split",
+    "seed_metrics",
+    "summary_rows",
+    "write_csv_table",
+    "write_markdown_table",
+]
+
+
+@dataclass(frozen=True)
+class ObjectSuccess:
+    """One row of the per-object table."""
+
+    object_id: Hashable
+    split: str
+    episodes: int
+    successes: int
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.episodes
+
+
+@dataclass(frozen=True)
+class MeanStd:
+    mean: float
+    std: float
+    n: int
+
+    def format(self, scale: float = 100.0, digits: int = 1) -> str:
+        return f"{self.mean * scale:.{digits}f} ± {self.std * scale:.{digits}f}"
+
+
+def _to_list(x: Any) -> list:
+    if hasattr(x, "detach"):  # torch tensor without importing torch
+        x = x.detach().cpu().numpy()
+    if isinstance(x, np.ndarray):
+        return x.reshape(-1).tolist()
+    return list(x)
+
+
+def episode_success_table(
+    object_ids: Sequence[Hashable] | Any,
+    successes: Sequence[bool] | Any,
+    split: Mapping[Hashable, str] | Sequence[str] | str | None = None,
+) -> list[ObjectSuccess]:
+    """Per-object success rates from per-episode results.
+
+    Args:
+        object_ids: ``[M]`` object of each episode (any hashable; tensors/arrays accepted).
+        successes: ``[M]`` success flag of each episode (bool / 0-1).
+        split: object -> split name (``{"door_1": "train", ...}``), or ``[M]`` split per episode, or one name
+            for all; ``None`` -> ``"all"``. Objects missing from a mapping raise ``KeyError``.
+
+    Returns:
+        rows sorted by split (first appearance) then object (first appearance).
+    """
+    ids = _to_list(object_ids)
+    succ = [bool(s) for s in _to_list(successes)]
+    if len(ids) != len(succ):
+        raise ValueError(f"{len(ids)} object ids but {len(succ)} success flags")
+    if split is None or isinstance(split, str):
+        name = "all" if split is None else split
+        splits = [name] * len(ids)
+    elif isinstance(split, Mapping):
+        splits = [str(split[i]) for i in ids]
+    else:
+        splits = [str(s) for s in _to_list(split)]
+        if len(splits) != len(ids):
+            raise ValueError("a per-episode split must have one entry per episode")
+    counts: dict[tuple[str, Hashable], list[int]] = {}
+    split_order: dict[str, int] = {}
+    obj_split: dict[Hashable, str] = {}
+    for oid, s, ok in zip(ids, splits, succ):
+        if obj_split.setdefault(oid, s) != s:
+            raise ValueError(f"object {oid!r} appears in splits {obj_split[oid]!r} and {s!r}")
+        split_order.setdefault(s, len(split_order))
+        c = counts.setdefault((s, oid), [0, 0])
+        c[0] += 1
+        c[1] += int(ok)
+    keys = sorted(counts, key=lambda k: split_order[k[0]])  # stable: objects keep first-appearance order
+    return [ObjectSuccess(oid, s, counts[(s, oid)][0], counts[(s, oid)][1]) for s, oid in keys]
+
+
+def rates_by_split(table: Iterable[ObjectSuccess]) -> dict[str, dict[Hashable, float]]:
+    """``{split: {object_id: rate}}``."""
+    out: dict[str, dict[Hashable, float]] = {}
+    for row in table:
+        out.setdefault(row.split, {})[row.object_id] = row.rate
+    return out
+
+
+def _rates(rates: Mapping[Hashable, float] | Iterable[float] | Iterable[ObjectSuccess]) -> np.ndarray:
+    values = rates.values() if isinstance(rates, Mapping) else rates
+    arr = [v.rate if isinstance(v, ObjectSuccess) else float(v) for v in _to_list(values)]
+    return np.asarray(arr, dtype=np.float64)
+
+
+def asr(rates: Mapping[Hashable, float] | Iterable[float] | Iterable[ObjectSuccess]) -> float:
+    """Average success rate: mean of the per-object rates (nan for no objects)."""
+    r = _rates(rates)
+    return float(r.mean()) if r.size else math.nan
+
+
+def mp(rates: Mapping[Hashable, float] | Iterable[float] | Iterable[ObjectSuccess], threshold: float = 0.5) -> float:
+    """Master percentage: share of objects with rate >= ``threshold`` (nan for no objects)."""
+    r = _rates(rates)
+    return float((r >= threshold - 1e-12).mean()) if r.size else math.nan
+
+
+def seed_metrics(table: Iterable[ObjectSuccess], threshold: float = 0.5) -> dict[str, float | int]:
+    """``{"<split>_asr": .., "<split>_mp": .., "<split>_objects": n}`` for one seed's table."""
+    out: dict[str, float | int] = {}
+    for s, rates in rates_by_split(table).items():
+        out[f"{s}_asr"] = asr(rates)
+        out[f"{s}_mp"] = mp(rates, threshold)
+        out[f"{s}_objects"] = len(rates)
+    return out
+
+
+def aggregate_seeds(per_seed: Sequence[Mapping[str, float]], ddof: int = 1) -> dict[str, MeanStd]:
+    """Mean and standard deviation over seeds of every metric present in all seeds."""
+    if not per_seed:
+        return {}
+    keys = [k for k in per_seed[0] if all(k in d for d in per_seed)]
+    out: dict[str, MeanStd] = {}
+    for k in keys:
+        v = np.asarray([float(d[k]) for d in per_seed], dtype=np.float64)
+        std = float(v.std(ddof=ddof)) if v.size > ddof else 0.0
+        out[k] = MeanStd(float(v.mean()), std, int(v.size))
+    return out
+
+
+def summary_rows(
+    results: Mapping[str, Mapping[str, Sequence[Mapping[str, float]]]],
+    metrics: Sequence[str] = ("train_asr", "test_asr", "train_mp", "test_mp"),
+    ddof: int = 1,
+) -> list[dict[str, Any]]:
+    """Rows ``{"task", "method", "seeds", <metric>: MeanStd, ...}`` from ``{task: {method: [per-seed metrics]}}``."""
+    rows = []
+    for task, methods in results.items():
+        for method, seeds in methods.items():
+            agg = aggregate_seeds(seeds, ddof=ddof)
+            row: dict[str, Any] = {"task": task, "method": method, "seeds": len(seeds)}
+            for m in metrics:
+                row[m] = agg.get(m)
+            rows.append(row)
+    return rows
+
+
+def _cell(v: Any, scale: float, digits: int) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, MeanStd):
+        return v.format(scale, digits)
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v * scale:.{digits}f}"
+    return str(v)
+
+
+def _columns(rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None) -> list[str]:
+    if columns is not None:
+        return list(columns)
+    cols: list[str] = []
+    for r in rows:
+        cols += [k for k in r if k not in cols]
+    return cols
+
+
+def format_markdown_table(
+    rows: Sequence[Mapping[str, Any]],
+    columns: Sequence[str] | None = None,
+    scale: float = 100.0,
+    digits: int = 1,
+) -> str:
+    """Markdown table. Floats and :class:`MeanStd` are multiplied by ``scale`` (percent) and rounded;
+    ints and strings are printed as they are; ``None`` -> ``-``."""
+    cols = _columns(rows, columns)
+    lines = ["| " + " | ".join(cols) + " |", "| " + " | ".join("---" for _ in cols) + " |"]
+    for r in rows:
+        lines.append("| " + " | ".join(_cell(r.get(c), scale, digits) for c in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_markdown_table(
+    path: str,
+    rows: Sequence[Mapping[str, Any]],
+    columns: Sequence[str] | None = None,
+    title: str | None = None,
+    scale: float = 100.0,
+    digits: int = 1,
+) -> str:
+    """Write :func:`format_markdown_table` (with an optional ``## title``) to ``path``; returns the text."""
+    text = format_markdown_table(rows, columns, scale, digits)
+    if title:
+        text = f"## {title}\n\n{text}"
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(text)
+    return text
+
+
+def write_csv_table(path: str, rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None) -> str:
+    """CSV with raw values (fractions, not percent). A :class:`MeanStd` column ``c`` becomes ``c_mean``,
+    ``c_std`` and ``c_n``. Per-object tables: pass :func:`object_rows`. Returns the text written."""
+    cols = _columns(rows, columns)
+    header: list[str] = []
+    for c in cols:
+        if any(isinstance(r.get(c), MeanStd) for r in rows):
+            header += [f"{c}_mean", f"{c}_std", f"{c}_n"]
+        else:
+            header.append(c)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        out: list[Any] = []
+        for c in cols:
+            v = r.get(c)
+            if any(isinstance(rr.get(c), MeanStd) for rr in rows):
+                out += [repr(v.mean), repr(v.std), v.n] if isinstance(v, MeanStd) else ["", "", ""]
+            elif isinstance(v, float):
+                out.append(repr(v))
+            else:
+                out.append("" if v is None else v)
+        w.writerow(out)
+    text = buf.getvalue()
+    with open(path, "w", encoding="utf-8", newline="") as f:
+        f.write(text)
+    return text
+
+
+def object_rows(table: Iterable[ObjectSuccess]) -> list[dict[str, Any]]:
+    """Per-object rows for the table writers: object, split, episodes, successes, rate."""
+    return [
+        {"object": r.object_id, "split": r.split, "episodes": r.episodes, "successes": r.successes, "rate": r.rate}
+        for r in table
+    ]
+
