@@ -100,7 +100,12 @@ class AffordRunner(OnPolicyRunner):
                 t1 = time.time()
                 self.alg.compute_returns(obs)
             loss_dict = self.alg.update()
-            stats = self.loop.update(it) if self.loop is not None else {}
+            stats = {}
+            if self.loop is not None:
+                stats = self.loop.update(it)
+                # The CP update changed the affordance maps: the next rollout starts from fresh observations.
+                with torch.inference_mode():
+                    obs = env.get_observations().to(self.device)
             learn_time = time.time() - t1
             self.current_learning_iteration = it
             self.completed_iterations = it + 1

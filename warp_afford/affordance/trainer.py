@@ -173,6 +173,8 @@ class ContactPredictorTrainer:
             return result
 
         keep = torch.nonzero(sr > 0).squeeze(-1)
+        if keep.numel() == 0:  # no object has succeeded yet: nothing carries weight
+            return result
         weights_all = sr[keep] / sr[keep].mean()
         pts_all = points.detach()[keep.to(points.device)].to(device=device, dtype=torch.float32)
         dgt_all = dgt.detach()[keep.to(dgt.device)].to(device=device, dtype=torch.float32)

@@ -1,0 +1,118 @@
+"""End-to-end learning on CPU: tiny runs, checkpoints, exact resume, every variant."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import pytest
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "train"))
+
+
+def args_for(tmp_path, *extra):
+    import run
+
+    return run.build_parser().parse_args([
+        "--device", "cpu", "--num-objects", "2", "--replicas", "1", "--steps-per-env", "4", "--num-points", "128",
+        "--no-progress", "--log-dir", str(tmp_path), "--checkpoint-every", "1", *extra,
+    ])
+
+
+def make_runner(tmp_path, *extra):
+    import run
+
+    from warp_afford.runner import AffordRunner
+
+    args = args_for(tmp_path, *extra)
+    env, loop, cfg, info = run.build(args)
+    loop.cfg.success_gate = -1.0  # train the CP from the first iteration (the gate is tested elsewhere)
+    if loop.trainer is not None:
+        loop.trainer.success_gate = -1.0
+        loop.trainer.rounds = 1
+        loop.success_rate.fill_(0.5)  # no episode ends within these tiny runs: give every object weight
+    runner = AffordRunner(env, cfg, loop=loop, log_dir=str(tmp_path), device="cpu", checkpoint_every=1,
+                          run_info=info, progress=False)
+    return runner
+
+
+def params(runner):
+    out = {f"actor.{k}": v.clone() for k, v in runner.alg.get_policy().state_dict().items()}
+    if runner.loop.predictor is not None:
+        out.update({f"cp.{k}": v.clone() for k, v in runner.loop.predictor.state_dict().items()})
+    return out
+
+
+@pytest.mark.parametrize("task", ["pull_drawer"])
+def test_checkpoint_resume_reproduces_uninterrupted_run(tmp_path, task):
+    torch.manual_seed(0)
+    a = make_runner(tmp_path / "a", "--task", task)
+    a.learn(2)
+    assert os.path.isfile(tmp_path / "a" / "model_2.pt") and os.path.isfile(tmp_path / "a" / "latest.pt")
+    ck = torch.load(tmp_path / "a" / "model_1.pt", weights_only=False)
+    for key in ("actor_state_dict", "optimizer_state_dict", "affordance", "env", "rng", "iter"):
+        assert key in ck
+    assert "predictor" in ck["affordance"] and "buffer" in ck["affordance"]
+    full = params(a)
+    buf_full = a.loop.buffer.state_dict()
+
+    # A fresh process-equivalent: new env and runner, resumed from the iteration-1 checkpoint.
+    b = make_runner(tmp_path / "b", "--task", task)
+    b.load(str(tmp_path / "a" / "model_1.pt"))
+    assert b.completed_iterations == 1
+    b.learn(1)
+    resumed = params(b)
+    assert full.keys() == resumed.keys()
+    for k in full:
+        torch.testing.assert_close(resumed[k], full[k], rtol=0, atol=0, msg=k)
+    buf_res = b.loop.buffer.state_dict()
+    torch.testing.assert_close(buf_res["counts"], buf_full["counts"])
+    torch.testing.assert_close(buf_res["positions"], buf_full["positions"], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("variant", ["ours", "rl", "no_mpo", "no_mpr", "multitask"])
+def test_every_variant_runs_one_iteration(tmp_path, variant):
+    r = make_runner(tmp_path, "--task", "close_door", "--variant", variant)
+    obs = r.env.get_observations()
+    base_dim = 11 * 3 + 3 + 4
+    extra = {"ours": 3, "rl": 0, "no_mpo": 0, "no_mpr": 3, "multitask": 2}[variant]
+    assert obs["policy"].shape[1] == base_dim + extra
+    assert (r.env.extra_reward is not None) == (variant in ("ours", "no_mpo"))
+    r.learn(1)
+    assert r.completed_iterations == 1
+    if variant in ("rl", "multitask"):
+        assert torch.all(r.env.affordance == 0) and r.loop.predictor is None
+    else:
+        assert "Affordance/cp_loss" in r.last_stats
+
+
+def test_two_stage_needs_a_pretrained_policy(tmp_path):
+    import run
+
+    with pytest.raises(SystemExit, match="needs --pretrained"):
+        run.main(["--device", "cpu", "--variant", "two_stage", "--num-objects", "2", "--replicas", "1",
+                  "--max-iterations", "1", "--log-dir", str(tmp_path), "--no-progress"])
+
+
+def test_two_stage_trains_cp_on_pretrained_contacts_then_freezes(tmp_path):
+    import run
+
+    rl = make_runner(tmp_path / "rl", "--task", "close_door", "--variant", "rl")
+    rl.learn(1)
+    ck = str(tmp_path / "rl" / "latest.pt")
+    runner = run.main(["--device", "cpu", "--task", "close_door", "--variant", "two_stage", "--pretrained", ck,
+                       "--stage1-iterations", "1", "--num-objects", "2", "--replicas", "1", "--steps-per-env", "4",
+                       "--num-points", "128", "--max-iterations", "1", "--log-dir", str(tmp_path / "ts"),
+                       "--no-progress"])
+    assert runner.loop.frozen
+    counts = runner.loop.buffer.counts.clone()
+    runner.learn(1)
+    torch.testing.assert_close(runner.loop.buffer.counts, counts)  # frozen: no more inserts
+
+
+def test_unknown_variant():
+    from warp_afford.affordance.loop import AffordanceCfg
+
+    with pytest.raises(ValueError, match="Unknown variant 'fancy'"):
+        AffordanceCfg(variant="fancy")
