@@ -92,7 +92,7 @@ def build(args):
     if cpu:
         train_cfg["algorithm"]["num_mini_batches"] = 2
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device,
-                objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode,
+                objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
                 contact_source=args.contact_source)
     return env, loop, train_cfg, info
 

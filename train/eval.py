@@ -1,0 +1,113 @@
+"""Evaluate checkpoints: ASR and MP on the train and test objects, mean +- std over seeds.
+
+    python train/eval.py --checkpoint runs/pull_drawer_ours_s0/latest.pt [more.pt ...] [--device cuda]
+
+For each checkpoint and split, every object gets ``--replicas`` envs that run ``--episodes``
+episodes each with the deterministic policy (the mean action); an episode succeeds if the task's
+criterion held at any step. ASR = mean success over objects; MP = share of objects with success
+>= 50 % (the paper's definitions). Checkpoints of the same task and variant (e.g. several seeds)
+are aggregated to mean +- std. Writes ``results.md``, ``results.csv`` and ``per_object.csv`` to
+``--out``. The Contact Predictor of the checkpoint predicts the maps of the evaluated objects
+(test objects were never in its contact buffers).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+
+def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
+                        num_objects: int | None = None):
+    """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split."""
+    import torch
+
+    from warp_afford import make_env, resolve_device
+    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
+    from warp_afford.assets import shipped_split
+    from warp_afford.metrics import episode_success_table
+    from warp_afford.models import default_train_cfg
+    from warp_afford.runner import AffordRunner
+    from warp_afford.tasks import get_task
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    device = resolve_device(device)
+    ck = torch.load(path, weights_only=False, map_location=device)
+    info = ck.get("run_info") or {}
+    if "task" not in info:
+        raise ValueError(f"{path} has no run_info: not a warp-afford checkpoint")
+    task = get_task(info["task"])
+    objs = shipped_split(task.category, split)
+    if num_objects:
+        objs = objs[:num_objects]
+    k = len(objs)
+    env = make_env(info["task"], k * replicas, device=device, seed=int(info.get("seed", 0)) + 1000, objects=objs,
+                   cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=info.get("cloud_mode", "presampled"),
+                   contact_source="none")
+    acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)))
+    loop = AffordanceLoop(env, acfg)
+    aff = ck.get("affordance") or {}
+    if loop.predictor is not None and "predictor" in aff:
+        loop.predictor.load_state_dict(aff["predictor"])
+        loop._refresh_scores()
+        loop._update_env_maps()
+    loop.freeze()
+    cfg = ck.get("train_cfg") or default_train_cfg()
+    runner = AffordRunner(env, cfg, loop=None, log_dir=None, device=device, progress=False)
+    runner.alg.load(ck, {"actor": True}, strict=True)
+    policy = runner.get_inference_policy(device)
+    env.reset()
+    obs = env.get_observations()
+    ids, succ = [], []
+    done_count = torch.zeros(env.num_envs, dtype=torch.long, device=env.device)
+    with torch.inference_mode():
+        while bool((done_count < episodes).any()):
+            obs, _, dones, extras = env.step(policy(obs))
+            d = dones.bool() & (done_count < episodes)
+            if bool(d.any()):
+                ids += [objs[i].name for i in env.object_id[d].tolist()]
+                succ += extras["success"][d].tolist()
+            done_count += dones.long()
+    return episode_success_table(ids, succ, split=split), info
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", nargs="+", required=True)
+    p.add_argument("--device", default=None)
+    p.add_argument("--episodes", type=int, default=16, help="episodes per env")
+    p.add_argument("--replicas", type=int, default=1, help="envs per object")
+    p.add_argument("--num-objects", type=int, default=None, help="evaluate only the first N objects of each split")
+    p.add_argument("--splits", nargs="+", default=["train", "test"])
+    p.add_argument("--out", default="runs/eval")
+    args = p.parse_args(argv)
+
+    from warp_afford.metrics import object_rows, seed_metrics, summary_rows, write_csv_table, write_markdown_table
+
+    results: dict = {}
+    per_object = []
+    for ck in args.checkpoint:
+        table, info = [], {}
+        for split in args.splits:
+            rows, info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas, args.num_objects)
+            table += rows
+        m = seed_metrics(table)
+        print(f"{ck}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items() if not k.endswith("objects")), flush=True)
+        results.setdefault(info["task"], {}).setdefault(info["variant"], []).append(m)
+        per_object += [dict(r, checkpoint=ck) for r in object_rows(table)]
+    metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
+    rows = summary_rows(results, metrics=metrics)
+    os.makedirs(args.out, exist_ok=True)
+    md = write_markdown_table(os.path.join(args.out, "results.md"), rows)
+    write_csv_table(os.path.join(args.out, "results.csv"), rows)
+    write_csv_table(os.path.join(args.out, "per_object.csv"), per_object)
+    print(md)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
