@@ -231,3 +231,24 @@ def test_malformed_or_missing_urdf(tmp_path):
 def test_unknown_env_option():
     with pytest.raises(ValueError, match="Unknown env option 'scene__ncon'"):
         small_env("open_door", [0], scene__ncon=3)
+
+
+def test_raycast_clouds_see_inside_only_when_the_door_opens():
+    """True occlusion: the cabinet's interior appears in the ray-cast cloud once the door swings open."""
+    import newton
+
+    env = small_env("open_door", [1], cloud__mode="raycast", cloud__num_points=1024, cloud__raycast_resolution=48)
+    lo, hi = env.scene.objects[0].base.surface_mesh().bounds
+
+    def interior_points():
+        pts = env.get_observations()["points"][0, :1024]
+        p = pts[:, :3] + env.mount_world[0]
+        base = pts[:, 3] < 0.5
+        inside = (p[:, 0] > lo[0] + 0.05) & (p[:, 0] < hi[0] - 0.005) & (p[:, 2] > lo[2] + 0.05) \
+            & (p[:, 2] < hi[2] - 0.05) & (p[:, 1].abs() < (hi[1] - lo[1]) / 2 - 0.03)
+        return int((base & inside).sum())
+
+    assert interior_points() == 0
+    env._q[:, env.scene.part_dof_local] = 1.3
+    newton.eval_fk(env.model, env.state.joint_q, env.state.joint_qd, env.state)
+    assert interior_points() > 50

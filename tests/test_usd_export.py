@@ -89,7 +89,11 @@ def test_all_worlds_offsets_separate_worlds(env, tmp_path):
     np.testing.assert_allclose(off[1] - off[0], [2.5, 0.0, 0.0], atol=1e-6)
     xs = []
     for w in (0, 1):
-        prims = [p for p in ue.find_shape_prims(stage, world=w) if _visible(stage, p, 2)]
+        import newton
+
+        types = env.model.shape_type.numpy()
+        prims = [p for p in ue.find_shape_prims(stage, world=w) if _visible(stage, p, 2)
+                 and types[stage.GetPrimAtPath(p).GetCustomDataByKey("warp_afford")["shape"]] != newton.GeoType.PLANE]
         assert len(prims) > 10
         pos = np.array([_xf(stage, p, 2)[3, :3] for p in prims])
         xs.append(pos[:, 0])

@@ -10,7 +10,9 @@ Modes:
   from ``views`` (hidden-point removal at the closed pose), then ``num_points`` are chosen by
   farthest-point sampling. Every step a kernel moves the moving part's points with the part pose.
 - ``raycast`` (true occlusion, for evaluation): per step depth from virtual cameras through
-  ``warp_afford.kernels`` ray casting against per-part meshes; see ``RaycastClouds``.
+  ``warp_afford.kernels`` ray casting against per-part meshes; see ``warp_afford.raycast``. Its
+  points change every step, so the affordance channel is the CP's per-object map only in the
+  pre-sampled mode (the learning code evaluates the CP per step in ray-cast mode).
 """
 
 from __future__ import annotations
@@ -35,6 +37,10 @@ class CloudCfg:
     """Camera directions (object frame, pointing from the object towards the camera) for visibility."""
     view_distance: float = 2.5
     """Camera distance from the object centre [m]."""
+    raycast_resolution: int = 64
+    """Ray-cast mode: pixels per side of each camera."""
+    raycast_fov_deg: float = 40.0
+    """Ray-cast mode: field of view of each camera [deg]."""
     seed: int = 0
 
 
@@ -156,7 +162,7 @@ class PointClouds:
         E, N = env.num_envs, self.num_object_points
         out = torch.empty(E, N + self.finger_local.shape[0] * self.finger_local.shape[1], 6, device=env.device)
         if self.raycast is not None:
-            xyz, part_mask = self.raycast.compute(env)
+            xyz, part_mask, _ = self.raycast.compute(env)
             out[:, :N, :3] = xyz
             out[:, :N, 3] = part_mask.float()
         else:

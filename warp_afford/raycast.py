@@ -1,0 +1,59 @@
+"""Ray-cast partial point clouds (true occlusion, every step): the env's ``cloud__mode='raycast'``.
+
+Per env, ``len(views)`` virtual pinhole cameras look at the object's centre from fixed directions
+(object frame == world frame). Each step: ``wp.mesh_query_ray`` against the object's base mesh
+(object frame) and moving-part mesh (part frame, moved with the part pose) -> depth + part label
+-> back-projection into the robot frame -> compaction -> ``num_points`` points by seeded stratified
+uniform sampling (a fresh seed per step). Envs with fewer valid pixels are padded by resampling
+(``mask`` False on repeats). Unlike the pre-sampled mode, occlusion changes as a door opens.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+class RaycastClouds:
+    def __init__(self, env, cfg):
+        from .kernels import PartMeshes, look_at_pose, pinhole_rays
+
+        self.cfg = cfg
+        dev = env.device
+        parts = []
+        centres = []
+        for obj in env.scene.objects:
+            base = obj.base.surface_mesh()
+            part = obj.moving.surface_mesh()
+            parts.append([base, part])
+            part_o = part.copy()
+            part_o.apply_transform(obj.part_pose_at(0.0))
+            centres.append(np.vstack([base.bounds, part_o.bounds]).mean(0))
+        self.meshes = PartMeshes(parts, device=dev)
+        W = H = int(cfg.raycast_resolution)
+        f = 0.5 * W / np.tan(np.radians(cfg.raycast_fov_deg) / 2)
+        self.rays = pinhole_rays(W, H, f, f, W / 2, H / 2, device=dev)
+        cams = []
+        for c in centres:
+            row = []
+            for d in cfg.views:
+                d = np.asarray(d, dtype=np.float64)
+                row.append(look_at_pose(c + cfg.view_distance * d / np.linalg.norm(d), c))
+            cams.append(row)
+        cams = torch.as_tensor(np.array(cams), dtype=torch.float32, device=dev)  # [K, V, 7]
+        self.camera_poses_world = cams[env.object_id].contiguous()
+        """float32 [E, V, 7]: camera -> world of every env's cameras."""
+        self.capacity = len(cfg.views) * W * H
+        self.step = 0
+
+    def compute(self, env):
+        """(points float32 [E, N, 3] robot frame, is_part bool [E, N], valid bool [E, N])."""
+        from .kernels import raycast_point_cloud
+
+        out = raycast_point_cloud(
+            self.meshes, env.object_id32, env.object_poses_world, self.camera_poses_world, self.rays,
+            capacity=self.capacity, num_points=self.cfg.num_points, method="uniform",
+            seed=self.cfg.seed * 1000003 + self.step, frame_pose_world=env.mount_pose_world,
+        )
+        self.step += 1
+        return out["points"], out["labels"] == 2, out["mask"]
