@@ -116,3 +116,33 @@ def test_unknown_variant():
 
     with pytest.raises(ValueError, match="Unknown variant 'fancy'"):
         AffordanceCfg(variant="fancy")
+
+
+def test_eval_maps_and_export_commands(tmp_path):
+    """train/eval.py, train/affordance_maps.py and train/export_policy.py on a tiny checkpoint."""
+    import affordance_maps
+    import eval as eval_cmd
+    import export_policy
+
+    r = make_runner(tmp_path / "run", "--task", "close_door", "--variant", "ours")
+    r.learn(1)
+    ck = str(tmp_path / "run" / "latest.pt")
+    rows = eval_cmd.main(["--checkpoint", ck, ck, "--device", "cpu", "--num-objects", "2", "--episodes", "1",
+                          "--out", str(tmp_path / "eval")])
+    assert len(rows) == 1 and rows[0]["seeds"] == 2 and rows[0]["train_asr"] is not None
+    assert (tmp_path / "eval" / "results.md").read_text().startswith("| task")
+    assert "close_door" in (tmp_path / "eval" / "results.csv").read_text()
+    affordance_maps.main(["--checkpoint", ck, "--split", "test", "--num-objects", "2", "--device", "cpu",
+                          "--out", str(tmp_path / "maps")])
+    pngs = sorted((tmp_path / "maps").glob("*.png"))
+    assert len(pngs) == 2 and pngs[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "maps" / "maps.usda").exists()
+    out = tmp_path / "policy.pt"
+    export_policy.main(["--checkpoint", ck, "--out", str(out)])
+    m = torch.jit.load(str(out))
+    obs = r.env.get_observations()
+    obs_1d, points = r.alg.get_policy().export_inputs(obs)
+    with torch.no_grad():
+        ref = r.alg.get_policy()(obs)
+        got = m(obs_1d, points)
+    torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
