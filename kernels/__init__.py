@@ -1,0 +1,69 @@
+"""GPU-native Warp kernels of warp-afford (imported as ``warp_afford.kernels``).
+
+Every function takes torch tensors (or warp arrays) on one device and returns torch tensors on
+that device, zero-copy, launching on torch's current stream; float32 throughout. The same code
+runs on CPU Warp and CUDA.
+
+- :mod:`.dgt`: dynamic ground truth (paper eq. 1), brute force and hash-grid variants.
+- :mod:`.fps`: farthest point sampling (one block per cloud, ragged clouds).
+- :mod:`.contact_buffer`: per-object contact buffer with uniform random eviction.
+- :mod:`.pointcloud`: pre-sampled clouds moved with their parts, finger points, ray-cast clouds.
+- :mod:`.contacts`: robot-object contacts from ``newton.Contacts`` (+ the authors' proxy).
+- :mod:`.affordance_point`: max-affordance point and MPR reward.
+"""
+
+from .affordance_point import max_affordance_point, mpr_reward
+from .contact_buffer import ContactBuffer
+from .contacts import (
+    ROLE_BASE,
+    ROLE_HAND,
+    ROLE_OBJECT,
+    ROLE_OTHER,
+    ROLE_PART,
+    extract_contacts,
+    proxy_contacts,
+)
+from .dgt import DGTHashGrid, dynamic_ground_truth, dynamic_ground_truth_hashgrid
+from .fps import farthest_point_sample, gather_points
+from .pointcloud import (
+    PartMeshes,
+    backproject,
+    finger_points,
+    labels_from_shape_index,
+    look_at_pose,
+    pinhole_rays,
+    raycast_depth_labels,
+    raycast_point_cloud,
+    sample_cloud,
+    transform_points,
+    transform_points_by_part,
+)
+
+__all__ = [
+    "ROLE_BASE",
+    "ROLE_HAND",
+    "ROLE_OBJECT",
+    "ROLE_OTHER",
+    "ROLE_PART",
+    "ContactBuffer",
+    "DGTHashGrid",
+    "PartMeshes",
+    "backproject",
+    "dynamic_ground_truth",
+    "dynamic_ground_truth_hashgrid",
+    "extract_contacts",
+    "farthest_point_sample",
+    "finger_points",
+    "gather_points",
+    "labels_from_shape_index",
+    "look_at_pose",
+    "max_affordance_point",
+    "mpr_reward",
+    "pinhole_rays",
+    "proxy_contacts",
+    "raycast_depth_labels",
+    "raycast_point_cloud",
+    "sample_cloud",
+    "transform_points",
+    "transform_points_by_part",
+]
