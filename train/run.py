@@ -12,6 +12,10 @@ hold everything needed to resume; ``--resume`` continues a run (same task, objec
 Variants: ours (E2E affordance: map in the points, MPO in the observation, MPR in the reward),
 rl (point-cloud PPO), no_mpo, no_mpr, two_stage (w/o E2E: CP trained on the contacts of a fixed
 pretrained policy ``--pretrained CKPT``, then frozen while PPO trains), multitask (one-hot object id).
+
+Several GPUs: ``torchrun --nproc_per_node=G train/run.py ...`` (or ``--distributed``): one process per
+GPU, objects sharded across processes (each owns its objects' envs and contact buffers), PPO and
+Contact Predictor gradients averaged; NCCL on GPUs (NVLink multicast off), gloo on CPU.
 """
 
 from __future__ import annotations
@@ -46,7 +50,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-points", type=int, default=None, help="object points per env (default 2048; CPU 256)")
     p.add_argument("--small-cp", action="store_true", help="narrow Contact Predictor (default on CPU)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--distributed", action="store_true",
+                   help="one process per GPU under torchrun (also detected from WORLD_SIZE > 1)")
     return p
+
+
+def distributed_rank(args) -> tuple[int, int, int]:
+    """(rank, local_rank, world_size) from torchrun's environment (1 process: 0, 0, 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if args.distributed and world < 2:
+        raise SystemExit("--distributed needs torchrun (e.g. torchrun --nproc_per_node=2 train/run.py ...): "
+                         "WORLD_SIZE is not set above 1")
+    return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
 
 
 def build(args):
@@ -59,7 +74,13 @@ def build(args):
     from warp_afford.models import default_train_cfg
     from warp_afford.tasks import get_task
 
-    device = resolve_device(args.device)
+    rank, local_rank, world = distributed_rank(args)
+    if world > 1 and (args.device is None or str(args.device).startswith("cuda")):
+        import warp as wp
+
+        device = resolve_device(f"cuda:{local_rank}" if wp.is_cuda_available() else "cpu")
+    else:
+        device = resolve_device(args.device)
     cpu = device == "cpu"
     task = get_task(args.task)
     AffordanceCfg(variant=args.variant)  # validates the variant name early
@@ -68,6 +89,14 @@ def build(args):
         objs = objs[: args.num_objects]
     elif cpu and not args.objects:
         objs = objs[:2]
+    if world > 1:
+        # Objects are sharded across ranks: each rank owns the envs and contact buffers of its objects,
+        # so an object's DGT sees every contact made on it without any exchange of contacts.
+        if len(objs) % world:
+            raise SystemExit(f"{len(objs)} objects do not divide over {world} processes: pass --num-objects "
+                             f"{len(objs) - len(objs) % world} (or a multiple of {world})")
+        share = len(objs) // world
+        objs = objs[rank * share : (rank + 1) * share]
     k = len(objs)
     if args.num_envs is not None:
         num_envs = args.num_envs
@@ -82,16 +111,16 @@ def build(args):
     overrides = dict(cloud__num_points=num_points, cloud__mode=args.cloud_mode, contact_source=args.contact_source)
     if cpu:
         overrides["cloud__num_surface"] = 4 * num_points
-    env = make_env(args.task, num_envs, device=device, seed=args.seed, objects=objs, **overrides)
+    env = make_env(args.task, num_envs, device=device, seed=args.seed + 7919 * rank, objects=objs, **overrides)
     acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu)
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     loop = AffordanceLoop(env, acfg, seed=args.seed)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(args.seed + 7919 * rank)  # decorrelated action noise across ranks
     train_cfg = default_train_cfg(num_steps_per_env=args.steps_per_env, save_interval=args.checkpoint_every)
     if cpu:
         train_cfg["algorithm"]["num_mini_batches"] = 2
-    info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device,
+    info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
                 contact_source=args.contact_source)
     return env, loop, train_cfg, info
@@ -106,8 +135,9 @@ def main(argv=None):
     iters = args.max_iterations if args.max_iterations is not None else (3 if cpu else 1500)
     log_dir = args.log_dir or os.path.join("runs", f"{args.task}_{args.variant}_s{args.seed}")
     os.makedirs(log_dir, exist_ok=True)
-    with open(os.path.join(log_dir, "run_info.json"), "w") as f:
-        json.dump(info, f, indent=1)
+    if int(os.environ.get("RANK", "0")) == 0:
+        with open(os.path.join(log_dir, "run_info.json"), "w") as f:
+            json.dump(info, f, indent=1)
 
     if args.variant == "two_stage" and args.resume is None:
         if not args.pretrained:

@@ -34,6 +34,25 @@ def _set_rng_state(d: dict, device: torch.device):
         torch.cuda.set_rng_state(d["cuda"], device)
 
 
+def _to_cpu(x):
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu()
+    if isinstance(x, dict):
+        return {k: _to_cpu(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_to_cpu(v) for v in x)
+    return x
+
+
+def _to_device(x, device):
+    if isinstance(x, torch.Tensor):
+        # RNG states (uint8 ByteTensors) stay on the CPU.
+        return x if x.dtype == torch.uint8 else x.to(device)
+    if isinstance(x, dict):
+        return {k: _to_device(v, device) for k, v in x.items()}
+    return x
+
+
 def atomic_save(obj, path: str):
     """torch.save through a temporary file and an atomic rename: a crash never leaves half a checkpoint."""
     d = os.path.dirname(os.path.abspath(path))
@@ -59,6 +78,8 @@ class AffordRunner(OnPolicyRunner):
 
     def __init__(self, env, train_cfg: dict, loop=None, log_dir: str | None = None, device: str = "cpu",
                  checkpoint_every: int | None = None, run_info: dict | None = None, progress: bool = True):
+        self.save_dir = log_dir
+        """Where checkpoints go (every rank knows it; only rank 0 writes)."""
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.loop = loop
         self.checkpoint_every = checkpoint_every or int(train_cfg.get("save_interval", 50))
@@ -68,10 +89,46 @@ class AffordRunner(OnPolicyRunner):
         self.last_stats: dict = {}
 
     # ------------------------------------------------------------------------------------------
+    def _configure_multi_gpu(self) -> None:
+        """rsl-rl's multi-GPU setup, plus gloo on CPU (tests) and NVLink multicast off for NCCL.
+
+        One process per device (``torchrun``: WORLD_SIZE, RANK, LOCAL_RANK); each owns the envs and
+        contact buffers of its shard of the objects; PPO and CP gradients are averaged across ranks.
+        """
+        self.gpu_world_size = int(os.getenv("WORLD_SIZE", "1"))
+        self.is_distributed = self.gpu_world_size > 1
+        if not self.is_distributed:
+            self.gpu_local_rank = self.gpu_global_rank = 0
+            self.cfg["multi_gpu"] = None
+            return
+        self.gpu_local_rank = int(os.getenv("LOCAL_RANK", "0"))
+        self.gpu_global_rank = int(os.getenv("RANK", "0"))
+        self.cfg["multi_gpu"] = {"global_rank": self.gpu_global_rank, "local_rank": self.gpu_local_rank,
+                                 "world_size": self.gpu_world_size}
+        cuda = str(self.device).startswith("cuda")
+        if cuda and str(self.device) != f"cuda:{self.gpu_local_rank}":
+            raise ValueError(f"device {self.device!r} does not match local rank {self.gpu_local_rank}: "
+                             f"use cuda:{self.gpu_local_rank} (train/run.py picks it under torchrun)")
+        if not torch.distributed.is_initialized():
+            if cuda:
+                os.environ.setdefault("NCCL_NVLS_ENABLE", "0")
+            torch.distributed.init_process_group(backend="nccl" if cuda else "gloo", rank=self.gpu_global_rank,
+                                                 world_size=self.gpu_world_size)
+        if cuda:
+            torch.cuda.set_device(self.gpu_local_rank)
+
     def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
         env, cfg = self.env, self.cfg
         obs = env.get_observations().to(self.device)
         self.alg.train_mode()
+        if self.is_distributed:
+            self.alg.broadcast_parameters()
+            if self.loop is not None and self.loop.predictor is not None:
+                for t in self.loop.predictor.state_dict().values():
+                    torch.distributed.broadcast(t, src=0)
+                self.loop._refresh_scores()
+                self.loop._update_env_maps()
+                obs = env.get_observations().to(self.device)
         self.logger.init_logging_writer()
         start_it = self.completed_iterations
         total_it = start_it + num_learning_iterations
@@ -121,37 +178,53 @@ class AffordRunner(OnPolicyRunner):
                 sps = env.num_envs * cfg["num_steps_per_env"] / max(collect_time + learn_time, 1e-9)
                 bar.set_postfix({"succ": f"{stats.get('Affordance/mean_success', float('nan')):.2f}",
                                  "steps/s": f"{sps:.0f}"})
-            if self.logger.log_dir is not None and (self.completed_iterations % self.checkpoint_every == 0
-                                                     or it == total_it - 1):
-                self.save(os.path.join(self.logger.log_dir, f"model_{self.completed_iterations}.pt"))
+            if self.save_dir is not None and (self.completed_iterations % self.checkpoint_every == 0
+                                              or it == total_it - 1):
+                self.save(os.path.join(self.save_dir, f"model_{self.completed_iterations}.pt"))
         if bar is not None:
             bar.close()
         if self.logger.writer is not None:
             self.logger.stop_logging_writer()
 
     # ------------------------------------------------------------------------------------------
-    def checkpoint(self) -> dict:
-        """Everything needed to resume."""
+    def _rank_state(self) -> dict:
+        """What differs per process: env state, contact buffers / CP state, RNG."""
+        return {
+            "env": self.env.state_dict(),
+            "rng": _rng_state(torch.device(self.device)),
+            "affordance": self.loop.state_dict() if self.loop is not None else None,
+        }
+
+    def checkpoint(self) -> dict | None:
+        """Everything needed to resume (collective under torch.distributed: rank 0 gets every rank's state)."""
+        rank_state = self._rank_state()
+        ranks = [rank_state]
+        if self.is_distributed:
+            cpu_state = _to_cpu(rank_state)
+            ranks = [None] * self.gpu_world_size
+            torch.distributed.all_gather_object(ranks, cpu_state)
         d = self.alg.save()
         d.update(
             iter=self.completed_iterations,
             learning_rate=self.alg.learning_rate,
-            env=self.env.state_dict(),
-            rng=_rng_state(torch.device(self.device)),
-            affordance=self.loop.state_dict() if self.loop is not None else None,
+            world_size=self.gpu_world_size,
+            ranks=ranks,
             train_cfg=self.cfg,
             run_info=self.run_info,
             infos=None,
         )
+        # Single-process layout kept at the top level too (eval, maps and export read these).
+        d.update(ranks[0])
         return d
 
     def save(self, path: str, infos: dict | None = None) -> None:
-        atomic_save(self.checkpoint(), path)
-        # Also keep a stable name for the newest checkpoint.
-        if self.logger.log_dir is not None and os.path.dirname(os.path.abspath(path)) == os.path.abspath(self.logger.log_dir):
-            latest = os.path.join(self.logger.log_dir, "latest.pt")
-            if os.path.abspath(path) != os.path.abspath(latest):
-                atomic_save(self.checkpoint(), latest)
+        d = self.checkpoint()
+        if self.gpu_global_rank != 0:
+            return
+        atomic_save(d, path)
+        latest = os.path.join(os.path.dirname(os.path.abspath(path)), "latest.pt")
+        if os.path.abspath(path) != latest:
+            atomic_save(d, latest)  # a stable name for the newest checkpoint
 
     def load(self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None):
         if not os.path.isfile(path):
@@ -163,10 +236,15 @@ class AffordRunner(OnPolicyRunner):
             g["lr"] = self.alg.learning_rate
         self.completed_iterations = int(d["iter"])
         self.current_learning_iteration = self.completed_iterations
-        if d.get("env") is not None:
-            self.env.load_state_dict(d["env"])
-        if self.loop is not None and d.get("affordance") is not None:
-            self.loop.load_state_dict(d["affordance"])
-        if d.get("rng") is not None:
-            _set_rng_state(d["rng"], torch.device(self.device))
+        ranks = d.get("ranks") or [{"env": d.get("env"), "rng": d.get("rng"), "affordance": d.get("affordance")}]
+        if len(ranks) != self.gpu_world_size:
+            raise ValueError(f"checkpoint {path} was written by {len(ranks)} processes; resume it with the same "
+                             f"world size (this run has {self.gpu_world_size})")
+        mine = ranks[self.gpu_global_rank]
+        if mine.get("env") is not None:
+            self.env.load_state_dict(_to_device(mine["env"], self.env.device))
+        if self.loop is not None and mine.get("affordance") is not None:
+            self.loop.load_state_dict(_to_device(mine["affordance"], self.env.device))
+        if mine.get("rng") is not None:
+            _set_rng_state(mine["rng"], torch.device(self.device))
         return d.get("run_info")

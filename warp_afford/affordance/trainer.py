@@ -65,6 +65,24 @@ def weighted_dgt_loss(
     return (weights * per_obj).mean()
 
 
+def _world() -> int:
+    import torch.distributed as dist
+
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+
+
+def _all_reduce_mean(tensors) -> None:
+    """Average tensors in place across the processes of torch.distributed (no-op for one process)."""
+    import torch.distributed as dist
+
+    world = _world()
+    if world == 1:
+        return
+    for t in tensors:
+        dist.all_reduce(t, op=dist.ReduceOp.SUM)
+        t /= world
+
+
 class ContactPredictorTrainer:
     """Success-weighted, gated, augmented training of a :class:`ContactPredictor`.
 
@@ -138,9 +156,24 @@ class ContactPredictorTrainer:
         return (points - centre) * scale + centre
 
     # ------------------------------------------------------------------ training
+    def _global_mean(self, sr: torch.Tensor) -> float:
+        """Mean success over the objects of every process (each process owns a shard of the objects)."""
+        if _world() == 1:
+            return float(sr.mean()) if sr.numel() else 0.0
+        import torch.distributed as dist
+
+        t = torch.tensor([float(sr.sum()), float(sr.numel())], dtype=torch.float64, device=self.device)
+        dist.all_reduce(t, op=dist.ReduceOp.SUM)
+        return float(t[0] / t[1].clamp(min=1.0))
+
     def gate_open(self, success_rate: torch.Tensor) -> bool:
-        """Whether the mean success over all objects exceeds the gate."""
-        return bool(torch.as_tensor(success_rate, dtype=torch.float32).mean() > self.success_gate)
+        """Whether the mean success over all objects (of all processes) exceeds the gate."""
+        return self._gate_passes(self._global_mean(torch.as_tensor(success_rate, dtype=torch.float32).reshape(-1)))
+
+    def _gate_passes(self, mean_success: float) -> bool:
+        # Compared in float32, like the success rates themselves.
+        f32 = torch.float32
+        return bool(torch.tensor(mean_success, dtype=f32) > torch.tensor(self.success_gate, dtype=f32))
 
     def update(
         self,
@@ -167,15 +200,24 @@ class ContactPredictorTrainer:
             raise ValueError(f"points must be [K, N, 3], got {tuple(points.shape)}")
         if dgt.shape != points.shape[:2] or sr.shape[0] != points.shape[0]:
             raise ValueError("dgt must be [K, N] and success_rate [K] for points [K, N, 3]")
-        mean_sr = float(sr.mean()) if sr.numel() else 0.0
+        mean_sr = self._global_mean(sr)
         result: dict[str, Any] = dict(loss=math.nan, updated=False, steps=0, mean_success=mean_sr, objects=0)
-        if not self.gate_open(sr):
+        if not self._gate_passes(mean_sr):
             return result
 
-        keep = torch.nonzero(sr > 0).squeeze(-1)
-        if keep.numel() == 0:  # no object has succeeded yet: nothing carries weight
-            return result
-        weights_all = sr[keep] / sr[keep].mean()
+        distributed = _world() > 1
+        if distributed:
+            # Every process runs the same number of steps (collective gradient averaging), so objects
+            # without success stay in with weight 0 instead of being dropped.
+            keep = torch.arange(sr.numel())
+            pos = self._global_mean(torch.where(sr > 0, sr, torch.zeros_like(sr)))
+            npos = self._global_mean((sr > 0).float())
+            weights_all = sr / max(pos / max(npos, 1e-12), 1e-12)
+        else:
+            keep = torch.nonzero(sr > 0).squeeze(-1)
+            if keep.numel() == 0:  # no object has succeeded yet: nothing carries weight
+                return result
+            weights_all = sr[keep] / sr[keep].mean()
         pts_all = points.detach()[keep.to(points.device)].to(device=device, dtype=torch.float32)
         dgt_all = dgt.detach()[keep.to(dgt.device)].to(device=device, dtype=torch.float32)
         feat_all = None
@@ -197,6 +239,8 @@ class ContactPredictorTrainer:
                 loss = weighted_dgt_loss(logits, dgt_all[b], weights_all[b], self.loss)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
+                if distributed:
+                    _all_reduce_mean([p.grad for p in self.predictor.parameters() if p.grad is not None])
                 if self.max_grad_norm is not None:
                     nn.utils.clip_grad_norm_(self.predictor.parameters(), self.max_grad_norm)
                 self.optimizer.step()
@@ -232,6 +276,8 @@ class ContactPredictorTrainer:
             for m, mom in zip(bns, momenta):
                 m.momentum = mom
             self.predictor.train(was_training)
+        # Every process saw only its own objects: average the statistics so all CPs stay identical.
+        _all_reduce_mean([b for m in bns for b in (m.running_mean, m.running_var) if b is not None])
 
     @torch.no_grad()
     def predict(self, points: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
