@@ -6,6 +6,7 @@ runs on CPU Warp and CUDA.
 
 - :mod:`.dgt`: dynamic ground truth (paper eq. 1), brute force and hash-grid variants.
 - :mod:`.fps`: farthest point sampling (one block per cloud, ragged clouds).
+- :mod:`.ball_query`: radius grouping for PointNet++ (first nsample points within a radius).
 - :mod:`.contact_buffer`: per-object contact buffer with uniform random eviction.
 - :mod:`.pointcloud`: pre-sampled clouds moved with their parts, finger points, ray-cast clouds.
 - :mod:`.contacts`: robot-object contacts from ``newton.Contacts`` (+ the authors' proxy).
@@ -13,6 +14,7 @@ runs on CPU Warp and CUDA.
 """
 
 from .affordance_point import max_affordance_point, mpr_reward
+from .ball_query import ball_query
 from .contact_buffer import ContactBuffer
 from .contacts import (
     ROLE_BASE,
@@ -49,6 +51,7 @@ __all__ = [
     "DGTHashGrid",
     "PartMeshes",
     "backproject",
+    "ball_query",
     "dynamic_ground_truth",
     "dynamic_ground_truth_hashgrid",
     "extract_contacts",

@@ -326,7 +326,14 @@ class ContactPredictor(nn.Module):
         self.in_features = int(in_features)
         cfg = self.config
         self.fps_fn: FPSFn = fps_fn if fps_fn is not None else _FPSDispatch(use_warp_kernels)
-        self.ball_query_fn: BallQueryFn = ball_query_fn if ball_query_fn is not None else ball_query_torch
+        if ball_query_fn is None:
+            ball_query_fn = ball_query_torch
+            if use_warp_kernels:
+                try:
+                    from warp_afford.kernels import ball_query as ball_query_fn  # same semantics, no [B,S,N] tensor
+                except Exception:  # noqa: BLE001
+                    ball_query_fn = ball_query_torch
+        self.ball_query_fn: BallQueryFn = ball_query_fn
 
         self.sa = nn.ModuleList()
         level_feats = [self.in_features]
