@@ -146,3 +146,14 @@ def test_eval_maps_and_export_commands(tmp_path):
         ref = r.alg.get_policy()(obs)
         got = m(obs_1d, points)
     torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_raycast_mode_scores_each_step_with_the_cp(tmp_path):
+    r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast")
+    assert r.loop.per_step_inference
+    obs = r.env.get_observations()
+    n = r.env.clouds.num_object_points
+    aff = obs["points"][:, :n, 4]
+    assert torch.isfinite(aff).all() and (aff > 0).all() and (aff < 1).all()
+    r.learn(1)
+    assert r.completed_iterations == 1

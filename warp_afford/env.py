@@ -171,6 +171,8 @@ class AffordEnv(VecEnv):
         """Optional callable(env) -> float32 [E] added to the task reward (the learning code's MPR)."""
         self.step_hooks = []
         """Callables(env) run after physics, before rewards (e.g. contact-buffer insertion)."""
+        self.points_hooks = []
+        """Callables(env, points [E, P, 6]) run on every new observation cloud (e.g. per-step CP inference)."""
 
         self.reset()
 
@@ -392,8 +394,10 @@ class AffordEnv(VecEnv):
             parts += [self.part_q[:, None], self.part_qd[:, None]]
         if self.extra_obs is not None:
             parts.append(self.extra_obs)
-        policy = torch.cat(parts, dim=1)
         points = self.clouds.compute(self)
+        for hook in self.points_hooks:  # may refresh the affordance channel and mpo_robot (in place)
+            hook(self, points)
+        policy = torch.cat(parts, dim=1)
         return TensorDict({"policy": policy, "points": points}, batch_size=[E], device=self.device)
 
     # Checkpoints --------------------------------------------------------------------------------

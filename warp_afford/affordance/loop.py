@@ -118,6 +118,10 @@ class AffordanceLoop:
         if c.uses_mpr:
             env.extra_reward = self.mpr
         env.step_hooks.append(self.on_step)
+        self.per_step_inference = c.uses_affordance and env.clouds.raycast is not None
+        """Ray-cast clouds change every step: the CP then scores each env's current cloud per step."""
+        if self.per_step_inference:
+            env.points_hooks.append(self.on_points)
         self._update_env_maps()
 
     # ---------------------------------------------------------------- per step (device only)
@@ -133,11 +137,24 @@ class AffordanceLoop:
         self._ep_success.index_add_(0, self.env.object_id, (success & d).float())
         self._ep_count.index_add_(0, self.env.object_id, d.float())
 
+    @torch.no_grad()
+    def on_points(self, env, points: torch.Tensor):
+        """Ray-cast mode: CP scores of every env's current object points -> affordance channel and MPO."""
+        from ..kernels import max_affordance_point
+
+        N = env.clouds.num_object_points
+        xyz_robot = points[:, :N, :3]
+        scores = self.trainer.predict((xyz_robot + env.mount_world[:, None, :]).contiguous())
+        points[:, :N, 4] = scores
+        env.affordance.copy_(scores)
+        if self.cfg.uses_mpo or self.cfg.uses_mpr:
+            env.mpo_robot.copy_(max_affordance_point(xyz_robot.contiguous(), scores, delta=self.cfg.mpo_delta))
+
     def _update_env_maps(self):
         from ..kernels import max_affordance_point
 
         env = self.env
-        if not self.cfg.uses_affordance:
+        if not self.cfg.uses_affordance or self.per_step_inference:
             return
         env.affordance.copy_(self.scores[env.object_id])
         if self.cfg.uses_mpo or self.cfg.uses_mpr:
