@@ -92,9 +92,18 @@ def wp_device(device: torch.device):
 
 
 def to_wp(t: torch.Tensor, dtype=None):
-    """Zero-copy warp view of a contiguous torch tensor (``dtype`` e.g. ``wp.vec3`` folds the last dim)."""
+    """Zero-copy warp kernel argument for a contiguous torch tensor (``dtype`` e.g. ``wp.vec3`` folds the
+    last dim). Returns a low-level array descriptor (``return_ctype``: about half the host cost of a
+    ``wp.array``), valid only as a ``wp.launch`` input; use :func:`to_wp_array` for other warp APIs."""
     if t.dtype == torch.bool:
-        return wp.from_torch(t, dtype=wp.bool)
+        dtype = wp.bool
+    return wp.from_torch(t, dtype=dtype, return_ctype=True)
+
+
+def to_wp_array(t: torch.Tensor, dtype=None):
+    """Zero-copy ``wp.array`` view of a contiguous torch tensor."""
+    if t.dtype == torch.bool:
+        dtype = wp.bool
     return wp.from_torch(t, dtype=dtype)
 
 
@@ -103,11 +112,23 @@ def tile_block_dim(device: torch.device) -> int:
     return 1 if device.type == "cpu" else CUDA_BLOCK
 
 
+_STREAMS: dict = {}
+
+
+def wp_stream(device: torch.device):
+    """The warp stream wrapping torch's current CUDA stream on ``device`` (cached per stream)."""
+    ts = torch.cuda.current_stream(device)
+    key = (ts.device.index, ts.cuda_stream)
+    s = _STREAMS.get(key)
+    if s is None:
+        s = _STREAMS[key] = wp.stream_from_torch(ts)
+    return s
+
+
 def launch(kernel, dim, inputs, device: torch.device, block_dim: int | None = None) -> None:
     """Launch ``kernel`` on ``device`` (on torch's current stream when it is a CUDA device)."""
-    wdev = wp.device_from_torch(device)
     if device.type == "cuda":
-        stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-        wp.launch(kernel, dim=dim, inputs=inputs, device=wdev, stream=stream, block_dim=block_dim or 256)
+        s = wp_stream(device)
+        wp.launch(kernel, dim=dim, inputs=inputs, device=s.device, stream=s, block_dim=block_dim or 256)
     else:
-        wp.launch(kernel, dim=dim, inputs=inputs, device=wdev, block_dim=block_dim or 1)
+        wp.launch(kernel, dim=dim, inputs=inputs, device="cpu", block_dim=block_dim or 1)

@@ -182,7 +182,7 @@ def _warp_arg(x, dtype, name, device, optional=False):
         t = t.to(torch.bool)
     else:
         t = t.to(torch.float32)
-    return U.to_wp(t.contiguous(), None if dtype in (wp.int32, wp.float32, wp.bool) else dtype)
+    return U.to_wp_array(t.contiguous(), None if dtype in (wp.int32, wp.float32, wp.bool) else dtype)
 
 
 def _role_mask(roles) -> int:

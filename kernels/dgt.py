@@ -14,7 +14,10 @@ Two implementations with the same result:
 - :func:`dynamic_ground_truth`: brute force, every point against every valid record of its object
   (two launches: counts + per-block maximum with one atomic per block, then normalisation).
 - :func:`dynamic_ground_truth_hashgrid`: a ``wp.HashGrid`` over all records grouped by object
-  (group id = object, invalid slots get group -1), for large buffers.
+  (group id = object, invalid slots get group -1). On an H100 it was slower than brute force in
+  every configuration measured (r = 0.1 m on ~0.6 m objects, L = 512 to 16384: the 27 cells around
+  a point hold most records anyway, and the grid is rebuilt per call); it only pays off when r is
+  small against the object's extent. Brute force: K=44, N=8192, L=512 in 0.09 ms of kernel time.
 """
 
 from __future__ import annotations
@@ -260,14 +263,13 @@ def dynamic_ground_truth_hashgrid(
         raise ValueError(f"grid is on {grid.device}, inputs on {dev}")
     groups = grid.groups(K * L)
     U.launch(_record_groups_kernel, (K * L,), [U.to_wp(counts), L, U.to_wp(groups)], dev)
-    records = U.to_wp(buffer.reshape(K * L, 3), wp.vec3)
-    wdev = U.wp_device(dev)
+    records = U.to_wp_array(buffer.reshape(K * L, 3), wp.vec3)
     if dev.type == "cuda":
-        with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(dev))):
-            grid.grid.build(records, float(radius), groups=U.to_wp(groups))
+        with wp.ScopedStream(U.wp_stream(dev)):
+            grid.grid.build(records, float(radius), groups=U.to_wp_array(groups))
     else:
-        with wp.ScopedDevice(wdev):
-            grid.grid.build(records, float(radius), groups=U.to_wp(groups))
+        with wp.ScopedDevice("cpu"):
+            grid.grid.build(records, float(radius), groups=U.to_wp_array(groups))
     bd = U.tile_block_dim(dev)
     nblk = (N + bd - 1) // bd
     U.launch(

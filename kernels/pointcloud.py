@@ -562,10 +562,10 @@ def backproject(depth, labels, rays, camera_poses_world, capacity: int, frame_po
     scan = torch.empty((n,), dtype=torch.int32, device=dev)
     U.launch(_valid_pixel_kernel, (n,), [U.to_wp(depth.reshape(n)), U.to_wp(labels.reshape(n)), U.to_wp(flags)], dev)
     if dev.type == "cuda":
-        with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(dev))):
-            wp.utils.array_scan(U.to_wp(flags), U.to_wp(scan), inclusive=False)
+        with wp.ScopedStream(U.wp_stream(dev)):
+            wp.utils.array_scan(U.to_wp_array(flags), U.to_wp_array(scan), inclusive=False)
     else:
-        wp.utils.array_scan(U.to_wp(flags), U.to_wp(scan), inclusive=False)
+        wp.utils.array_scan(U.to_wp_array(flags), U.to_wp_array(scan), inclusive=False)
     U.launch(
         _backproject_kernel,
         (E, V, H, W),

@@ -157,9 +157,14 @@ def run_checks(dev) -> list[dict]:
     grid = torch.stack(torch.meshgrid(torch.arange(16), torch.arange(16), torch.arange(8), indexing="ij"), -1)
     grid = grid.reshape(1, -1, 3).float().repeat(4, 1, 1)
     vc = torch.tensor([2048, 100, 1, 0], dtype=torch.int32)
-    ia, ma = K.farthest_point_sample(grid.to(dev), 300, start=7, valid_counts=vc.to(dev), return_mask=True)
     ib, mb = K.farthest_point_sample(grid, 300, start=7, valid_counts=vc, return_mask=True)
-    check("fps device==cpu (ties, ragged)", torch.equal(ia.cpu(), ib) and torch.equal(ma.cpu(), mb))
+    for impl in ("two_pass", "lex"):
+        try:
+            ia, ma = K.farthest_point_sample(grid.to(dev), 300, start=7, valid_counts=vc.to(dev), return_mask=True,
+                                             impl=impl)
+            check(f"fps {impl} device==cpu (ties, ragged)", torch.equal(ia.cpu(), ib) and torch.equal(ma.cpu(), mb))
+        except Exception as exc:
+            check(f"fps {impl} device==cpu (ties, ragged)", False, repr(exc)[:200])
     rp = torch.randn((8, 4096, 3), generator=g)
     check("fps == torch greedy (random)", torch.equal(K.farthest_point_sample(rp.to(dev), 256).long().cpu(),
                                                       fps_torch(rp.to(dev), 256).cpu()))
@@ -261,11 +266,18 @@ def bench_fps(dev, cfgs, iters, warmup, rows):
         pts = torch.randn((B, N, 3), generator=g).to(dev)
         t_ref = time_call(lambda: fps_torch(pts, S), dev, 1, 1)
         ref = fps_torch(pts, S)
-        for bd in ((256, 512, 1024) if dev.type == "cuda" else (None,)):
-            fn = lambda bd=bd: K.farthest_point_sample(pts, S, block_dim=bd)  # noqa: E731
-            ms = time_call(fn, dev, iters, warmup)
+        variants = [(i, bd) for i in ("lex", "two_pass") for bd in (256, 512, 1024)] if dev.type == "cuda" else [
+            ("lex", None), ("two_pass", None)]
+        for impl, bd in variants:
+            fn = lambda bd=bd, impl=impl: K.farthest_point_sample(pts, S, block_dim=bd, impl=impl)  # noqa: E731
+            try:
+                ms = time_call(fn, dev, iters, warmup)
+            except Exception as exc:  # keep benchmarking the other variants
+                rows.append(dict(case=f"fps_{impl}_block{bd or 1}", size=f"B={B} N={N} S={S}", ms=float("nan"),
+                                 kernel_ms=None, error=repr(exc)[:200]))
+                continue
             same = bool(torch.equal(fn().long(), ref))
-            rows.append(dict(case=f"fps_block{bd or 1}", size=f"B={B} N={N} S={S}", ms=ms,
+            rows.append(dict(case=f"fps_{impl}_block{bd or 1}", size=f"B={B} N={N} S={S}", ms=ms,
                              kernel_ms=kernel_time(fn, dev, reps=2), torch_loop_ms=t_ref, speedup_vs_torch=t_ref / ms,
                              equal_to_torch=same))
 
@@ -383,21 +395,31 @@ def main():
     iters = args.iters or (3 if args.small else 50)
     rows: list[dict] = []
     w = args.warmup
+
+    def guarded(name, fn, *a, **kw):
+        if name not in only:
+            return
+        try:
+            fn(*a, **kw)
+        except Exception as exc:  # report and go on with the other groups
+            print(f"[bench] {name} failed: {exc!r}")
+            rows.append(dict(case=f"{name}_FAILED", size="-", ms=float("nan"), kernel_ms=None, error=repr(exc)[:300]))
+
     if args.small:
-        "dgt" in only and bench_dgt(dev, [(4, 256, 32), (8, 256, 64)], iters, w, rows)
-        "fps" in only and bench_fps(dev, [(2, 512, 64)], iters, w, rows)
-        "buffer" in only and bench_buffer(dev, [(4, 32, 64)], iters, w, rows)
-        "raycast" in only and bench_raycast(dev, E=2, Kn=2, H=16, W=16, subdiv=2, cap=256, Npts=64, iters=iters,
-                                            warmup=w, rows=rows)
-        "transforms" in only and bench_transforms(dev, E=4, Kn=2, N=256, iters=iters, warmup=w, rows=rows)
+        guarded("dgt", bench_dgt, dev, [(4, 256, 32), (8, 256, 64)], iters, w, rows)
+        guarded("fps", bench_fps, dev, [(2, 512, 64)], iters, w, rows)
+        guarded("buffer", bench_buffer, dev, [(4, 32, 64)], iters, w, rows)
+        guarded("raycast", bench_raycast, dev, E=2, Kn=2, H=16, W=16, subdiv=2, cap=256, Npts=64, iters=iters,
+                warmup=w, rows=rows)
+        guarded("transforms", bench_transforms, dev, E=4, Kn=2, N=256, iters=iters, warmup=w, rows=rows)
     else:
-        "dgt" in only and bench_dgt(dev, [(44, 8192, 512), (1024, 8192, 512), (44, 8192, 4096), (44, 8192, 16384)],
-                                    iters, w, rows)
-        "fps" in only and bench_fps(dev, [(352, 8192, 2048), (352, 16384, 2048)], max(2, iters // 10), 1, rows)
-        "buffer" in only and bench_buffer(dev, [(44, 512, 352 * 8), (1024, 2048, 8192 * 8)], iters, w, rows)
-        "raycast" in only and bench_raycast(dev, E=352, Kn=44, H=128, W=128, subdiv=5, cap=16384, Npts=2048,
-                                            iters=iters, warmup=w, rows=rows)
-        "transforms" in only and bench_transforms(dev, E=352, Kn=44, N=8192, iters=iters, warmup=w, rows=rows)
+        guarded("dgt", bench_dgt, dev, [(44, 8192, 512), (1024, 8192, 512), (44, 8192, 4096), (44, 8192, 16384)],
+                iters, w, rows)
+        guarded("fps", bench_fps, dev, [(352, 8192, 2048), (352, 16384, 2048)], max(2, iters // 10), 1, rows)
+        guarded("buffer", bench_buffer, dev, [(44, 512, 352 * 8), (1024, 2048, 8192 * 8)], iters, w, rows)
+        guarded("raycast", bench_raycast, dev, E=352, Kn=44, H=128, W=128, subdiv=5, cap=16384, Npts=2048,
+                iters=iters, warmup=w, rows=rows)
+        guarded("transforms", bench_transforms, dev, E=352, Kn=44, N=8192, iters=iters, warmup=w, rows=rows)
 
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu"
     print(f"\nwarp-afford kernels on {dev} ({name}), warp {wp.__version__}, torch {torch.__version__}")
