@@ -129,7 +129,7 @@ class AffordanceLoop:
         c = env.contacts_part
         if c is not None and self.cfg.uses_affordance and not self.frozen:
             self.buffer.insert(c["object_ids"], c["points"], c["valid"])
-        self._update_env_maps()
+        self._update_mpo()  # the points moved; the per-object scores only change at CP updates
 
     def on_episode_end(self, dones: torch.Tensor, success: torch.Tensor):
         """Accumulate per-object episode outcomes (device tensors, no sync)."""
@@ -151,15 +151,21 @@ class AffordanceLoop:
             env.mpo_robot.copy_(max_affordance_point(xyz_robot.contiguous(), scores, delta=self.cfg.mpo_delta))
 
     def _update_env_maps(self):
+        """Gather the per-object scores into every env's affordance map, then refresh the MPO."""
+        if not self.cfg.uses_affordance or self.per_step_inference:
+            return
+        self.env.affordance.copy_(self.scores[self.env.object_id])
+        self._update_mpo()
+
+    def _update_mpo(self):
+        """Max-affordance point of every env's current cloud, robot frame (pre-sampled mode)."""
         from ..kernels import max_affordance_point
 
         env = self.env
-        if not self.cfg.uses_affordance or self.per_step_inference:
+        if not self.cfg.uses_affordance or self.per_step_inference or not (self.cfg.uses_mpo or self.cfg.uses_mpr):
             return
-        env.affordance.copy_(self.scores[env.object_id])
-        if self.cfg.uses_mpo or self.cfg.uses_mpr:
-            pts_robot = env.clouds.object_points_robot(env)
-            env.mpo_robot.copy_(max_affordance_point(pts_robot, env.affordance, delta=self.cfg.mpo_delta))
+        pts_robot = env.clouds.object_points_robot(env)
+        env.mpo_robot.copy_(max_affordance_point(pts_robot, env.affordance, delta=self.cfg.mpo_delta))
 
     def mpr(self, env) -> torch.Tensor:
         """float32 [E]: max-affordance point reward, weighted by the task's MPR weight."""
