@@ -157,3 +157,10 @@ def test_raycast_mode_scores_each_step_with_the_cp(tmp_path):
     assert torch.isfinite(aff).all() and (aff > 0).all() and (aff < 1).all()
     r.learn(1)
     assert r.completed_iterations == 1
+
+
+def test_wall_clock_budget_stops_after_the_iteration_that_passes_it(tmp_path):
+    r = make_runner(tmp_path, "--task", "pull_drawer", "--variant", "rl")
+    r.max_seconds = 0.0
+    r.learn(5)
+    assert r.completed_iterations == 1 and (tmp_path / "model_1.pt").exists()

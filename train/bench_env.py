@@ -7,7 +7,9 @@ Measures, in one process and one scene:
 - ``physics_sps``: env steps/s of the bare Newton/MuJoCo Warp substeps alone (same CUDA graph),
 - ``ratio`` = physics_sps / env_sps (goal <= 1.2 for the task env; the cloud mode is reported),
 - scene build time (Newton model + SolverMuJoCo, and the whole make_env),
-- GPU memory in use on the device after the build (``torch.cuda.mem_get_info``: includes Warp's pool).
+- GPU memory in use on the device after the build (``torch.cuda.mem_get_info``: includes Warp's pool),
+- a per-stage profile of the env step (CUDA events: actions, physics, checks+contacts, hooks,
+  reward+resets, observations).
 ``--distinct N`` uses N procedural objects (``generate_set``) instead of the shipped set, e.g.
 ``--distinct 1024 --num-envs 4096`` for the memory test at 1024 distinct objects x 4 replicas.
 """
@@ -91,12 +93,16 @@ def main(argv=None):
 
     t_phys = timed(run_physics, args.steps)
     t_env = timed(run_env, args.steps)
+    env.enable_profile()
+    run_env(min(args.steps, 50))
+    profile = env.profile_report()
+    env.enable_profile(False)
     res = dict(
         task=args.task, device=device, card=torch.cuda.get_device_name() if cuda else "cpu",
         num_envs=E, objects=k, replicas=n, cloud_mode=args.cloud_mode, steps=args.steps,
         build_s=t_build, gpu_mem_gib=mem_used,
         env_sps=E * args.steps / t_env, physics_sps=E * args.steps / t_phys,
-        ratio=t_env / t_phys,
+        ratio=t_env / t_phys, profile_ms_per_step=profile,
         nonfinite_resets=int(env.num_nonfinite_resets), overflow_resets=int(env.num_overflow_resets),
         warp=wp.__version__, torch=torch.__version__,
     )

@@ -40,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-iterations", type=int, default=None)
     p.add_argument("--steps-per-env", type=int, default=16, help="rollout length per PPO iteration")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="wall-clock budget: stop after the iteration that passes it (for equal-budget comparisons)")
     p.add_argument("--log-dir", default=None, help="default runs/<task>_<variant>_s<seed>")
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--resume", default=None, help="checkpoint to continue from")
@@ -146,7 +148,8 @@ def main(argv=None):
         _two_stage_collect(env, loop, train_cfg, args)
 
     runner = AffordRunner(env, train_cfg, loop=loop, log_dir=log_dir, device=info["device"],
-                          checkpoint_every=args.checkpoint_every, run_info=info, progress=not args.no_progress)
+                          checkpoint_every=args.checkpoint_every, run_info=info, progress=not args.no_progress,
+                          max_seconds=None if args.max_minutes is None else 60.0 * args.max_minutes)
     if args.resume:
         runner.load(args.resume)
         print(f"[warp-afford] resumed from {args.resume} at iteration {runner.completed_iterations}", flush=True)

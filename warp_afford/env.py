@@ -154,6 +154,9 @@ class AffordEnv(VecEnv):
         self._world_mask = torch.zeros(E + 1, dtype=torch.bool, device=dev)
         self._world_mask_wp = wp.from_torch(self._world_mask)
         self._graph = None
+        self._profile = None
+        self._succ_window = torch.zeros((), **f32)
+        self._done_window = torch.zeros((), **f32)
         self.extras: dict = {}
 
         from .clouds import PointClouds  # after the scene: needs objects and device
@@ -181,6 +184,7 @@ class AffordEnv(VecEnv):
     # ------------------------------------------------------------------------------------------
     def step(self, actions: torch.Tensor):
         cfg, E = self.cfg, self.num_envs
+        self._mark("start")
         # 1. actions -> accumulated joint targets (clamped to limits) and finger efforts.
         a = torch.clamp(actions.to(self.device, torch.float32), -1.0, 1.0)
         a = torch.nan_to_num(a, nan=0.0)
@@ -193,7 +197,9 @@ class AffordEnv(VecEnv):
         self.prev_actions = a
 
         # 2. physics: substeps of MuJoCo Warp (a CUDA graph on GPU).
+        self._mark("actions")
         self._simulate()
+        self._mark("physics")
 
         # 3. detect non-finite or exploded physics and capacity overflow, on device.
         bad_physics = ~(torch.isfinite(self._q).all(1) & torch.isfinite(self._qd).all(1)) | (
@@ -205,8 +211,10 @@ class AffordEnv(VecEnv):
 
         # 4. robot-part contacts in the part frame (-> the learning code's contact buffer).
         self.contacts_part = self._extract_contacts(broken)
+        self._mark("checks+contacts")
         for hook in self.step_hooks:
             hook(self)
+        self._mark("hooks (buffer, MPO)")
 
         # 5. task reward and success.
         view = self._task_view()
@@ -228,7 +236,9 @@ class AffordEnv(VecEnv):
             "episode_done": dones,
             "object_id": self.object_id,
             "log": {
-                "success_rate": (self.success_any & dones).float().sum() / dones.float().sum().clamp(min=1.0),
+                # Success of the episodes finished since reset_log_window() (the runner calls it per
+                # iteration); a per-step ratio would be diluted by the steps where no episode ends.
+                "success_rate": self._log_success(dones),
                 "nonfinite_resets": self.num_nonfinite_resets.float(),
                 "overflow_resets": self.num_overflow_resets.float(),
             },
@@ -236,10 +246,53 @@ class AffordEnv(VecEnv):
         self.num_nonfinite_resets += bad_physics.sum()
         self.num_overflow_resets += overflow.sum()
         self._reset_envs(dones)
+        self._mark("reward+resets")
 
         # 7. observations (point clouds + robot state).
         obs = self.get_observations()
+        self._mark("observations")
         return obs, rewards, dones.to(torch.long), self.extras
+
+    # ------------------------------------------------------------------------------------------
+    def enable_profile(self, on: bool = True):
+        """Time the stages of step() (CUDA events on GPU: no host sync until ``profile_report``)."""
+        self._profile = [] if on else None
+
+    def _mark(self, name: str):
+        if self._profile is None:
+            return
+        if self.device.type == "cuda":
+            ev = torch.cuda.Event(enable_timing=True)
+            ev.record()
+            self._profile.append((name, ev))
+        else:
+            import time
+
+            self._profile.append((name, time.perf_counter()))
+
+    def profile_report(self) -> dict:
+        """Mean milliseconds per step of each stage since ``enable_profile``; resets the record."""
+        rec, self._profile = self._profile or [], []
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        out: dict = {}
+        steps = 0
+        for (_, a), (name, b) in zip(rec, rec[1:]):
+            if name == "start":
+                continue
+            dt = a.elapsed_time(b) if self.device.type == "cuda" else (b - a) * 1e3
+            out[name] = out.get(name, 0.0) + dt
+        steps = sum(1 for n, _ in rec if n == "start")
+        return {k: v / max(steps, 1) for k, v in out.items()}
+
+    def _log_success(self, dones: torch.Tensor) -> torch.Tensor:
+        self._succ_window += (self.success_any & dones).float().sum()
+        self._done_window += dones.float().sum()
+        return self._succ_window / self._done_window.clamp(min=1.0)
+
+    def reset_log_window(self):
+        self._succ_window.zero_()
+        self._done_window.zero_()
 
     # ------------------------------------------------------------------------------------------
     def _simulate(self):
@@ -251,10 +304,18 @@ class AffordEnv(VecEnv):
 
         if self.wp_device.is_cuda and self.cfg.use_cuda_graph:
             if self._graph is None:
-                substeps()  # warm-up outside the capture (module loads)
-                with wp.ScopedCapture(device=self.wp_device) as cap:
-                    substeps()
-                self._graph = cap.graph
+                substeps()  # this step runs eagerly (and loads the modules); the capture only records
+                try:
+                    with wp.ScopedCapture(device=self.wp_device) as cap:
+                        substeps()
+                    self._graph = cap.graph
+                except Exception as exc:  # same results without the graph, only slower: say so loudly
+                    import warnings
+
+                    warnings.warn(f"CUDA graph capture of the physics step failed ({exc!r}); stepping without a "
+                                  "graph (pass use_cuda_graph=False to silence)")
+                    self.cfg.use_cuda_graph = False
+                return
             wp.capture_launch(self._graph)
         else:
             substeps()

@@ -77,8 +77,11 @@ class AffordRunner(OnPolicyRunner):
     """
 
     def __init__(self, env, train_cfg: dict, loop=None, log_dir: str | None = None, device: str = "cpu",
-                 checkpoint_every: int | None = None, run_info: dict | None = None, progress: bool = True):
+                 checkpoint_every: int | None = None, run_info: dict | None = None, progress: bool = True,
+                 max_seconds: float | None = None):
         self.save_dir = log_dir
+        self.max_seconds = max_seconds
+        """Wall-clock budget of one learn() call (rank 0's clock decides under torch.distributed)."""
         """Where checkpoints go (every rank knows it; only rank 0 writes)."""
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.loop = loop
@@ -132,6 +135,7 @@ class AffordRunner(OnPolicyRunner):
         self.logger.init_logging_writer()
         start_it = self.completed_iterations
         total_it = start_it + num_learning_iterations
+        t_start = time.time()
         bar = None
         if self.progress:
             try:
@@ -142,6 +146,8 @@ class AffordRunner(OnPolicyRunner):
                 bar = None
         for it in range(start_it, total_it):
             t0 = time.time()
+            if hasattr(env, "reset_log_window"):
+                env.reset_log_window()
             with torch.inference_mode():
                 for _ in range(cfg["num_steps_per_env"]):
                     actions = self.alg.act(obs)
@@ -178,9 +184,12 @@ class AffordRunner(OnPolicyRunner):
                 sps = env.num_envs * cfg["num_steps_per_env"] / max(collect_time + learn_time, 1e-9)
                 bar.set_postfix({"succ": f"{stats.get('Affordance/mean_success', float('nan')):.2f}",
                                  "steps/s": f"{sps:.0f}"})
+            out_of_time = self._out_of_time(t_start)
             if self.save_dir is not None and (self.completed_iterations % self.checkpoint_every == 0
-                                              or it == total_it - 1):
+                                              or it == total_it - 1 or out_of_time):
                 self.save(os.path.join(self.save_dir, f"model_{self.completed_iterations}.pt"))
+            if out_of_time:
+                break
         if bar is not None:
             bar.close()
         if self.logger.writer is not None:
@@ -194,6 +203,16 @@ class AffordRunner(OnPolicyRunner):
             "rng": _rng_state(torch.device(self.device)),
             "affordance": self.loop.state_dict() if self.loop is not None else None,
         }
+
+    def _out_of_time(self, t_start: float) -> bool:
+        if self.max_seconds is None:
+            return False
+        flag = torch.tensor([float(time.time() - t_start > self.max_seconds)])
+        if self.is_distributed:  # every rank stops at the same iteration
+            if str(self.device).startswith("cuda"):
+                flag = flag.to(self.device)
+            torch.distributed.broadcast(flag, src=0)
+        return bool(flag.item())
 
     def checkpoint(self) -> dict | None:
         """Everything needed to resume (collective under torch.distributed: rank 0 gets every rank's state)."""
