@@ -25,7 +25,7 @@ from . import tmath
 from .assets.spec import quat_to_matrix
 from .robot import HAND_QUAT_IN_LINK7, HAND_TIP_IN_LINK7
 from .scene import Scene, SceneCfg, build_scene
-from .tasks import Task, TaskView, get_task
+from .tasks import Task, TaskView
 
 
 @dataclass
@@ -183,7 +183,7 @@ class AffordEnv(VecEnv):
     # The data path of one env step.
     # ------------------------------------------------------------------------------------------
     def step(self, actions: torch.Tensor):
-        cfg, E = self.cfg, self.num_envs
+        cfg = self.cfg
         self._mark("start")
         # 1. actions -> accumulated joint targets (clamped to limits) and finger efforts.
         a = torch.clamp(actions.to(self.device, torch.float32), -1.0, 1.0)

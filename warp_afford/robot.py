@@ -19,7 +19,6 @@ The hand tip (grasp centre between the fingertips) is the URDF's ``panda_hand_tc
 
 from __future__ import annotations
 
-import os
 import re
 import sys
 from dataclasses import dataclass, field

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .assets.spec import ArticulatedObject, pose_to_matrix
+from .assets.spec import ArticulatedObject
 from .robot import RobotCfg, RobotLayout, franka_builder
 
 ROLE_OTHER, ROLE_HAND, ROLE_PART, ROLE_BASE = 0, 1, 2, 3
@@ -88,8 +88,6 @@ class Scene:
 
 def _add_part_geometry(builder, body: int, part, cfg_shape, role: int, roles: list, ground: int | None = None):
     import newton
-
-    from .assets.spec import quat_to_matrix  # noqa: F401
 
     for box in part.boxes:
         xf = wp.transform(wp.vec3(*box.center), wp.quat(*box.quat_xyzw))
@@ -256,7 +254,3 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
         njmax=njmax,
     )
 
-
-def part_pose_matrix(obj: ArticulatedObject, q: float) -> np.ndarray:
-    """4x4 pose of the moving part in the world frame (object frame == world frame)."""
-    return pose_to_matrix(np.r_[0, 0, 0, 0, 0, 0, 1.0]) @ obj.part_pose_at(q)
