@@ -252,3 +252,22 @@ def test_raycast_clouds_see_inside_only_when_the_door_opens():
     env._q[:, env.scene.part_dof_local] = 1.3
     newton.eval_fk(env.model, env.state.joint_q, env.state.joint_qd, env.state)
     assert interior_points() > 50
+
+
+def test_solver_iteration_limits_are_counted_not_reset(monkeypatch):
+    """MuJoCo Warp flags line-search iteration limits in OVERFLOW too: logged, but not a capacity overflow."""
+    import mujoco_warp as mjw
+
+    env = small_env("pull_drawer", [0], replicas=2)
+    env.step(torch.zeros(2, 11))
+    original = env._simulate
+
+    def simulate_with_bits():
+        original()
+        env._overflows[0][0] |= int(mjw.OverflowType.LS_ITERATIONS)
+        env._overflows[-1][1] |= int(mjw.OverflowType.NARROWPHASE)
+
+    monkeypatch.setattr(env, "_simulate", simulate_with_bits)
+    _, _, dones, _ = env.step(torch.zeros(2, 11))
+    assert dones.tolist() == [0, 1]
+    assert int(env.num_solver_limit_steps) == 1 and int(env.num_overflow_resets) == 1

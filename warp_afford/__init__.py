@@ -4,6 +4,17 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+# Running from a source checkout without `pip install` (PYTHONPATH=<repo>): `warp_afford.kernels`
+# lives in the top-level `kernels/` folder, mapped by the package build; make it importable too.
+import os as _os
+
+_repo = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
+if not _os.path.isdir(_os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "kernels")) and _os.path.isfile(
+    _os.path.join(_repo, "kernels", "__init__.py")
+):
+    __path__.append(_repo)  # noqa: F821 - package __path__
+del _os, _repo
+
 
 def resolve_device(device: str | None) -> str:
     """'cuda' / 'cuda:N' / 'cpu' checked against this machine; None picks cuda:0 when present."""

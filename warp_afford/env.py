@@ -106,6 +106,7 @@ class AffordEnv(VecEnv):
                 want.add(kinds.CONTACT_F)
             self._observables.append(self.solver.observables(want, contacts=self.contacts if kinds.CONTACT_F in want else None))
         self._overflows = [wp.to_torch(o.overflow) for o in self._observables]
+        self._capacity_bits, self._iteration_bits = _overflow_masks()
 
         # Constants on device.
         f32 = dict(dtype=torch.float32, device=dev)
@@ -151,6 +152,8 @@ class AffordEnv(VecEnv):
         self.episode_return = torch.zeros(E, **f32)
         self.num_nonfinite_resets = torch.zeros((), dtype=torch.long, device=dev)
         self.num_overflow_resets = torch.zeros((), dtype=torch.long, device=dev)
+        self.num_solver_limit_steps = torch.zeros((), dtype=torch.long, device=dev)
+        """Env-steps whose solver hit its (line-search) iteration limit: logged, not a reset."""
         self._world_mask = torch.zeros(E + 1, dtype=torch.bool, device=dev)
         self._world_mask_wp = wp.from_torch(self._world_mask)
         self._graph = None
@@ -205,7 +208,9 @@ class AffordEnv(VecEnv):
         bad_physics = ~(torch.isfinite(self._q).all(1) & torch.isfinite(self._qd).all(1)) | (
             self._qd.abs().amax(1) > cfg.max_joint_speed
         )
-        overflow = torch.stack(self._overflows).amax(0) != 0
+        overflow_bits = self._or_bits(self._overflows)  # int32 [E], OR over the substeps
+        overflow = (overflow_bits & self._capacity_bits) != 0  # capacity exceeded: contacts/constraints lost
+        self.num_solver_limit_steps += ((overflow_bits & self._iteration_bits) != 0).sum()
         broken = bad_physics | overflow
         self._sanitize(broken)
 
@@ -241,6 +246,7 @@ class AffordEnv(VecEnv):
                 "success_rate": self._log_success(dones),
                 "nonfinite_resets": self.num_nonfinite_resets.float(),
                 "overflow_resets": self.num_overflow_resets.float(),
+                "solver_limit_steps": self.num_solver_limit_steps.float(),
             },
         }
         self.num_nonfinite_resets += bad_physics.sum()
@@ -284,6 +290,13 @@ class AffordEnv(VecEnv):
             out[name] = out.get(name, 0.0) + dt
         steps = sum(1 for n, _ in rec if n == "start")
         return {k: v / max(steps, 1) for k, v in out.items()}
+
+    @staticmethod
+    def _or_bits(arrays) -> torch.Tensor:
+        out = arrays[0].clone()
+        for a in arrays[1:]:
+            out |= a
+        return out
 
     def _log_success(self, dones: torch.Tensor) -> torch.Tensor:
         self._succ_window += (self.success_any & dones).float().sum()
@@ -471,6 +484,7 @@ class AffordEnv(VecEnv):
             "episode_length_buf": self.episode_length_buf.clone(), "success_any": self.success_any.clone(),
             "episode_return": self.episode_return.clone(),
             "nonfinite_resets": self.num_nonfinite_resets.clone(), "overflow_resets": self.num_overflow_resets.clone(),
+            "solver_limit_steps": self.num_solver_limit_steps.clone(),
             "generator": self.generator.get_state(),
             "affordance": self.affordance.clone(), "mpo_robot": self.mpo_robot.clone(),
         }
@@ -492,12 +506,30 @@ class AffordEnv(VecEnv):
         self.episode_return = d["episode_return"].to(self.device).clone()
         self.num_nonfinite_resets = d["nonfinite_resets"].to(self.device).clone()
         self.num_overflow_resets = d["overflow_resets"].to(self.device).clone()
+        self.num_solver_limit_steps = d.get("solver_limit_steps", torch.zeros((), dtype=torch.long)).to(self.device).clone()
         self.generator.set_state(d["generator"])
         self.affordance.copy_(d["affordance"])
         self.mpo_robot.copy_(d["mpo_robot"])
         data = self.solver.mjw_data
         for k, v in d["mjw"].items():
             wp.to_torch(getattr(data, k)).copy_(v)
+
+
+def _overflow_masks() -> tuple[int, int]:
+    """(capacity bits, iteration-limit bits) of SolverMuJoCo's per-world OVERFLOW bitmask.
+
+    Capacity overflows (constraint rows, broad/narrow phase, contact pipeline, nconmax) lose
+    contacts or constraints: such an env is reset and counted. Iteration limits (solver / line
+    search / CCD / EPA) only mean an unconverged step and are counted for the logs.
+    """
+    import mujoco_warp as mjw
+    from newton.solvers import SolverMuJoCo
+
+    T = mjw.OverflowType
+    cap = int(T.NEFC) | int(T.NJMAX_NNZ) | int(T.BROADPHASE) | int(T.NARROWPHASE) | int(T.NVMAX)
+    cap |= int(SolverMuJoCo.OverflowBits.CONTACT_PIPELINE) | int(SolverMuJoCo.OverflowBits.SOLVER_NCONMAX)
+    it = int(T.ITERATIONS) | int(T.LS_ITERATIONS) | int(T.CCD) | int(T.EPA_HORIZON)
+    return cap, it
 
 
 def apply_overrides(cfg: EnvCfg, overrides: dict) -> EnvCfg:
