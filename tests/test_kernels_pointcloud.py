@@ -6,6 +6,7 @@ import pytest
 import torch
 import trimesh
 
+from warp_afford.assets.spec import quat_to_matrix  # float64 NumPy pose algebra
 from warp_afford.kernels import (
     PartMeshes,
     backproject,
@@ -24,15 +25,6 @@ from warp_afford.kernels import (
 # ---------------------------------------------------------------- NumPy twins of the pose algebra
 
 
-def quat_to_matrix(q):
-    x, y, z, w = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def apply_pose(pose, pts):
