@@ -134,6 +134,7 @@ class AffordEnv(VecEnv):
         """float32 [E, 3]: outward front normal of the part in the part frame."""
         self.hand_tip_link7 = torch.tensor(HAND_TIP_IN_LINK7, **f32)
         self.hand_quat_link7 = torch.tensor(HAND_QUAT_IN_LINK7, **f32)
+        self._z_axis = torch.tensor([0.0, 0.0, 1.0], **f32).expand(E, 3)  # built once: no per-step host copy
         self._arts_per_world = self.model.articulation_count // E
         self._shape_role = torch.as_tensor(sc.shape_role, dtype=torch.int32, device=dev)
         self._world_part_body = (
@@ -402,7 +403,7 @@ class AffordEnv(VecEnv):
     def _task_view(self) -> TaskView:
         hand = self.hand_pose_world
         part = self.part_pose_world
-        hand_axis = tmath.quat_rotate(hand[:, 3:7], torch.tensor([0.0, 0.0, 1.0], device=self.device).expand(self.num_envs, 3))
+        hand_axis = tmath.quat_rotate(hand[:, 3:7], self._z_axis)
         return TaskView(
             part_q=self.part_q,
             part_qd=self.part_qd,
