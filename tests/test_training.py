@@ -164,3 +164,26 @@ def test_wall_clock_budget_stops_after_the_iteration_that_passes_it(tmp_path):
     r.max_seconds = 0.0
     r.learn(5)
     assert r.completed_iterations == 1 and (tmp_path / "model_1.pt").exists()
+
+
+def test_scripted_contacts_fill_the_buffer_and_dgt_peaks_at_the_handle():
+    """Physics contacts of a scripted push land in the contact buffer; the DGT peaks near the handle."""
+    from conftest import small_env
+
+    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
+    from warp_afford.scripted import ScriptedPolicy
+
+    env = small_env("close_door", [0, 1], cloud__num_points=512, cloud__num_surface=2048)
+    loop = AffordanceLoop(env, AffordanceCfg(variant="ours", cp_small=True))
+    pol = ScriptedPolicy(env)
+    for _ in range(120):
+        env.step(pol())
+    counts = loop.buffer.counts
+    assert (counts > 0).all(), counts
+    dgt = loop.dgt()
+    assert torch.isfinite(dgt).all() and torch.allclose(dgt.amax(1), torch.ones(2), atol=1e-4)
+    # Points with the highest DGT lie close to the annotated handle (object frame, closed pose).
+    for k in range(2):
+        top = loop.points_obj0[k][dgt[k] > 0.9]
+        d = torch.linalg.norm(top - loop.handle_obj0[k], dim=1)
+        assert d.mean() < 0.12, (k, d.mean())
