@@ -135,6 +135,9 @@ class AffordEnv(VecEnv):
         self.hand_tip_link7 = torch.tensor(HAND_TIP_IN_LINK7, **f32)
         self.hand_quat_link7 = torch.tensor(HAND_QUAT_IN_LINK7, **f32)
         self._z_axis = torch.tensor([0.0, 0.0, 1.0], **f32).expand(E, 3)  # built once: no per-step host copy
+        # Device index tensors (a Python-list index would copy host -> device every step).
+        self._object_bodies = torch.tensor([sc.base_body_local, sc.part_body_local], dtype=torch.long, device=dev)
+        self._finger_bodies = torch.tensor(list(r.finger_bodies), dtype=torch.long, device=dev)
         self._arts_per_world = self.model.articulation_count // E
         self._shape_role = torch.as_tensor(sc.shape_role, dtype=torch.int32, device=dev)
         self._world_part_body = (
@@ -383,7 +386,7 @@ class AffordEnv(VecEnv):
     @property
     def object_poses_world(self) -> torch.Tensor:
         """float32 [E, 2, 7]: poses of the object's base and moving part."""
-        return self._body_q[:, [self.scene.base_body_local, self.scene.part_body_local]]
+        return self._body_q.index_select(1, self._object_bodies)
 
     @property
     def hand_pose_world(self) -> torch.Tensor:
@@ -393,7 +396,7 @@ class AffordEnv(VecEnv):
     @property
     def finger_pose_world(self) -> torch.Tensor:
         """float32 [E, 2, 7]: left and right finger poses."""
-        return self._body_q[:, list(self.scene.robot.finger_bodies)]
+        return self._body_q.index_select(1, self._finger_bodies)
 
     @property
     def hand_tip_world(self) -> torch.Tensor:
