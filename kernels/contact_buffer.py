@@ -10,7 +10,8 @@ keeps the t-th record (0-based) of an object with probability L/(t+1) in a unifo
 All M records of one :meth:`ContactBuffer.insert` go in ONE launch; the per-object ordinal comes
 from an atomic increment of ``num_seen[k]``. Random numbers: record i of the c-th inserted record
 overall uses ``wp.rand_init(seed, (rng_counter + i) mod 2^30)``; ``rng_counter`` advances by M per
-call (host-side integer, saved in ``state_dict``).
+call. It lives on the device (int64 [1]), so an insert captured in a CUDA graph draws fresh slots at
+every replay; it is saved in ``state_dict``.
 
 Determinism: on the CPU threads run in order, so the buffer is a pure function of (seed, sequence of
 inserts). On CUDA, records of the same object in one launch race for their ordinals: which of them
@@ -38,7 +39,7 @@ def _insert_kernel(
     positions: wp.array(dtype=wp.vec3),  # [M] part frame
     valid: wp.array(dtype=wp.bool),  # [M] or None (all valid)
     seed: int,
-    rng_offset: int,
+    rng_counter: wp.array(dtype=wp.int64),  # [1] records inserted before this call (mod 2^30)
     policy: int,
     records: wp.array2d(dtype=wp.vec3),  # [K, L]
     counts: wp.array(dtype=wp.int32),  # [K]
@@ -60,7 +61,7 @@ def _insert_kernel(
         slot = int(t)
         wp.atomic_max(counts, k, slot + 1)
     else:
-        state = wp.rand_init(seed, (rng_offset + i) % 1073741824)
+        state = wp.rand_init(seed, int((rng_counter[0] + wp.int64(i)) % wp.int64(1073741824)))
         if policy == 0:
             slot = wp.randi(state, 0, cap)
         else:
@@ -101,7 +102,12 @@ class ContactBuffer:
         self.positions = torch.zeros((self.num_objects, self.capacity, 3), dtype=torch.float32, device=self.device)
         self.counts = torch.zeros((self.num_objects,), dtype=torch.int32, device=self.device)
         self.num_seen = torch.zeros((self.num_objects,), dtype=torch.int64, device=self.device)
-        self.rng_counter = 0
+        self._rng_counter = torch.zeros((1,), dtype=torch.int64, device=self.device)
+
+    @property
+    def rng_counter(self) -> int:
+        """Records inserted so far, mod 2^30 (reads the device counter: a host sync)."""
+        return int(self._rng_counter[0])
 
     @property
     def records(self) -> torch.Tensor:
@@ -142,7 +148,7 @@ class ContactBuffer:
                 U.to_wp(pos, wp.vec3),
                 None if valid is None else U.to_wp(valid),
                 self.seed,
-                self.rng_counter,
+                U.to_wp(self._rng_counter),
                 _POLICIES[self.policy],
                 U.to_wp(self.positions, wp.vec3),
                 U.to_wp(self.counts),
@@ -150,7 +156,7 @@ class ContactBuffer:
             ],
             self.device,
         )
-        self.rng_counter = (self.rng_counter + M) % _RNG_MOD
+        self._rng_counter.add_(M).remainder_(_RNG_MOD)  # on device: graph-safe
 
     def reset(self, object_ids=None) -> None:
         """Empty the buffers of all objects (or of ``object_ids``); the RNG counter is kept."""
@@ -170,7 +176,7 @@ class ContactBuffer:
             "positions": self.positions.clone(),
             "counts": self.counts.clone(),
             "num_seen": self.num_seen.clone(),
-            "rng_counter": torch.tensor(self.rng_counter, dtype=torch.int64),
+            "rng_counter": self._rng_counter[0].clone(),
             "seed": torch.tensor(self.seed, dtype=torch.int64),
             "capacity": torch.tensor(self.capacity, dtype=torch.int64),
             "policy": torch.tensor(_POLICIES[self.policy], dtype=torch.int64),
@@ -184,7 +190,8 @@ class ContactBuffer:
         self.positions.copy_(pos)
         self.counts.copy_(state["counts"])
         self.num_seen.copy_(state["num_seen"])
-        self.rng_counter = int(state["rng_counter"])
+        self._rng_counter.fill_(state["rng_counter"].to(self.device) if torch.is_tensor(state["rng_counter"])
+                                else int(state["rng_counter"]))
         if "seed" in state:
             self.seed = int(state["seed"])
         if "policy" in state:

@@ -597,6 +597,7 @@ def _stratified_kernel(
     capacity: int,
     num_points: int,
     seed: int,
+    seed_offset: wp.array(dtype=wp.int32),  # [1] or None: added to seed (a device counter: graph-safe)
     out_idx: wp.array2d(dtype=wp.int32),  # [E, N]
     out_mask: wp.array2d(dtype=wp.bool),  # [E, N]
 ):
@@ -610,7 +611,10 @@ def _stratified_kernel(
     if m >= num_points:
         a = int(wp.int64(j) * wp.int64(m) // wp.int64(num_points))
         b = int(wp.int64(j + 1) * wp.int64(m) // wp.int64(num_points))
-        state = wp.rand_init(seed, e * num_points + j)
+        s = seed
+        if seed_offset:
+            s = seed + seed_offset[0]
+        state = wp.rand_init(s, e * num_points + j)
         idx = a + wp.randi(state, 0, b - a)
         ok = True
     elif m > 0:
@@ -621,7 +625,7 @@ def _stratified_kernel(
 
 
 def sample_cloud(points, counts, num_points: int = 2048, method: str = "uniform", seed: int = 0, labels=None,
-                 fps_start: int = 0):
+                 fps_start: int = 0, seed_offset=None):
     """Sample a fixed number of points per env from compacted clouds.
 
     Args:
@@ -631,6 +635,8 @@ def sample_cloud(points, counts, num_points: int = 2048, method: str = "uniform"
         method: ``"uniform"``: stratified uniform selection in storage (pixel) order, seeded by
             ``seed`` (change it per call for fresh samples), distinct indices when the env has at
             least N points; ``"fps"``: farthest point sampling from index ``fps_start``.
+        seed_offset: optional int32 [1] device tensor added to ``seed`` inside the kernel (a step
+            counter that a captured CUDA graph advances itself).
         labels: optional int [E, C] gathered alongside.
 
     Envs with fewer than N valid points are padded by cyclic resampling of their points (mask
@@ -653,7 +659,10 @@ def sample_cloud(points, counts, num_points: int = 2048, method: str = "uniform"
         idx = torch.empty((E, N), dtype=torch.int32, device=dev)
         mask = torch.empty((E, N), dtype=torch.bool, device=dev)
         if E and N:
-            inputs = [U.to_wp(cnt), C, N, int(seed) & 0x7FFFFFFF, U.to_wp(idx), U.to_wp(mask)]
+            off = None
+            if seed_offset is not None:
+                off = U.to_wp(U.int32(seed_offset, "seed_offset", (1,)))
+            inputs = [U.to_wp(cnt), C, N, int(seed) & 0x7FFFFFFF, off, U.to_wp(idx), U.to_wp(mask)]
             U.launch(_stratified_kernel, (E, N), inputs, dev)
     else:
         raise ValueError(f"method must be 'uniform' or 'fps', got {method!r}")
@@ -673,7 +682,7 @@ def sample_cloud(points, counts, num_points: int = 2048, method: str = "uniform"
 
 def raycast_point_cloud(meshes: PartMeshes, object_ids, part_poses_world, camera_poses_world, rays,
                         capacity: int, num_points: int = 2048, method: str = "uniform", seed: int = 0,
-                        frame_pose_world=None, max_dist: float = 10.0):
+                        frame_pose_world=None, max_dist: float = 10.0, seed_offset=None):
     """:func:`raycast_depth_labels` -> :func:`backproject` -> :func:`sample_cloud` in one call.
 
     Returns the :func:`sample_cloud` dict (``points`` [E, N, 3] in ``frame_pose_world`` or world,
@@ -682,6 +691,6 @@ def raycast_point_cloud(meshes: PartMeshes, object_ids, part_poses_world, camera
     """
     depth, lab = raycast_depth_labels(meshes, object_ids, part_poses_world, camera_poses_world, rays, max_dist)
     pts, plab, counts = backproject(depth, lab, rays, camera_poses_world, capacity, frame_pose_world)
-    out = sample_cloud(pts, counts, num_points, method=method, seed=seed, labels=plab)
+    out = sample_cloud(pts, counts, num_points, method=method, seed=seed, labels=plab, seed_offset=seed_offset)
     out["counts"] = counts
     return out

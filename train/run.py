@@ -51,6 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact-source", default="physics", choices=["physics", "proxy"])
     p.add_argument("--num-points", type=int, default=None, help="object points per env (default 2048; CPU 256)")
     p.add_argument("--small-cp", action="store_true", help="narrow Contact Predictor (default on CPU)")
+    p.add_argument("--precision", default=None, choices=["fp32", "tf32", "bf16"],
+                   help="policy PointNet arithmetic on CUDA (default bf16: per-point MLP under bf16 autocast, "
+                        "TF32 matmuls elsewhere); the CPU always runs fp32")
+    p.add_argument("--minibatch-envs", type=int, default=4096,
+                   help="samples per PPO minibatch at most (sets num_mini_batches; bounds GPU memory)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--distributed", action="store_true",
                    help="one process per GPU under torchrun (also detected from WORLD_SIZE > 1)")
@@ -120,11 +125,24 @@ def build(args):
     loop = AffordanceLoop(env, acfg, seed=args.seed)
     torch.manual_seed(args.seed + 7919 * rank)  # decorrelated action noise across ranks
     train_cfg = default_train_cfg(num_steps_per_env=args.steps_per_env, save_interval=args.checkpoint_every)
+    precision = "fp32" if cpu else (args.precision or "bf16")
     if cpu:
         train_cfg["algorithm"]["num_mini_batches"] = 2
+    else:
+        if precision in ("tf32", "bf16"):
+            torch.backends.cuda.matmul.allow_tf32 = True
+            torch.backends.cudnn.allow_tf32 = True
+        for part in ("actor", "critic"):
+            train_cfg[part]["pointnet_cfg"]["precision"] = "bf16" if precision == "bf16" else "fp32"
+        # Minibatches of at most --minibatch-envs samples: the per-point activations of one
+        # minibatch (samples x points x 256 channels x a few layers) must fit the card.
+        samples = num_envs * args.steps_per_env
+        nmb = max(train_cfg["algorithm"]["num_mini_batches"], -(-samples // max(1, args.minibatch_envs)))
+        train_cfg["algorithm"]["num_mini_batches"] = nmb
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
-                contact_source=args.contact_source)
+                contact_source=args.contact_source, precision=precision,
+                num_mini_batches=train_cfg["algorithm"]["num_mini_batches"])
     return env, loop, train_cfg, info
 
 

@@ -47,6 +47,13 @@ class EnvCfg:
     """A joint speed above this [rad/s or m/s] counts as exploded physics: the env is reset."""
     use_cuda_graph: bool = True
     """Capture the physics substeps in a CUDA graph (CUDA devices only)."""
+    step_graph: bool = True
+    """CUDA only: capture the WHOLE step (actions, physics, checks, contacts, hooks, reward, resets,
+    observations) in one CUDA graph, replayed every step; the capture is verified against an eager
+    step from the same state (see ``_capture_step``) and falls back to eager steps, with a warning,
+    if it fails or differs. Removes the per-step host launch overhead (hundreds of small launches)."""
+    step_graph_atol: float = 1.0e-3
+    """Largest |graph - eager| difference of the verification step's outputs that is accepted."""
     cloud: object = None
     """Point-cloud options (``warp_afford.clouds.CloudCfg``); None gives the defaults."""
     contact_source: str = "physics"
@@ -160,7 +167,15 @@ class AffordEnv(VecEnv):
         """Env-steps whose solver hit its (line-search) iteration limit: logged, not a reset."""
         self._world_mask = torch.zeros(E + 1, dtype=torch.bool, device=dev)
         self._world_mask_wp = wp.from_torch(self._world_mask)
+        self._reset_uniform = torch.zeros(E, self.num_actions, **f32)
+        """float32 [E, A]: U(0, 1) draws for the next reset's joint noise (drawn before each step)."""
         self._graph = None
+        self._capturing = False
+        self._step_graph = None
+        self._step_graph_key = None
+        self._step_graph_io = None
+        self.num_step_graph_captures = 0
+        """How many times the whole-step graph was (re)captured (a hook or flag changed)."""
         self._profile = None
         self._succ_window = torch.zeros((), **f32)
         self._done_window = torch.zeros((), **f32)
@@ -183,6 +198,9 @@ class AffordEnv(VecEnv):
         """Callables(env) run after physics, before rewards (e.g. contact-buffer insertion)."""
         self.points_hooks = []
         """Callables(env, points [E, P, 6]) run on every new observation cloud (e.g. per-step CP inference)."""
+        self.graph_state_objects = []
+        """Objects (with state_dict/load_state_dict) that hooks change: snapshotted while a step graph is verified."""
+        self.step_graph_verify_diff = None
 
         self.reset()
 
@@ -190,22 +208,35 @@ class AffordEnv(VecEnv):
     # The data path of one env step.
     # ------------------------------------------------------------------------------------------
     def step(self, actions: torch.Tensor):
+        """One control step of every env: (obs TensorDict, rewards [E], dones int64 [E], extras)."""
+        self._draw_reset_noise()  # outside the graph: the torch generator advances on the host
+        if self._step_graph_enabled():
+            return self._step_graphed(actions)
+        return self._step_impl(actions)
+
+    def _step_impl(self, actions: torch.Tensor):
+        """The step itself. Every persistent tensor is updated in place (a captured CUDA graph reads
+        and writes the same addresses on every replay); nothing here reads host-side state that
+        changes from step to step."""
         cfg = self.cfg
         self._mark("start")
         # 1. actions -> accumulated joint targets (clamped to limits) and finger efforts.
         a = torch.clamp(actions.to(self.device, torch.float32), -1.0, 1.0)
         a = torch.nan_to_num(a, nan=0.0)
-        self.targets = torch.clamp(
+        self.targets.copy_(torch.clamp(
             self.targets + a[:, : self.num_pd] * (cfg.dt * cfg.action_scale),
             self.dof_lower[: self.num_pd], self.dof_upper[: self.num_pd],
-        )
+        ))
         self._target_q[:, : self.num_pd] = self.targets
         self._joint_f[:, self.num_pd : self.num_actions] = a[:, self.num_pd :] * cfg.scene.robot.finger_effort
-        self.prev_actions = a
+        self.prev_actions.copy_(a)
 
-        # 2. physics: substeps of MuJoCo Warp (a CUDA graph on GPU).
+        # 2. physics: substeps of MuJoCo Warp (a CUDA graph on GPU; inside the step graph, captured with it).
         self._mark("actions")
-        self._simulate()
+        if self._capturing:
+            self._substeps()
+        else:
+            self._simulate()
         self._mark("physics")
 
         # 3. detect non-finite or exploded physics and capacity overflow, on device.
@@ -264,6 +295,112 @@ class AffordEnv(VecEnv):
         return obs, rewards, dones.to(torch.long), self.extras
 
     # ------------------------------------------------------------------------------------------
+    # The whole step as one CUDA graph.
+    # ------------------------------------------------------------------------------------------
+    def _draw_reset_noise(self):
+        """U(0, 1) draws for this step's resets (host-side generator: never inside the graph)."""
+        torch.rand(self._reset_uniform.shape, generator=self.generator, device=self.device, out=self._reset_uniform)
+
+    def _step_graph_enabled(self) -> bool:
+        return bool(self.cfg.step_graph) and self.wp_device.is_cuda and self._profile is None
+
+    def _graph_key(self) -> tuple:
+        """What the captured step depends on besides device memory; a change triggers a recapture."""
+        xo = self.extra_obs
+        return (self.use_mpo, id(self.extra_reward), None if xo is None else (xo.data_ptr(), tuple(xo.shape)),
+                tuple(id(h) for h in self.step_hooks), tuple(id(h) for h in self.points_hooks))
+
+    def invalidate_step_graph(self):
+        """Recapture the step graph at the next step (call after changing what a hook does)."""
+        self._step_graph = None
+
+    def _step_graphed(self, actions: torch.Tensor):
+        key = self._graph_key()
+        if self._step_graph is None or self._step_graph_key != key:
+            return self._capture_step(actions, key)
+        self._step_graph_io["actions"].copy_(actions)
+        self._step_graph.replay()
+        return self._detach_outputs(self._step_graph_io["out"])
+
+    def _detach_outputs(self, out):
+        """Copies of a step's outputs (the graph overwrites its own outputs at the next replay, and rsl-rl
+        keeps the observations of step t until after step t+1)."""
+        obs, rewards, dones, extras = out
+        ex = {k: (v.clone() if torch.is_tensor(v) and k != "object_id" else v) for k, v in extras.items() if k != "log"}
+        ex["log"] = {k: v.clone() for k, v in extras["log"].items()}
+        self.extras = ex
+        return obs.clone(), rewards.clone(), dones.clone(), ex
+
+    def _snapshot(self) -> list:
+        return [self.state_dict()] + [o.state_dict() for o in self.graph_state_objects]
+
+    def _restore(self, snap: list):
+        self.load_state_dict(snap[0])
+        for o, d in zip(self.graph_state_objects, snap[1:]):
+            o.load_state_dict(d)
+
+    def _capture_step(self, actions: torch.Tensor, key: tuple):
+        """Capture ``_step_impl`` in a CUDA graph and verify it against an eager step.
+
+        From one snapshot of the state (env + ``graph_state_objects``): an eager step gives the
+        reference outputs (and loads every module on the device); the state is restored; the step
+        is captured (torch drives the capture, Warp and Newton launch into it through an external
+        Warp capture, so MuJoCo Warp's conditional solver loops become graph nodes) and replayed
+        once. Outputs within ``step_graph_atol`` of the eager ones (and equal dones) enable the graph;
+        otherwise, or if the capture fails, a warning is printed and the env steps eagerly (same
+        results, only slower).
+        """
+        import warnings
+
+        from .kernels import _util as U
+
+        dev = self.device
+        a_static = torch.zeros(actions.shape, dtype=torch.float32, device=dev)
+        a_static.copy_(actions)
+        snap = self._snapshot()
+        ref = self._detach_outputs(self._step_impl(a_static))
+        self._restore(snap)
+        graph = torch.cuda.CUDAGraph()
+        stream = torch.cuda.Stream(device=dev)
+        stream.wait_stream(torch.cuda.current_stream(dev))
+        wps = wp.stream_from_torch(stream)
+        U._STREAMS[(stream.device.index, stream.cuda_stream)] = wps  # one warp Stream for the capture stream
+        self._capturing = True
+        try:
+            with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
+                wp.capture_begin(stream=wps, external=True)
+                try:
+                    with wp.ScopedStream(wps, sync_enter=False, sync_exit=False):
+                        out = self._step_impl(a_static)
+                finally:
+                    wp.capture_end(stream=wps)
+        except Exception as exc:  # nothing executed during the capture: the state is still the snapshot
+            self._capturing = False
+            warnings.warn(f"CUDA graph capture of the env step failed ({exc!r}); stepping eagerly "
+                          "(same results, slower; pass step_graph=False to silence)", stacklevel=3)
+            self.cfg.step_graph = False
+            self._restore(snap)
+            return self._step_impl(actions)
+        self._capturing = False
+        graph.replay()
+        res = self._detach_outputs(out)
+        diff = max(float((res[0][k] - ref[0][k]).abs().max()) for k in ref[0].keys())
+        diff = max(diff, float((res[1] - ref[1]).abs().max()))
+        same_dones = bool(torch.equal(res[2], ref[2]))
+        if not (diff <= self.cfg.step_graph_atol and same_dones):
+            warnings.warn(f"The captured env step differs from the eager one (max |diff| {diff:.3g}, dones equal: "
+                          f"{same_dones}); stepping eagerly (pass step_graph=False to silence)", stacklevel=3)
+            self.cfg.step_graph = False
+            self._restore(snap)
+            return self._step_impl(actions)
+        self._step_graph, self._step_graph_key = graph, key
+        self._step_graph_io = {"actions": a_static, "out": out}
+        self.num_step_graph_captures += 1
+        self.step_graph_verify_diff = diff
+        """Largest |graph - eager| output difference seen at the last capture."""
+        return res
+
+    # ------------------------------------------------------------------------------------------
     def enable_profile(self, on: bool = True):
         """Time the stages of step() (CUDA events on GPU: no host sync until ``profile_report``)."""
         self._profile = [] if on else None
@@ -312,13 +449,13 @@ class AffordEnv(VecEnv):
         self._done_window.zero_()
 
     # ------------------------------------------------------------------------------------------
-    def _simulate(self):
+    def _substeps(self):
         dt = self.cfg.dt / self.cfg.substeps
+        for obs in self._observables:
+            self.solver.step(self.state, self.state, self.control, self.contacts, dt, observables=obs)
 
-        def substeps():
-            for obs in self._observables:
-                self.solver.step(self.state, self.state, self.control, self.contacts, dt, observables=obs)
-
+    def _simulate(self):
+        substeps = self._substeps
         if self.wp_device.is_cuda and self.cfg.use_cuda_graph:
             if self._graph is None:
                 substeps()  # this step runs eagerly (and loads the modules); the capture only records
@@ -424,7 +561,7 @@ class AffordEnv(VecEnv):
         """Reset the envs in ``mask`` (bool [E]) to their start state, on device."""
         E = self.num_envs
         m = mask[:, None]
-        noise = (torch.rand(E, self.num_actions, generator=self.generator, device=self.device) * 2 - 1) * self.cfg.reset_noise
+        noise = (self._reset_uniform * 2 - 1) * self.cfg.reset_noise  # drawn by _draw_reset_noise
         off = 2 if self.cfg.scene.robot.slider_base else 0
         noise[:, :off] = 0.0
         noise[:, self.num_pd :] = 0.0
@@ -435,14 +572,14 @@ class AffordEnv(VecEnv):
         self._q.copy_(torch.where(m, new_q, self._q))
         self._qd.copy_(torch.where(m, torch.zeros_like(self._qd), self._qd))
         # Targets reset with the episode (the public RLAfford code forgets to).
-        self.targets = torch.where(m, q_robot[:, : self.num_pd], self.targets)
+        self.targets.copy_(torch.where(m, q_robot[:, : self.num_pd], self.targets))
         self._target_q[:, : self.num_pd] = self.targets
         self._target_q[:, self.scene.part_dof_local] = self.part_q_start
         self._joint_f.copy_(torch.where(m, torch.zeros_like(self._joint_f), self._joint_f))
-        self.prev_actions = torch.where(m, torch.zeros_like(self.prev_actions), self.prev_actions)
-        self.episode_length_buf = torch.where(mask, torch.zeros_like(self.episode_length_buf), self.episode_length_buf)
+        self.prev_actions.masked_fill_(m, 0.0)
+        self.episode_length_buf.masked_fill_(mask, 0)
         self.success_any &= ~mask
-        self.episode_return = torch.where(mask, torch.zeros_like(self.episode_return), self.episode_return)
+        self.episode_return.masked_fill_(mask, 0.0)
         # Clear MuJoCo's warm start etc. of those worlds, and refresh body poses by FK.
         self._world_mask[:E] = mask
         self.solver.reset(self.state, world_mask=self._world_mask_wp, flags=0)
@@ -453,6 +590,7 @@ class AffordEnv(VecEnv):
 
     def reset(self):
         """Reset every env; returns the observations."""
+        self._draw_reset_noise()
         self._reset_envs(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
         return self.get_observations()
 
@@ -491,7 +629,10 @@ class AffordEnv(VecEnv):
             "solver_limit_steps": self.num_solver_limit_steps.clone(),
             "generator": self.generator.get_state(),
             "affordance": self.affordance.clone(), "mpo_robot": self.mpo_robot.clone(),
+            "log_window": torch.stack([self._succ_window, self._done_window]).clone(),
         }
+        if self.clouds.raycast is not None:
+            d["cloud_step"] = self.clouds.raycast.step.clone()
         data = self.solver.mjw_data
         d["mjw"] = {k: wp.to_torch(getattr(data, k)).clone() for k in ("qacc_warmstart", "act", "qfrc_applied")}
         return d
@@ -503,15 +644,21 @@ class AffordEnv(VecEnv):
                 raise ValueError(f"checkpoint env state {name} has shape {tuple(d[name].shape)}, this env {tuple(dst.shape)}: "
                                  "resume with the same task, objects and num_envs")
             dst.copy_(d[name])
-        self.targets = d["targets"].to(self.device).clone()
-        self.prev_actions = d["prev_actions"].to(self.device).clone()
-        self.episode_length_buf = d["episode_length_buf"].to(self.device).clone()
-        self.success_any = d["success_any"].to(self.device).clone()
-        self.episode_return = d["episode_return"].to(self.device).clone()
-        self.num_nonfinite_resets = d["nonfinite_resets"].to(self.device).clone()
-        self.num_overflow_resets = d["overflow_resets"].to(self.device).clone()
-        self.num_solver_limit_steps = d.get("solver_limit_steps", torch.zeros((), dtype=torch.long)).to(self.device).clone()
+        # In place: a captured step graph keeps reading these addresses.
+        self.targets.copy_(d["targets"])
+        self.prev_actions.copy_(d["prev_actions"])
+        self.episode_length_buf.copy_(d["episode_length_buf"])
+        self.success_any.copy_(d["success_any"])
+        self.episode_return.copy_(d["episode_return"])
+        self.num_nonfinite_resets.copy_(d["nonfinite_resets"])
+        self.num_overflow_resets.copy_(d["overflow_resets"])
+        self.num_solver_limit_steps.copy_(d.get("solver_limit_steps", torch.zeros((), dtype=torch.long)))
         self.generator.set_state(d["generator"])
+        if "log_window" in d:
+            self._succ_window.copy_(d["log_window"][0])
+            self._done_window.copy_(d["log_window"][1])
+        if "cloud_step" in d and self.clouds.raycast is not None:
+            self.clouds.raycast.step.copy_(d["cloud_step"])
         self.affordance.copy_(d["affordance"])
         self.mpo_robot.copy_(d["mpo_robot"])
         data = self.solver.mjw_data

@@ -44,7 +44,8 @@ class RaycastClouds:
         self.camera_poses_world = cams[env.object_id].contiguous()
         """float32 [E, V, 7]: camera -> world of every env's cameras."""
         self.capacity = len(cfg.views) * W * H
-        self.step = 0
+        self.step = torch.zeros((1,), dtype=torch.int32, device=dev)
+        """int32 [1]: clouds computed so far (on device, advanced in place: the step graph replays it)."""
 
     def compute(self, env):
         """(points float32 [E, N, 3] robot frame, is_part bool [E, N], valid bool [E, N])."""
@@ -53,7 +54,7 @@ class RaycastClouds:
         out = raycast_point_cloud(
             self.meshes, env.object_id32, env.object_poses_world, self.camera_poses_world, self.rays,
             capacity=self.capacity, num_points=self.cfg.num_points, method="uniform",
-            seed=self.cfg.seed * 1000003 + self.step, frame_pose_world=env.mount_pose_world,
+            seed=(self.cfg.seed * 1000003) & 0x3FFFFFFF, seed_offset=self.step, frame_pose_world=env.mount_pose_world,
         )
-        self.step += 1
+        self.step.add_(1).remainder_(1 << 30)
         return out["points"], out["labels"] == 2, out["mask"]

@@ -16,7 +16,6 @@ import time
 import numpy as np
 import torch
 from rsl_rl.runners import OnPolicyRunner
-from rsl_rl.utils import check_nan
 
 
 def _rng_state(device: torch.device) -> dict:
@@ -51,6 +50,12 @@ def _to_device(x, device):
     if isinstance(x, dict):
         return {k: _to_device(v, device) for k, v in x.items()}
     return x
+
+
+def _nan_flags(obs, rewards: torch.Tensor, flags: torch.Tensor | None) -> torch.Tensor:
+    """bool [G + 1]: OR-accumulated 'has NaN' of every observation group and the rewards (device only)."""
+    f = torch.stack([torch.isnan(t).any() for t in obs.values()] + [torch.isnan(rewards).any()])
+    return f if flags is None else flags | f
 
 
 def atomic_save(obj, path: str):
@@ -149,16 +154,22 @@ class AffordRunner(OnPolicyRunner):
             if hasattr(env, "reset_log_window"):
                 env.reset_log_window()
             with torch.inference_mode():
+                nan_seen = None
                 for _ in range(cfg["num_steps_per_env"]):
                     actions = self.alg.act(obs)
                     obs, rewards, dones, extras = env.step(actions.to(env.device))
                     if cfg.get("check_for_nan", True):
-                        check_nan(obs, rewards, dones)
+                        nan_seen = _nan_flags(obs, rewards, nan_seen)  # on device: no per-step host sync
                     if self.loop is not None:
                         self.loop.on_episode_end(dones, extras["success"])
                     obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
                     self.alg.process_env_step(obs, rewards, dones, extras)
-                    self.logger.process_env_step(rewards, dones, extras, None)
+                    self._episode_stats_step(rewards, dones, extras)
+                if nan_seen is not None and bool(nan_seen.any()):  # one sync per iteration
+                    bad = [k for k, f in zip([*obs.keys(), "rewards"], nan_seen.tolist()) if f]
+                    raise ValueError(f"NaN in the env outputs {bad} during iteration {it}: a bug in the env's step() "
+                                     "(non-finite physics is reset on device and never reaches PPO)")
+                self._episode_stats_flush()
                 collect_time = time.time() - t0
                 t1 = time.time()
                 self.alg.compute_returns(obs)
@@ -196,6 +207,38 @@ class AffordRunner(OnPolicyRunner):
             self.logger.stop_logging_writer()
 
     # ------------------------------------------------------------------------------------------
+    def _episode_stats_step(self, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
+        """rsl-rl's Logger.process_env_step without its per-step host sync (``nonzero`` + ``.cpu()``):
+        the returns and lengths of finished episodes are kept on device and handed to the logger's
+        buffers once per iteration by ``_episode_stats_flush``."""
+        lg = self.logger
+        if lg.writer is None:
+            return
+        if "episode" in extras:
+            lg.ep_extras.append(extras["episode"])
+        elif "log" in extras:
+            lg.ep_extras.append(extras["log"])
+        lg.cur_reward_sum += rewards
+        lg.cur_episode_length += 1
+        d = dones > 0
+        pending = getattr(self, "_ep_pending", None)
+        if pending is None:
+            pending = self._ep_pending = []
+        pending.append(torch.stack([d.float(), lg.cur_reward_sum.clone(), lg.cur_episode_length.clone()]))
+        lg.cur_reward_sum.masked_fill_(d, 0.0)
+        lg.cur_episode_length.masked_fill_(d, 0.0)
+
+    def _episode_stats_flush(self) -> None:
+        pending = getattr(self, "_ep_pending", None)
+        if not pending:
+            return
+        rec = torch.stack(pending).cpu()  # [T, 3, E]: one transfer per iteration
+        self._ep_pending = []
+        for t in range(rec.shape[0]):
+            done = rec[t, 0] > 0
+            self.logger.rewbuffer.extend(rec[t, 1][done].tolist())
+            self.logger.lenbuffer.extend(rec[t, 2][done].tolist())
+
     def _rank_state(self) -> dict:
         """What differs per process: env state, contact buffers / CP state, RNG."""
         return {

@@ -118,6 +118,7 @@ class AffordanceLoop:
         if c.uses_mpr:
             env.extra_reward = self.mpr
         env.step_hooks.append(self.on_step)
+        env.graph_state_objects.append(self.buffer)  # the step graph's verification restores it
         self.per_step_inference = c.uses_affordance and env.clouds.raycast is not None
         """Ray-cast clouds change every step: the CP then scores each env's current cloud per step."""
         if self.per_step_inference:
@@ -217,6 +218,7 @@ class AffordanceLoop:
     def freeze(self):
         """Stop buffer inserts and CP updates (two-stage variant, second stage)."""
         self.frozen = True
+        self.env.invalidate_step_graph()  # on_step's branch changed: recapture
 
     # ---------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
@@ -236,6 +238,8 @@ class AffordanceLoop:
         self.success_rate = d["success_rate"].to(self.env.device)
         self._ep_success = d["ep_success"].to(self.env.device)
         self._ep_count = d["ep_count"].to(self.env.device)
+        if bool(d["frozen"]) != self.frozen:
+            self.env.invalidate_step_graph()
         self.frozen = bool(d["frozen"])
         if self.trainer is not None:
             self.predictor.load_state_dict(d["predictor"])

@@ -35,7 +35,7 @@ from tensordict import TensorDict
 from rsl_rl.models import MLPModel
 from rsl_rl.modules import HiddenState
 
-from .pointnet import PointNetEncoder
+from .pointnet import PlainPointNetEncoder, PointNetEncoder
 
 __all__ = ["PointNetModel", "default_train_cfg", "export_policy", "DEFAULT_POINTNET_CFG"]
 
@@ -115,6 +115,8 @@ class PointNetModel(MLPModel):
 
         self.shares_encoders = shared
         if shared:
+            for e in encoders.values():
+                e.reuse_last = True  # actor then critic on the same observations: encode once
             # A plain list keeps the modules out of self._modules (see module docstring).
             self._shared_encoders = [encoders]
         else:
@@ -192,7 +194,7 @@ class _ExportBase(nn.Module):
         super().__init__()
         self.has_1d = bool(model.obs_groups)
         self.obs_normalizer = copy.deepcopy(model.obs_normalizer)
-        self.encoders = nn.ModuleList([copy.deepcopy(model.cnns[g]) for g in model.obs_groups_pc])
+        self.encoders = nn.ModuleList([PlainPointNetEncoder(copy.deepcopy(model.cnns[g])) for g in model.obs_groups_pc])
         self.mlp = copy.deepcopy(model.mlp)
         if model.distribution is not None:
             self.deterministic_output = model.distribution.as_deterministic_output_module()

@@ -16,12 +16,13 @@ Input ``[B, P, C]`` -> output ``[B, output_dim]``; invariant to the order of the
 
 from __future__ import annotations
 
+import weakref
 from typing import Sequence
 
 import torch
 import torch.nn as nn
 
-__all__ = ["PointNetEncoder"]
+__all__ = ["PointNetEncoder", "PlainPointNetEncoder"]
 
 
 def _activation(name: str) -> nn.Module:
@@ -59,6 +60,14 @@ class PointNetEncoder(nn.Module):
         output_dim: feature size (reference 128).
         activation: activation of every layer (also after the last one).
         subtract_mean_coords: centre xyz (channels 0..2) and append the mean as 3 extra channels.
+        precision: ``"fp32"`` or ``"bf16"`` (the per-point MLP and pooling under bf16 autocast on CUDA;
+            the output is float32; on the CPU the encoder always runs in float32).
+
+    Attributes:
+        reuse_last: set by models that share this encoder (actor and critic): a call with the very
+            tensor object of the previous call, the same grad mode and unchanged weights returns the
+            previous output instead of recomputing it (rsl-rl evaluates actor then critic on the same
+            observations, in acting and in the update). One-shot: the second call consumes it.
     """
 
     output_channels = None  # flat output, mirrors rsl-rl's CNN attribute
@@ -72,8 +81,14 @@ class PointNetEncoder(nn.Module):
         output_dim: int = 128,
         activation: str = "relu",
         subtract_mean_coords: bool = True,
+        precision: str = "fp32",
     ) -> None:
         super().__init__()
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        self.precision = precision
+        self.reuse_last = False
+        self._last = None
         if not point_dims:
             raise ValueError("point_dims must not be empty")
         last = int(point_dims[-1])
@@ -90,11 +105,54 @@ class PointNetEncoder(nn.Module):
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """``[B, P, C] -> [B, output_dim]``."""
+        if not self.reuse_last:
+            return self._encode(points)
+        key = (torch.is_grad_enabled(), torch.is_inference_mode_enabled(), self.training,
+               tuple(p._version for p in self.parameters()))
+        last, self._last = self._last, None
+        if last is not None and last[0]() is points and last[1] == key:
+            return last[2]
+        out = self._encode(points)
+        self._last = (weakref.ref(points), key, out)
+        return out
+
+    def _encode(self, points: torch.Tensor) -> torch.Tensor:
+        if self.precision == "bf16" and points.is_cuda:
+            with torch.autocast("cuda", dtype=torch.bfloat16):
+                pooled = self._pooled(points)
+            return self.global_mlp(pooled.float())
+        return self.global_mlp(self._pooled(points))
+
+    def _pooled(self, points: torch.Tensor) -> torch.Tensor:
+        return PlainPointNetEncoder.pooled(self, points)
+
+    def __getstate__(self):  # copies and pickles never carry the reused output
+        state = self.__dict__.copy()
+        state["_last"] = None
+        return state
+
+
+class PlainPointNetEncoder(nn.Module):
+    """The float32 forward of a :class:`PointNetEncoder` (same weights, shared), with no output reuse
+    and no autocast: what TorchScript and ONNX export."""
+
+    def __init__(self, enc: PointNetEncoder) -> None:
+        super().__init__()
+        self.point_mlp = enc.point_mlp
+        self.global_mlp = enc.global_mlp
+        self.subtract_mean_coords = enc.subtract_mean_coords
+        self.max_channels = enc.max_channels
+        self.output_dim = enc.output_dim
+
+    def pooled(self, points: torch.Tensor) -> torch.Tensor:
+        """``[B, P, C] -> [B, point_dims[-1]]``: per-point MLP, then max-pool / mean-pool halves."""
         if self.subtract_mean_coords:
             xyz = points[..., :3]
             mean = xyz.mean(dim=-2, keepdim=True)
             points = torch.cat([xyz - mean, points[..., 3:], mean.expand_as(xyz)], dim=-1)
         feat = self.point_mlp(points)  # [B, P, D]
         k = self.max_channels
-        pooled = torch.cat([feat[..., :k].amax(dim=-2), feat[..., k:].mean(dim=-2)], dim=-1)
-        return self.global_mlp(pooled)
+        return torch.cat([feat[..., :k].amax(dim=-2), feat[..., k:].mean(dim=-2)], dim=-1)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        return self.global_mlp(self.pooled(points))
