@@ -161,16 +161,29 @@ def test_contact_capacity_overflow_is_counted_not_silent():
     assert int(env.num_overflow_resets) > 0
 
 
-def test_step_makes_no_host_round_trip(monkeypatch, door_env):
-    env = door_env
-    env.step(torch.zeros(4, 11))  # warm
+def _env_with_loop(mode):
+    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
+
+    env = small_env("pull_drawer", [0], replicas=2, cloud__mode=mode, cloud__raycast_resolution=24)
+    AffordanceLoop(env, AffordanceCfg(variant="ours", cp_small=True))
+    return env
+
+
+@pytest.mark.parametrize("which", ["plain", "ours_presampled", "ours_raycast"])
+def test_step_makes_no_host_round_trip(monkeypatch, door_env, which):
+    """Also with the affordance loop's hooks (buffer insert, MPO, MPR; per-step CP in ray-cast mode)."""
+    env = door_env if which == "plain" else _env_with_loop(which.split("_")[1])
+    env.step(torch.zeros(env.num_envs, env.num_actions))  # warm
 
     def boom(*a, **k):
         raise AssertionError("host round trip inside step()")
 
-    for name in ("item", "cpu", "numpy", "tolist"):
+    # Also every implicit device -> host read (bool/int/float of a tensor, nonzero): on a GPU each
+    # is a sync, and inside a captured step graph an error.
+    for name in ("item", "cpu", "numpy", "tolist", "__bool__", "__int__", "__float__", "__index__", "nonzero"):
         monkeypatch.setattr(torch.Tensor, name, boom)
-    env.step(torch.zeros(4, 11))
+    monkeypatch.setattr(torch, "nonzero", boom)
+    env.step(torch.zeros(env.num_envs, env.num_actions))
 
 
 # --- bad input ----------------------------------------------------------------------------------
@@ -271,3 +284,42 @@ def test_solver_iteration_limits_are_counted_not_reset(monkeypatch):
     _, _, dones, _ = env.step(torch.zeros(2, 11))
     assert dones.tolist() == [0, 1]
     assert int(env.num_solver_limit_steps) == 1 and int(env.num_overflow_resets) == 1
+
+
+def test_step_updates_state_in_place(door_env):
+    """What a captured CUDA graph of the step needs: every persistent tensor keeps its storage
+    through step(), resets and load_state_dict() (a graph replays reads and writes of fixed addresses)."""
+    env = door_env
+    names = ("targets", "prev_actions", "episode_length_buf", "success_any", "episode_return",
+             "num_nonfinite_resets", "num_overflow_resets", "num_solver_limit_steps", "affordance", "mpo_robot",
+             "_reset_uniform", "_succ_window", "_done_window")
+    ptr = {n: getattr(env, n).data_ptr() for n in names}
+    snap = env.state_dict()
+    g = torch.Generator().manual_seed(3)
+    for _ in range(3):
+        env.step(torch.rand(env.num_envs, env.num_actions, generator=g) * 2 - 1)
+    env._reset_envs(torch.tensor([True, False, True, False]))
+    env.load_state_dict(snap)
+    assert {n: getattr(env, n).data_ptr() for n in names} == ptr
+
+
+def test_step_outputs_do_not_alias_the_next_step(door_env):
+    """rsl-rl stores the observations of step t after calling step t+1: they must not change."""
+    env = door_env
+    obs, rew, dones, extras = env.step(torch.ones(env.num_envs, env.num_actions))
+    keep = obs.clone(), rew.clone(), extras["success"].clone()
+    env.step(-torch.ones(env.num_envs, env.num_actions))
+    assert torch.equal(obs["points"], keep[0]["points"]) and torch.equal(obs["policy"], keep[0]["policy"])
+    assert torch.equal(rew, keep[1]) and torch.equal(extras["success"], keep[2])
+
+
+def test_reset_noise_is_drawn_once_per_step_and_restored_with_the_state(door_env):
+    env = door_env
+    snap = env.state_dict()
+    env.step(torch.zeros(env.num_envs, env.num_actions))
+    u1 = env._reset_uniform.clone()
+    env.load_state_dict(snap)
+    env.step(torch.zeros(env.num_envs, env.num_actions))
+    assert torch.equal(env._reset_uniform, u1)  # generator state travels with the env state
+    env.step(torch.zeros(env.num_envs, env.num_actions))
+    assert not torch.equal(env._reset_uniform, u1)

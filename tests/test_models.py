@@ -267,3 +267,66 @@ def test_export_onnx_matches(tmp_path):
     out = ReferenceEvaluator(path).run(None, {"obs": obs_1d.numpy(), "points": points[0].numpy()})[0]
     with torch.no_grad():
         assert torch.allclose(torch.from_numpy(out), policy(obs), atol=1e-5)
+
+
+def test_shared_encoder_encodes_once_for_actor_then_critic_and_never_reuses_stale_output():
+    from warp_afford.models.pointnet import PointNetEncoder as Enc
+
+    enc = Enc(C)
+    enc.reuse_last = True
+    calls = []
+    orig = enc._encode
+    enc._encode = lambda p: (calls.append(1), orig(p))[1]
+    x = torch.randn(3, 20, C)
+    y1 = enc(x)
+    y2 = enc(x)  # the critic's call on the very same tensor: reused
+    assert len(calls) == 1 and y2 is y1
+    enc(x)  # one-shot: a third call recomputes
+    assert len(calls) == 2
+    enc(x.clone())  # another tensor object with the same values: recomputed
+    enc(x)
+    assert len(calls) == 4
+    with torch.no_grad():
+        enc.point_mlp[0].weight.add_(1.0)  # an optimiser step bumps the weights' version
+    y3 = enc(x)
+    assert len(calls) == 5 and not torch.allclose(y3, y1)
+    with torch.no_grad():  # a different grad mode never reuses
+        enc(x)
+    assert len(calls) == 6
+    # Gradients through the reused output equal those of two separate encodings.
+    ref = Enc(C)
+    ref.load_state_dict(enc.state_dict())
+    enc._last = None
+    x = torch.randn(3, 20, C)
+    (enc(x).sum() + 2.0 * enc(x).square().sum()).backward()
+    (ref(x).sum() + 2.0 * ref(x).square().sum()).backward()
+    for a, b in zip(enc.parameters(), ref.parameters()):
+        torch.testing.assert_close(a.grad, b.grad)
+
+
+def test_shared_encoder_model_pair_matches_unshared_outputs():
+    actor = _actor()
+    assert not actor.cnns["points"].reuse_last
+    torch.manual_seed(1)
+    critic = PointNetModel(_obs(), _groups(), "critic", 1, hidden_dims=[512, 512, 64], cnns=actor.cnns)
+    assert actor.cnns["points"].reuse_last  # set by the model that shares it
+    obs = _obs()
+    a1, v1 = actor(obs), critic(obs)
+    enc = actor.cnns["points"]
+    enc.reuse_last = False
+    a2, v2 = actor(obs), critic(obs)
+    torch.testing.assert_close(a1, a2)
+    torch.testing.assert_close(v1, v2)
+
+
+def test_encoder_precision_option():
+    with pytest.raises(ValueError, match="precision"):
+        PointNetEncoder(C, precision="fp16")
+    enc = PointNetEncoder(C, precision="bf16")  # CPU inputs: float32 path
+    x = torch.randn(2, 10, C)
+    assert enc(x).dtype == torch.float32
+    import copy
+
+    enc.reuse_last = True
+    enc(x.requires_grad_())
+    copy.deepcopy(enc)  # the kept output (a non-leaf tensor) never travels with copies

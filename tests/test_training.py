@@ -187,3 +187,44 @@ def test_scripted_contacts_fill_the_buffer_and_dgt_peaks_at_the_handle():
         top = loop.points_obj0[k][dgt[k] > 0.9]
         d = torch.linalg.norm(top - loop.handle_obj0[k], dim=1)
         assert d.mean() < 0.12, (k, d.mean())
+
+
+def test_nan_in_env_outputs_raises_at_the_end_of_the_iteration(tmp_path):
+    runner = make_runner(tmp_path, "--variant", "rl")
+    env = runner.env
+    real_step = env.step
+    calls = []
+
+    def nan_step(actions):
+        obs, rew, dones, extras = real_step(actions)
+        calls.append(1)
+        if len(calls) == 2:
+            rew = rew.clone()
+            rew[0] = float("nan")
+        return obs, rew, dones, extras
+
+    env.step = nan_step
+    with pytest.raises(ValueError, match=r"NaN in the env outputs \['rewards'\]"):
+        runner.learn(1)
+
+
+def test_episode_stats_reach_the_logger_without_per_step_syncs(tmp_path):
+    runner = make_runner(tmp_path, "--variant", "rl", "--steps-per-env", "6")
+    runner.env.max_episode_length = 5  # episodes end inside the first iteration
+    runner.learn(1)
+    lens = list(runner.logger.lenbuffer)
+    assert lens and all(n == 5.0 for n in lens) and len(lens) == runner.env.num_envs
+    assert len(runner.logger.rewbuffer) == runner.env.num_envs
+
+
+def test_profile_writes_stage_times(tmp_path):
+    import json
+
+    runner = make_runner(tmp_path, "--variant", "ours")
+    runner.profile = True
+    runner.learn(2)
+    perf = json.load(open(os.path.join(str(tmp_path), "perf.json")))
+    ms = perf["ms_per_iteration"]
+    assert perf["iterations_timed"] == 1 and perf["env_steps_per_s"] > 0
+    assert set(ms) == {"act", "env_step", "storage", "returns", "ppo_update", "cp_update"}
+    assert all(v >= 0 for v in ms.values())

@@ -5,10 +5,12 @@
 Measures, in one process and one scene:
 - ``env_sps``: env steps/s of ``AffordEnv.step`` with a random policy (clouds, rewards, resets, obs),
 - ``physics_sps``: env steps/s of the bare Newton/MuJoCo Warp substeps alone (same CUDA graph),
-- ``ratio`` = physics_sps / env_sps (goal <= 1.2 for the task env; the cloud mode is reported),
+- ``ratio`` = physics_sps / env_sps (goal <= 1.2 for the task env; the cloud mode is reported); on
+  CUDA the env step runs as one CUDA graph (``step_graph``: whether its verified capture is in use)
+  and ``eager_ratio`` is the same step launched op by op,
 - scene build time (Newton model + SolverMuJoCo, and the whole make_env),
 - GPU memory in use on the device after the build (``torch.cuda.mem_get_info``: includes Warp's pool),
-- a per-stage profile of the env step (CUDA events: actions, physics, checks+contacts, hooks,
+- a per-stage profile of the eager env step (CUDA events: actions, physics, checks+contacts, hooks,
   reward+resets, observations).
 ``--distinct N`` uses N procedural objects (``generate_set``) instead of the shipped set, e.g.
 ``--distinct 1024 --num-envs 4096`` for the memory test at 1024 distinct objects x 4 replicas.
@@ -92,7 +94,12 @@ def main(argv=None):
         return time.perf_counter() - t
 
     t_phys = timed(run_physics, args.steps)
-    t_env = timed(run_env, args.steps)
+    t_env = timed(run_env, args.steps)  # on CUDA: the whole step as one verified CUDA graph
+    graph_active = env._step_graph is not None and bool(env.cfg.step_graph)
+    t_eager = None
+    if cuda:
+        env.cfg.step_graph = False  # the same step, launched op by op
+        t_eager = timed(run_env, args.steps)
     env.enable_profile()
     run_env(min(args.steps, 50))
     profile = env.profile_report()
@@ -102,7 +109,10 @@ def main(argv=None):
         num_envs=E, objects=k, replicas=n, cloud_mode=args.cloud_mode, steps=args.steps,
         build_s=t_build, gpu_mem_gib=mem_used,
         env_sps=E * args.steps / t_env, physics_sps=E * args.steps / t_phys,
-        ratio=t_env / t_phys, profile_ms_per_step=profile,
+        ratio=t_env / t_phys, step_graph=graph_active, step_graph_verify_diff=env.step_graph_verify_diff,
+        eager_env_sps=None if t_eager is None else E * args.steps / t_eager,
+        eager_ratio=None if t_eager is None else t_eager / t_phys,
+        profile_ms_per_step=profile,
         nonfinite_resets=int(env.num_nonfinite_resets), overflow_resets=int(env.num_overflow_resets),
         warp=wp.__version__, torch=torch.__version__,
     )

@@ -1,31 +1,54 @@
 #!/usr/bin/env bash
 # GPU evidence in stages that each fit one 10-minute device call (see docs/results/README.md).
-#   bash train/gpu_evidence.sh bench   OUT_DIR   # env vs physics at 1024/4096/16384, memory, kernels
-#   bash train/gpu_evidence.sh train   OUT_DIR VARIANT MINUTES [TASK] [SEED]   # e.g. ours 8
+#   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 1k/4k/16k envs, 1024 objects, ray cast, kernels
+#   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs
+#   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
 # Figures land in OUT_DIR as JSON lines / logs; the card is recorded in every bench row.
 set -u
 stage=$1; out=$2; shift 2
 mkdir -p "$out"
+export PYTHONUNBUFFERED=1
 case "$stage" in
   bench)
-    nvidia-smi --query-gpu=name,memory.total --format=csv > "$out/gpu.txt" 2>&1
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
     for n in 1024 4096 16384; do
-      timeout 150 python train/bench_env.py --task pull_drawer --num-envs $n --steps 100 --out "$out/bench_env.jsonl" \
-        > "$out/bench_env_$n.log" 2>&1
+      timeout 170 python train/bench_env.py --task pull_drawer --num-envs $n --steps 100 --out "$out/bench_env.jsonl" \
+        > "$out/bench_env_$n.log" 2>&1 || echo "bench_env $n failed: $?" >> "$out/failures.txt"
     done
-    timeout 120 python train/bench_env.py --task open_door --distinct 1024 --num-envs 4096 --steps 20 \
-      --out "$out/bench_env.jsonl" > "$out/bench_mem.log" 2>&1
-    timeout 90 python train/bench_kernels.py --out "$out/bench_kernels.json" > "$out/bench_kernels.log" 2>&1
+    timeout 100 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 50 --cloud-mode raycast \
+      --out "$out/bench_env.jsonl" > "$out/bench_raycast.log" 2>&1 || echo "raycast failed: $?" >> "$out/failures.txt"
+    timeout 90 python train/bench_kernels.py --out "$out/bench_kernels.json" > "$out/bench_kernels.log" 2>&1 \
+      || echo "kernels failed: $?" >> "$out/failures.txt"
+    ;;
+  memory)
+    timeout 200 python train/bench_env.py --task open_door --distinct 1024 --num-envs 4096 --steps 20 \
+      --out "$out/bench_env.jsonl" > "$out/bench_mem.log" 2>&1 || echo "memory failed: $?" >> "$out/failures.txt"
+    ;;
+  smoke)
+    for v in ours rl; do
+      timeout 240 python train/run.py --task pull_drawer --variant $v --seed 0 --num-envs 4092 --max-iterations 3 \
+        --no-progress --profile --checkpoint-every 100 --log-dir /tmp/smoke_$v > "$out/smoke_$v.log" 2>&1 \
+        || echo "smoke $v failed: $?" >> "$out/failures.txt"
+      cp /tmp/smoke_$v/perf.json "$out/smoke_perf_$v.json" 2>/dev/null
+    done
     ;;
   train)
-    variant=$1; minutes=$2; task=${3:-pull_drawer}; seed=${4:-0}
-    timeout $(( ${minutes%.*} * 60 + 90 )) python train/run.py --task "$task" --variant "$variant" --seed "$seed" \
-      --max-minutes "$minutes" --max-iterations 100000 --no-progress --checkpoint-every 20 \
-      --log-dir "$out/${task}_${variant}_s${seed}" > "$out/train_${task}_${variant}_s${seed}.log" 2>&1
+    minutes=$1; task=${2:-pull_drawer}; seed=${3:-0}; runs=${4:-/tmp/runs}
+    for v in ours rl; do
+      timeout $(( ${minutes%.*} * 60 + 150 )) python train/run.py --task "$task" --variant "$v" --seed "$seed" \
+        --num-envs 4092 --max-minutes "$minutes" --max-iterations 100000 --no-progress --profile \
+        --checkpoint-every 25 --log-dir "$runs/${task}_${v}_s${seed}" > "$out/train_${task}_${v}_s${seed}.log" 2>&1 &
+    done
+    wait
+    for v in ours rl; do cp "$runs/${task}_${v}_s${seed}/perf.json" "$out/perf_${task}_${v}_s${seed}.json" 2>/dev/null; done
     ;;
   eval)
-    timeout 540 python train/eval.py --checkpoint "$@" --out "$out/eval" > "$out/eval.log" 2>&1
+    for ck in "$@"; do
+      name=$(basename "$(dirname "$ck")")
+      timeout 400 python train/eval.py --checkpoint "$ck" --out "$out/eval_$name" > "$out/eval_$name.log" 2>&1 &
+    done
+    wait
     ;;
-  *) echo "unknown stage $stage (bench | train | eval)"; exit 2 ;;
+  *) echo "unknown stage $stage (bench | memory | smoke | train | eval)"; exit 2 ;;
 esac

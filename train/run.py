@@ -57,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--minibatch-envs", type=int, default=4096,
                    help="samples per PPO minibatch at most (sets num_mini_batches; bounds GPU memory)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--profile", action="store_true",
+                   help="time act / env step / PPO update / CP update per iteration (CUDA events) -> LOG_DIR/perf.json")
     p.add_argument("--distributed", action="store_true",
                    help="one process per GPU under torchrun (also detected from WORLD_SIZE > 1)")
     return p
@@ -168,6 +170,7 @@ def main(argv=None):
     runner = AffordRunner(env, train_cfg, loop=loop, log_dir=log_dir, device=info["device"],
                           checkpoint_every=args.checkpoint_every, run_info=info, progress=not args.no_progress,
                           max_seconds=None if args.max_minutes is None else 60.0 * args.max_minutes)
+    runner.profile = args.profile
     if args.resume:
         runner.load(args.resume)
         print(f"[warp-afford] resumed from {args.resume} at iteration {runner.completed_iterations}", flush=True)

@@ -373,7 +373,9 @@ class AffordEnv(VecEnv):
                     with wp.ScopedStream(wps, sync_enter=False, sync_exit=False):
                         out = self._step_impl(a_static)
                 finally:
-                    wp.capture_end(stream=wps)
+                    # Warp's record of the capture owns the memory Warp allocated inside it: keep it
+                    # alive as long as the torch graph that replays those addresses.
+                    wp_graph = wp.capture_end(stream=wps)
         except Exception as exc:  # nothing executed during the capture: the state is still the snapshot
             self._capturing = False
             warnings.warn(f"CUDA graph capture of the env step failed ({exc!r}); stepping eagerly "
@@ -394,7 +396,7 @@ class AffordEnv(VecEnv):
             self._restore(snap)
             return self._step_impl(actions)
         self._step_graph, self._step_graph_key = graph, key
-        self._step_graph_io = {"actions": a_static, "out": out}
+        self._step_graph_io = {"actions": a_static, "out": out, "warp_graph": wp_graph, "stream": stream}
         self.num_step_graph_captures += 1
         self.step_graph_verify_diff = diff
         """Largest |graph - eager| output difference seen at the last capture."""

@@ -52,6 +52,38 @@ def _to_device(x, device):
     return x
 
 
+class _Timer:
+    """Stage times of one iteration: CUDA events on a GPU (read once, at ``report``), host clock on CPU.
+    ``mark(name)`` closes the stage that started at the previous mark and names it ``name``."""
+
+    def __init__(self, device):
+        self.on = device is not None
+        self.cuda = self.on and str(device).startswith("cuda")
+        self.marks: list = []
+
+    def mark(self, name: str) -> None:
+        if not self.on:
+            return
+        if self.cuda:
+            ev = torch.cuda.Event(enable_timing=True)
+            ev.record()
+        else:
+            ev = time.perf_counter()
+        self.marks.append((name, ev))
+
+    def report(self) -> dict:
+        """Milliseconds per stage name, summed over the iteration."""
+        if not self.marks:
+            return {}
+        if self.cuda:
+            self.marks[-1][1].synchronize()
+        out: dict = {}
+        for (_, a), (name, b) in zip(self.marks, self.marks[1:]):
+            dt = a.elapsed_time(b) if self.cuda else (b - a) * 1e3
+            out[name] = out.get(name, 0.0) + dt
+        return out
+
+
 def _nan_flags(obs, rewards: torch.Tensor, flags: torch.Tensor | None) -> torch.Tensor:
     """bool [G + 1]: OR-accumulated 'has NaN' of every observation group and the rewards (device only)."""
     f = torch.stack([torch.isnan(t).any() for t in obs.values()] + [torch.isnan(rewards).any()])
@@ -95,6 +127,9 @@ class AffordRunner(OnPolicyRunner):
         self.progress = progress
         self.completed_iterations = 0
         self.last_stats: dict = {}
+        self.profile = False
+        """Time the stages of each iteration (CUDA events: one sync per iteration) into ``perf``."""
+        self.perf: dict = {}
 
     # ------------------------------------------------------------------------------------------
     def _configure_multi_gpu(self) -> None:
@@ -153,11 +188,15 @@ class AffordRunner(OnPolicyRunner):
             t0 = time.time()
             if hasattr(env, "reset_log_window"):
                 env.reset_log_window()
+            timer = _Timer(self.device if self.profile else None)
             with torch.inference_mode():
                 nan_seen = None
                 for _ in range(cfg["num_steps_per_env"]):
+                    timer.mark("storage")
                     actions = self.alg.act(obs)
+                    timer.mark("act")
                     obs, rewards, dones, extras = env.step(actions.to(env.device))
+                    timer.mark("env_step")
                     if cfg.get("check_for_nan", True):
                         nan_seen = _nan_flags(obs, rewards, nan_seen)  # on device: no per-step host sync
                     if self.loop is not None:
@@ -169,18 +208,24 @@ class AffordRunner(OnPolicyRunner):
                     bad = [k for k, f in zip([*obs.keys(), "rewards"], nan_seen.tolist()) if f]
                     raise ValueError(f"NaN in the env outputs {bad} during iteration {it}: a bug in the env's step() "
                                      "(non-finite physics is reset on device and never reaches PPO)")
+                timer.mark("storage")
                 self._episode_stats_flush()
                 collect_time = time.time() - t0
                 t1 = time.time()
                 self.alg.compute_returns(obs)
+            timer.mark("returns")
             loss_dict = self.alg.update()
+            timer.mark("ppo_update")
             stats = {}
             if self.loop is not None:
                 stats = self.loop.update(it)
+                timer.mark("cp_update")
                 # The CP update changed the affordance maps: the next rollout starts from fresh observations.
                 with torch.inference_mode():
                     obs = env.get_observations().to(self.device)
             learn_time = time.time() - t1
+            if self.profile:
+                self._add_perf(timer.report(), env.num_envs * cfg["num_steps_per_env"], collect_time + learn_time)
             self.current_learning_iteration = it
             self.completed_iterations = it + 1
             self.last_stats = dict(stats)
@@ -203,8 +248,37 @@ class AffordRunner(OnPolicyRunner):
                 break
         if bar is not None:
             bar.close()
+        if self.profile and self.save_dir is not None and self.gpu_global_rank == 0 and self.perf:
+            import json
+
+            with open(os.path.join(self.save_dir, "perf.json"), "w") as f:
+                json.dump(self.perf_summary(), f, indent=1)
         if self.logger.writer is not None:
             self.logger.stop_logging_writer()
+
+    def _add_perf(self, ms: dict, steps: int, seconds: float) -> None:
+        it = self.perf.setdefault("iterations", 0)
+        # The first iteration holds the captures and module loads: kept apart from the means.
+        key = "first" if it == 0 else "sum"
+        acc = self.perf.setdefault(key, {})
+        for k, v in ms.items():
+            acc[k] = acc.get(k, 0.0) + v
+        acc["wall_s"] = acc.get("wall_s", 0.0) + seconds
+        acc["env_steps"] = acc.get("env_steps", 0) + steps
+        self.perf["iterations"] = it + 1
+
+    def perf_summary(self) -> dict:
+        """Mean milliseconds per iteration of each stage (after the first iteration) and env-steps/s."""
+        n = self.perf.get("iterations", 0) - 1
+        out = {"iterations_timed": max(n, 0), "num_envs": self.env.num_envs,
+               "steps_per_env": self.cfg["num_steps_per_env"], "device": str(self.device)}
+        if n > 0:
+            acc = self.perf["sum"]
+            out["ms_per_iteration"] = {k: v / n for k, v in acc.items() if k not in ("wall_s", "env_steps")}
+            out["env_steps_per_s"] = acc["env_steps"] / acc["wall_s"]
+        if "first" in self.perf:
+            out["first_iteration_s"] = self.perf["first"]["wall_s"]
+        return out
 
     # ------------------------------------------------------------------------------------------
     def _episode_stats_step(self, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
