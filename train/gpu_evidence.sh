@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # GPU evidence in stages that each fit one 10-minute device call (see docs/results/README.md).
-#   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 1k/4k/16k envs, 1024 objects, ray cast, kernels
+#   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 4k/16k envs, ray cast at 4k
+#   bash train/gpu_evidence.sh bench2  OUT_DIR            # kernels, env at 1k envs
+#   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
@@ -12,14 +14,18 @@ export PYTHONUNBUFFERED=1
 case "$stage" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
-    for n in 1024 4096 16384; do
-      timeout 170 python train/bench_env.py --task pull_drawer --num-envs $n --steps 100 --out "$out/bench_env.jsonl" \
+    for n in 4096 16384; do
+      timeout 170 python train/bench_env.py --task pull_drawer --num-envs $n --steps 60 --out "$out/bench_env.jsonl" \
         > "$out/bench_env_$n.log" 2>&1 || echo "bench_env $n failed: $?" >> "$out/failures.txt"
     done
-    timeout 100 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 50 --cloud-mode raycast \
+    timeout 100 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 30 --cloud-mode raycast \
       --out "$out/bench_env.jsonl" > "$out/bench_raycast.log" 2>&1 || echo "raycast failed: $?" >> "$out/failures.txt"
+    ;;
+  bench2)
     timeout 90 python train/bench_kernels.py --out "$out/bench_kernels.json" > "$out/bench_kernels.log" 2>&1 \
       || echo "kernels failed: $?" >> "$out/failures.txt"
+    timeout 100 python train/bench_env.py --task pull_drawer --num-envs 1024 --steps 100 --out "$out/bench_env.jsonl" \
+      > "$out/bench_env_1024.log" 2>&1 || echo "bench_env 1024 failed: $?" >> "$out/failures.txt"
     ;;
   memory)
     timeout 200 python train/bench_env.py --task open_door --distinct 1024 --num-envs 4096 --steps 20 \
@@ -27,11 +33,13 @@ case "$stage" in
     ;;
   smoke)
     for v in ours rl; do
-      timeout 240 python train/run.py --task pull_drawer --variant $v --seed 0 --num-envs 4092 --max-iterations 3 \
+      timeout 150 python train/run.py --task pull_drawer --variant $v --seed 0 --num-envs 4092 --max-iterations 3 \
         --no-progress --profile --checkpoint-every 100 --log-dir /tmp/smoke_$v > "$out/smoke_$v.log" 2>&1 \
         || echo "smoke $v failed: $?" >> "$out/failures.txt"
       cp /tmp/smoke_$v/perf.json "$out/smoke_perf_$v.json" 2>/dev/null
     done
+    timeout 60 python train/eval.py --checkpoint /tmp/smoke_ours/latest.pt --num-objects 4 --episodes 1 --splits test \
+      --out "$out/smoke_eval" > "$out/smoke_eval.log" 2>&1 || echo "smoke eval failed: $?" >> "$out/failures.txt"
     ;;
   train)
     minutes=$1; task=${2:-pull_drawer}; seed=${3:-0}; runs=${4:-/tmp/runs}
@@ -50,5 +58,5 @@ case "$stage" in
     done
     wait
     ;;
-  *) echo "unknown stage $stage (bench | memory | smoke | train | eval)"; exit 2 ;;
+  *) echo "unknown stage $stage (bench | bench2 | memory | smoke | train | eval)"; exit 2 ;;
 esac
