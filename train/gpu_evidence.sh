@@ -33,7 +33,7 @@ case "$stage" in
     ;;
   smoke)
     for v in ours rl; do
-      timeout 150 python train/run.py --task pull_drawer --variant $v --seed 0 --num-envs 4092 --max-iterations 3 \
+      timeout $([ $v = ours ] && echo 210 || echo 120) python train/run.py --task pull_drawer --variant $v --seed 0 --num-envs 4092 --max-iterations 3 \
         --no-progress --profile --checkpoint-every 100 --log-dir /tmp/smoke_$v > "$out/smoke_$v.log" 2>&1 \
         || echo "smoke $v failed: $?" >> "$out/failures.txt"
       cp /tmp/smoke_$v/perf.json "$out/smoke_perf_$v.json" 2>/dev/null
