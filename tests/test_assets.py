@@ -376,6 +376,11 @@ def test_load_objects(tmp_path):
         load_objects(tmp_path / "empty")
     with pytest.raises(ValueError, match="no door objects"):
         load_objects(ASSETS / "drawer" / "test", "door")
+    # An object named explicitly with the wrong category is an error, never silently dropped.
+    with pytest.raises(ValueError, match=r"is a drawer, not a door"):
+        load_objects([one, obj], "door")
+    with pytest.raises(ValueError, match=r"from .*\.usda\) is a door, not a drawer"):
+        load_objects(one, "drawer")
     (tmp_path / "x.txt").write_text("hi")
     with pytest.raises(ValueError, match="x.txt: not an object file"):
         load_objects(tmp_path / "x.txt")

@@ -65,12 +65,17 @@ def load_partnet(folder, **kwargs) -> list[ArticulatedObject]:
 
 
 def load_objects(spec=None, category: str | None = None) -> list[ArticulatedObject]:
-    """Objects from ``spec``, optionally keeping only ``category`` ('door', 'drawer', ...).
+    """Objects from ``spec``, all of ``category`` ('door', 'drawer', ...) when it is given.
 
     ``spec``: None (the shipped training split of ``category``); a ``.usda``/``.usd``/``.usdc`` file; a
     ``mobility.urdf`` or PartNet-Mobility folder; a directory searched recursively (sorted) for USD
     files and PartNet-Mobility folders; an ArticulatedObject; or a list of any of these. Raises
     FileNotFoundError for a path that does not exist and ValueError when nothing is found.
+
+    ``category`` selects: which joints of a PartNet-Mobility asset become objects (a cabinet gives
+    its doors or its drawers), and which objects a directory search keeps. An object named
+    explicitly (a USD file, an ArticulatedObject) of another category is an error naming it, never
+    silently dropped.
     """
     if spec is None:
         if category is None:
@@ -80,13 +85,20 @@ def load_objects(spec=None, category: str | None = None) -> list[ArticulatedObje
     out: list[ArticulatedObject] = []
     for it in items:
         if isinstance(it, ArticulatedObject):
-            out.append(it)
+            found = [it]
         elif isinstance(it, (str, os.PathLike)):
-            out.extend(_load_path(Path(it), category))
+            found = _load_path(Path(it), category)
         else:
             raise TypeError(f"load_objects: expected a path or ArticulatedObject, got {type(it).__name__}")
-    if category is not None:
-        out = [o for o in out if o.category == category]
+        if category is not None and isinstance(it, (str, os.PathLike)) and Path(it).is_dir():
+            found = [o for o in found if o.category == category]  # a search: keep the category's objects
+        if category is not None:
+            for o in found:
+                if o.category != category:
+                    where = f" (from {it!s})" if not isinstance(it, ArticulatedObject) else ""
+                    raise ValueError(f"load_objects: object {o.name!r}{where} is a {o.category}, not a {category}: "
+                                     f"pass only {category} objects")
+        out.extend(found)
     if not out:
         raise ValueError(f"load_objects: no {category + ' ' if category else ''}objects found in {spec!s}")
     return out
