@@ -355,7 +355,8 @@ class AffordEnv(VecEnv):
         from .kernels import _util as U
 
         dev = self.device
-        a_static = torch.zeros(actions.shape, dtype=torch.float32, device=dev)
+        with torch.inference_mode(False):  # a normal tensor: later replays may run outside inference mode
+            a_static = torch.zeros(actions.shape, dtype=torch.float32, device=dev)
         a_static.copy_(actions)
         snap = self._snapshot()
         ref = self._detach_outputs(self._step_impl(a_static))
