@@ -417,7 +417,7 @@ def main():
                 iters, w, rows)
         guarded("fps", bench_fps, dev, [(352, 8192, 2048), (352, 16384, 2048)], max(2, iters // 10), 1, rows)
         guarded("buffer", bench_buffer, dev, [(44, 512, 352 * 8), (1024, 2048, 8192 * 8)], iters, w, rows)
-        guarded("raycast", bench_raycast, dev, E=352, Kn=44, H=128, W=128, subdiv=5, cap=16384, Npts=2048,
+        guarded("raycast", bench_raycast, dev, E=4096, Kn=44, H=128, W=128, subdiv=5, cap=16384, Npts=2048,
                 iters=iters, warmup=w, rows=rows)
         guarded("transforms", bench_transforms, dev, E=352, Kn=44, N=8192, iters=iters, warmup=w, rows=rows)
 
