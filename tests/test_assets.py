@@ -604,3 +604,29 @@ def test_partnet_malformed_inputs(tmp_path):
     (folder2 / "textured_objs" / "original-1.obj").write_text("this is not an obj file\n")
     with pytest.raises(ValueError, match="original-1.obj"):
         partnet.load_partnet(folder2)
+
+
+def test_mesh_objects_share_a_scene_only_with_equal_piece_counts(tmp_path):
+    """Newton 1.8 hands MuJoCo Warp per-world mesh data (each world simulates its own convex pieces);
+    a different piece count, or box and mesh objects together, is an error naming the object."""
+    import warp as wp
+
+    from warp_afford.scene import SceneCfg, build_scene
+
+    folder = make_partnet_sample(tmp_path)
+    small = partnet.load_partnet(folder, category="door", scale=0.7)[0]
+    big = partnet.load_partnet(folder, category="door", scale=1.0)[0]
+    big.name = "big"
+    sc = build_scene([small, big], 2, wp.get_device("cpu"), SceneCfg())
+    m = sc.solver.mjw_model
+    dataid, rbound = m.geom_dataid.numpy(), m.geom_rbound.numpy()
+    assert dataid.shape[0] == 2 and not np.array_equal(dataid[0], dataid[1])  # world 1 has its own meshes
+    assert not np.allclose(rbound[0], rbound[1])
+    fewer = partnet.load_partnet(folder, category="door", scale=1.0)[0]
+    fewer.name = "fewer"
+    fewer.moving.meshes = fewer.moving.meshes[:-1]
+    with pytest.raises(ValueError, match=r"'fewer' has 12 base / 2 part convex meshes"):
+        build_scene([small, fewer], 2, wp.get_device("cpu"), SceneCfg())
+    box_door = generate("door_left", 0)
+    with pytest.raises(ValueError, match="convex meshes"):
+        build_scene([small, box_door], 2, wp.get_device("cpu"), SceneCfg())

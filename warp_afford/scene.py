@@ -7,7 +7,8 @@ the world origin; the robot mount (slider origin) sits in front of the target pa
 
 Topology rule of SolverMuJoCo: every world has the same bodies, joints (types and order) and, for
 primitive shapes, the same shapes per body; geometry (box sizes, poses, meshes) differs per world.
-The procedural generators pad box counts to fixed slots per joint type; mesh counts may differ.
+The procedural generators pad box counts to fixed slots per joint type; convex-mesh counts must
+match too (checked; Newton 1.8 gives MuJoCo Warp per-world mesh data, tested).
 
 Per-shape roles (``shape_role``, int32 [num_shapes]) drive contact extraction:
 ``ROLE_OTHER`` (ground, arm links), ``ROLE_HAND`` (hand and fingers), ``ROLE_PART`` (the object's
@@ -195,6 +196,14 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
             raise ValueError(
                 f"Object {o.name!r} has a {o.joint_type} joint but {objects[0].name!r} has a {jt} joint: "
                 "all objects of one scene must share topology (one task's joint type)"
+            )
+        meshes, meshes0 = (len(o.base.meshes), len(o.moving.meshes)), (len(objects[0].base.meshes), len(objects[0].moving.meshes))
+        if meshes != meshes0:
+            raise ValueError(
+                f"Object {o.name!r} has {meshes[0]} base / {meshes[1]} part convex meshes but {objects[0].name!r} has "
+                f"{meshes0[0]} / {meshes0[1]}: MuJoCo Warp needs the same geoms in every world (per-world mesh "
+                "shapes may differ, their count may not): group objects by convex-piece count, one scene per group, "
+                "and never put box (procedural) and mesh (PartNet) objects in one scene"
             )
         if len(o.base.boxes) != nb or len(o.moving.boxes) != np_:
             raise ValueError(
