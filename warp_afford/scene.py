@@ -242,6 +242,10 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
         cone="pyramidal",
         integrator="implicitfast",
     )
+    # Overflows are read from the OVERFLOW observable and counted by the env (capacity overflow ->
+    # counted reset, iteration limits -> logged); MuJoCo Warp's in-kernel printf warnings for the
+    # same events would only flood the logs (seen on an H100: one per line-search limit hit).
+    solver.mjw_model.opt.warn_overflow = 0
     limits = np.array([o.joint_limits for o in objects], dtype=np.float32)
     return Scene(
         model=model,

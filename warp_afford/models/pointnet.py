@@ -40,10 +40,13 @@ def _activation(name: str) -> nn.Module:
     return table[name.lower()]()
 
 
-def _mlp(in_dim: int, dims: Sequence[int], activation: str) -> nn.Sequential:
+def _mlp(in_dim: int, dims: Sequence[int], activation: str, inplace: bool = False) -> nn.Sequential:
     layers: list[nn.Module] = []
     for d in dims:
-        layers += [nn.Linear(in_dim, int(d)), _activation(activation)]
+        act = _activation(activation)
+        if inplace and hasattr(act, "inplace"):
+            act.inplace = True  # [B, P, 256] per-point activations: one tensor less to write and keep
+        layers += [nn.Linear(in_dim, int(d)), act]
         in_dim = int(d)
     return nn.Sequential(*layers)
 
@@ -100,7 +103,7 @@ class PointNetEncoder(nn.Module):
         self.subtract_mean_coords = bool(subtract_mean_coords)
         self.max_channels = int(max_channels)
         self.output_dim = int(output_dim)
-        self.point_mlp = _mlp(self.in_channels + (3 if subtract_mean_coords else 0), point_dims, activation)
+        self.point_mlp = _mlp(self.in_channels + (3 if subtract_mean_coords else 0), point_dims, activation, inplace=True)
         self.global_mlp = _mlp(last, [*global_dims, output_dim], activation)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
