@@ -228,3 +228,11 @@ def test_profile_writes_stage_times(tmp_path):
     assert perf["iterations_timed"] == 1 and perf["env_steps_per_s"] > 0
     assert set(ms) == {"act", "env_step", "storage", "returns", "ppo_update", "cp_update"}
     assert all(v >= 0 for v in ms.values())
+
+
+def test_bench_policy_smoke():
+    import bench_policy
+
+    res = bench_policy.main(["--batch", "2", "--points", "16", "--modes", "fp32", "bf16", "--iters", "1"])
+    assert [r["mode"] for r in res["rows"]] == ["fp32", "bf16"]
+    assert all(r["train_ms"] > 0 and r["infer_ms"] > 0 for r in res["rows"])

@@ -22,6 +22,8 @@ case "$stage" in
       --out "$out/bench_env.jsonl" > "$out/bench_raycast.log" 2>&1 || echo "raycast failed: $?" >> "$out/failures.txt"
     ;;
   bench2)
+    timeout 120 python train/bench_policy.py --out "$out/bench_policy.json" > "$out/bench_policy.log" 2>&1 \
+      || echo "policy failed: $?" >> "$out/failures.txt"
     timeout 90 python train/bench_kernels.py --out "$out/bench_kernels.json" > "$out/bench_kernels.log" 2>&1 \
       || echo "kernels failed: $?" >> "$out/failures.txt"
     timeout 100 python train/bench_env.py --task pull_drawer --num-envs 1024 --steps 100 --out "$out/bench_env.jsonl" \

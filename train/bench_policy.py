@@ -1,0 +1,116 @@
+"""Benchmark: the policy's PointNet encoder, the cost that bounds end-to-end training.
+
+    python train/bench_policy.py --batch 4092 --points 2112 [--modes fp32 bf16 bf16_compile] --out bench_policy.json
+
+Per mode, in one process on one device: the forward at inference (what ``alg.act`` pays per env
+step) and the forward + backward of one PPO minibatch (what the update pays 2 epochs x
+num_mini_batches times per iteration), with the memory that the per-point activations take and
+a lower bound from memory traffic (the [B, P, 256] activations written and read by the
+per-point layers, at the card's bandwidth given by ``--bandwidth-gbs``). Modes: ``fp32`` (TF32
+matmuls), ``bf16`` (autocast, the training default on CUDA), ``*_compile`` (``torch.compile`` of
+the encoder). The CPU runs it with small sizes for a smoke test only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch", type=int, default=4092, help="clouds per call (a minibatch or all envs)")
+    p.add_argument("--points", type=int, default=2112)
+    p.add_argument("--channels", type=int, default=6)
+    p.add_argument("--modes", nargs="+", default=["fp32", "bf16", "bf16_compile"])
+    p.add_argument("--iters", type=int, default=10)
+    p.add_argument("--device", default=None)
+    p.add_argument("--bandwidth-gbs", type=float, default=3350.0, help="card memory bandwidth (H100 SXM: 3350)")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+
+    import torch
+
+    from warp_afford.models import PointNetEncoder
+
+    dev = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    cuda = dev.type == "cuda"
+    if cuda:
+        torch.backends.cuda.matmul.allow_tf32 = True
+    B, P, C = args.batch, args.points, args.channels
+    gen = torch.Generator(device=dev).manual_seed(0)
+    x = torch.rand(B, P, C, device=dev, generator=gen)
+
+    def sync():
+        if cuda:
+            torch.cuda.synchronize(dev)
+
+    def timed(fn, iters):
+        fn()
+        fn()  # warm-up (compile, autotune)
+        sync()
+        t = time.perf_counter()
+        for _ in range(iters):
+            fn()
+        sync()
+        return (time.perf_counter() - t) / iters * 1e3
+
+    rows = []
+    for mode in args.modes:
+        precision = "bf16" if mode.startswith("bf16") else "fp32"
+        torch.manual_seed(0)
+        enc = PointNetEncoder(C, precision=precision).to(dev)
+        head = torch.nn.Linear(enc.output_dim, 1).to(dev)
+        fwd = enc
+        if mode.endswith("_compile"):
+            try:
+                fwd = torch.compile(enc)
+            except Exception as exc:  # report and go on
+                rows.append(dict(mode=mode, error=repr(exc)[:300]))
+                continue
+        opt = torch.optim.Adam([*enc.parameters(), *head.parameters()], lr=1e-4)
+
+        def infer():
+            with torch.inference_mode():
+                fwd(x)
+
+        def train_step():
+            opt.zero_grad(set_to_none=True)
+            head(fwd(x)).square().mean().backward()
+            opt.step()
+
+        try:
+            if cuda:
+                torch.cuda.reset_peak_memory_stats(dev)
+            ms_inf = timed(infer, args.iters)
+            ms_train = timed(train_step, args.iters)
+            peak = torch.cuda.max_memory_allocated(dev) / 2**30 if cuda else None
+        except Exception as exc:
+            rows.append(dict(mode=mode, error=repr(exc)[:300]))
+            continue
+        elem = 2 if precision == "bf16" else 4
+        act_bytes = B * P * 256 * elem  # one [B, P, 256] activation
+        # Forward: write h1, relu, read h1 / write h2, relu, read for pooling: ~8 activation passes;
+        # backward: ~17 (pooling grad, relu grads, two matmul grads). A lower bound, not a model.
+        bound_inf = 8 * act_bytes / (args.bandwidth_gbs * 1e9) * 1e3
+        bound_train = 25 * act_bytes / (args.bandwidth_gbs * 1e9) * 1e3
+        flops = 2 * B * P * ((C + 3) * 256 + 256 * 256)
+        rows.append(dict(mode=mode, batch=B, points=P, infer_ms=ms_inf, train_ms=ms_train,
+                         infer_tflops=flops / ms_inf / 1e9, train_tflops=3 * flops / ms_train / 1e9,
+                         traffic_bound_infer_ms=bound_inf, traffic_bound_train_ms=bound_train, peak_gib=peak))
+        print(json.dumps(rows[-1]), flush=True)
+    res = dict(device=str(dev), card=torch.cuda.get_device_name(dev) if cuda else "cpu", torch=torch.__version__,
+               rows=rows)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=1)
+    return res
+
+
+if __name__ == "__main__":
+    main()
