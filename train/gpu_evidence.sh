@@ -47,7 +47,7 @@ case "$stage" in
     minutes=$1; task=${2:-pull_drawer}; seed=${3:-0}; runs=${4:-/tmp/runs}
     for v in ours rl; do
       timeout $(( ${minutes%.*} * 60 + 150 )) python train/run.py --task "$task" --variant "$v" --seed "$seed" \
-        --num-envs 4092 --max-minutes "$minutes" --max-iterations 100000 --no-progress --profile \
+        --num-envs 4092 --max-minutes "$minutes" --max-iterations 100000 --no-progress --profile --minibatch-envs 4096 \
         --checkpoint-every 25 --log-dir "$runs/${task}_${v}_s${seed}" > "$out/train_${task}_${v}_s${seed}.log" 2>&1 &
     done
     wait

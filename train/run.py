@@ -54,8 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default=None, choices=["fp32", "tf32", "bf16"],
                    help="policy PointNet arithmetic on CUDA (default bf16: per-point MLP under bf16 autocast, "
                         "TF32 matmuls elsewhere); the CPU always runs fp32")
-    p.add_argument("--minibatch-envs", type=int, default=4096,
-                   help="samples per PPO minibatch at most (sets num_mini_batches; bounds GPU memory)")
+    p.add_argument("--minibatch-envs", type=int, default=8192,
+                   help="samples per PPO minibatch at most: raises num_mini_batches above the reference's 8 when "
+                        "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
+                        "per 1000 samples of 2112 points in bf16); two runs sharing an 80 GB card: 4096")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--profile", action="store_true",
                    help="time act / env step / PPO update / CP update per iteration (CUDA events) -> LOG_DIR/perf.json")
