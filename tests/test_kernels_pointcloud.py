@@ -281,3 +281,20 @@ def test_sample_cloud_fps_matches_fps_on_valid_prefix():
     np.testing.assert_array_equal(out["indices"].numpy(), ref.numpy())
     np.testing.assert_array_equal(out["mask"].numpy(), ref_mask.numpy())
     assert out["mask"][1].sum() == 30
+
+
+def test_batched_object_clouds_equal_one_call_per_object():
+    """The env samples all objects' canonical clouds with one ragged FPS launch: same as per object."""
+    import numpy as np
+
+    from conftest import shipped
+    from warp_afford.clouds import CloudCfg, sample_object_cloud, sample_object_clouds
+
+    objs = [shipped("door")[0], shipped("drawer")[3], shipped("door")[5]]
+    cfg = CloudCfg(num_points=128, num_surface=1024)
+    pts, masks = sample_object_clouds(objs, cfg, np.random.default_rng(7))
+    rng = np.random.default_rng(7)
+    for k, o in enumerate(objs):
+        p, m = sample_object_cloud(o, cfg, rng)
+        assert np.array_equal(p, pts[k]) and np.array_equal(m, masks[k])
+    assert pts.shape == (3, 128, 3) and masks.any(1).all() and (~masks).any(1).all()

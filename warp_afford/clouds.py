@@ -57,16 +57,14 @@ def hidden_point_removal(points: np.ndarray, camera: np.ndarray, radius_factor: 
     return np.sort(v[v < len(points)])
 
 
-def sample_object_cloud(obj, cfg: CloudCfg, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Canonical cloud of one object.
+def visible_surface_points(obj, cfg: CloudCfg, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Surface samples of one object visible from ``cfg.views`` at the closed pose.
 
     Returns:
-        points float32 [num_points, 3] (base points in the object frame, moving-part points in the
-        part frame) and is_part bool [num_points].
+        points float32 [M, 3] (object frame, part at its closed pose), is_part bool [M], and the
+        part's closed pose T0 float64 [4, 4] (part frame -> object frame).
     """
     import trimesh
-
-    from .kernels import farthest_point_sample
 
     base = obj.base.surface_mesh()
     part = obj.moving.surface_mesh()
@@ -90,14 +88,47 @@ def sample_object_cloud(obj, cfg: CloudCfg, rng: np.random.Generator) -> tuple[n
     idx = np.array(sorted(visible), dtype=np.int64)
     if len(idx) < cfg.num_points:  # too few visible points: keep everything
         idx = np.arange(len(pts_o))
-    pts_v = pts_o[idx].astype(np.float32)
-    part_v = is_part[idx]
-    sel = farthest_point_sample(torch.from_numpy(pts_v)[None], cfg.num_points).numpy()[0].astype(np.int64)
-    pts, part_mask = pts_v[sel].astype(np.float64), part_v[sel]
-    # Moving-part points into the part frame.
-    Tinv = np.linalg.inv(T0)
-    pts[part_mask] = pts[part_mask] @ Tinv[:3, :3].T + Tinv[:3, 3]
-    return pts.astype(np.float32), part_mask
+    return pts_o[idx].astype(np.float32), is_part[idx], T0
+
+
+def sample_object_clouds(objects, cfg: CloudCfg, rng: np.random.Generator, device="cpu") -> tuple[np.ndarray, np.ndarray]:
+    """Canonical clouds of several objects: visible surface points (per object, on the host), then
+    ``cfg.num_points`` of each by farthest-point sampling in ONE batched launch on ``device``
+    (ragged clouds through valid counts; the same indices as one call per object).
+
+    Returns:
+        points float32 [K, num_points, 3] (base points in the object frame, moving-part points in the
+        part frame) and is_part bool [K, num_points].
+    """
+    from .kernels import farthest_point_sample
+
+    vis = [visible_surface_points(o, cfg, rng) for o in objects]
+    M = max(len(v[0]) for v in vis)
+    padded = np.zeros((len(vis), M, 3), dtype=np.float32)
+    for k, (p, _, _) in enumerate(vis):
+        padded[k, : len(p)] = p
+    counts = torch.tensor([len(v[0]) for v in vis], dtype=torch.int32, device=device)
+    sel = farthest_point_sample(torch.as_tensor(padded, device=device), cfg.num_points, valid_counts=counts)
+    sel = sel.cpu().numpy().astype(np.int64)
+    pts_out, masks = [], []
+    for k, (p, part_v, T0) in enumerate(vis):
+        pts, part_mask = p[sel[k]].astype(np.float64), part_v[sel[k]]
+        Tinv = np.linalg.inv(T0)  # moving-part points into the part frame
+        pts[part_mask] = pts[part_mask] @ Tinv[:3, :3].T + Tinv[:3, 3]
+        pts_out.append(pts.astype(np.float32))
+        masks.append(part_mask)
+    return np.stack(pts_out), np.stack(masks)
+
+
+def sample_object_cloud(obj, cfg: CloudCfg, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Canonical cloud of one object (see :func:`sample_object_clouds`).
+
+    Returns:
+        points float32 [num_points, 3] (base points in the object frame, moving-part points in the
+        part frame) and is_part bool [num_points].
+    """
+    pts, masks = sample_object_clouds([obj], cfg, rng)
+    return pts[0], masks[0]
 
 
 def finger_local_points(num: int) -> np.ndarray:
@@ -119,14 +150,10 @@ class PointClouds:
             raise ValueError(f"Unknown point-cloud mode {self.cfg.mode!r}; use 'presampled' or 'raycast'")
         dev = env.device
         rng = np.random.default_rng(self.cfg.seed)
-        pts, masks = [], []
-        for obj in env.scene.objects:
-            p, m = sample_object_cloud(obj, self.cfg, rng)
-            pts.append(p)
-            masks.append(m)
-        self.object_points = torch.as_tensor(np.stack(pts), device=dev)
+        pts, masks = sample_object_clouds(env.scene.objects, self.cfg, rng, device=dev)
+        self.object_points = torch.as_tensor(pts, device=dev)
         """float32 [K, N, 3]: canonical object clouds (base points: object frame; part points: part frame)."""
-        self.object_part_mask = torch.as_tensor(np.stack(masks), device=dev)
+        self.object_part_mask = torch.as_tensor(masks, device=dev)
         """bool [K, N]: True for moving-part points."""
         fl = finger_local_points(self.cfg.finger_points)
         fr = fl * np.array([1.0, -1.0, 1.0], dtype=np.float32)
