@@ -290,11 +290,11 @@ def test_batched_object_clouds_equal_one_call_per_object():
     from conftest import shipped
     from warp_afford.clouds import CloudCfg, sample_object_cloud, sample_object_clouds
 
-    objs = [shipped("door")[0], shipped("drawer")[3], shipped("door")[5]]
-    cfg = CloudCfg(num_points=128, num_surface=1024)
+    objs = [shipped("door")[0], shipped("drawer")[3], shipped("door")[5]] + list(shipped("drawer")[10:16])
+    cfg = CloudCfg(num_points=128, num_surface=512)  # 9 objects: the threaded path
     pts, masks = sample_object_clouds(objs, cfg, np.random.default_rng(7))
     rng = np.random.default_rng(7)
     for k, o in enumerate(objs):
         p, m = sample_object_cloud(o, cfg, rng)
         assert np.array_equal(p, pts[k]) and np.array_equal(m, masks[k])
-    assert pts.shape == (3, 128, 3) and masks.any(1).all() and (~masks).any(1).all()
+    assert pts.shape == (9, 128, 3) and masks.any(1).all() and (~masks).any(1).all()

@@ -64,6 +64,15 @@ def visible_surface_points(obj, cfg: CloudCfg, rng: np.random.Generator) -> tupl
         points float32 [M, 3] (object frame, part at its closed pose), is_part bool [M], and the
         part's closed pose T0 float64 [4, 4] (part frame -> object frame).
     """
+    return _visible_surface_points(obj, cfg, _draw_seeds(rng))
+
+
+def _draw_seeds(rng: np.random.Generator) -> tuple[int, int]:
+    """The two sampling seeds of one object (base, moving part), in the order they are drawn."""
+    return int(rng.integers(2**31)), int(rng.integers(2**31))
+
+
+def _visible_surface_points(obj, cfg: CloudCfg, seeds: tuple[int, int]):
     import trimesh
 
     base = obj.base.surface_mesh()
@@ -75,8 +84,8 @@ def visible_surface_points(obj, cfg: CloudCfg, rng: np.random.Generator) -> tupl
     n_part = int(round(cfg.num_surface * area[1] / area.sum()))
     n_part = min(max(n_part, cfg.num_surface // 8), cfg.num_surface - 1)
     n_base = cfg.num_surface - n_part
-    pb, _ = trimesh.sample.sample_surface(base, n_base, seed=int(rng.integers(2**31)))
-    pp_o, _ = trimesh.sample.sample_surface(part_o, n_part, seed=int(rng.integers(2**31)))
+    pb, _ = trimesh.sample.sample_surface(base, n_base, seed=seeds[0])
+    pp_o, _ = trimesh.sample.sample_surface(part_o, n_part, seed=seeds[1])
     pts_o = np.vstack([pb, pp_o])
     is_part = np.r_[np.zeros(n_base, bool), np.ones(n_part, bool)]
     centre = pts_o.mean(0)
@@ -102,7 +111,15 @@ def sample_object_clouds(objects, cfg: CloudCfg, rng: np.random.Generator, devic
     """
     from .kernels import farthest_point_sample
 
-    vis = [visible_surface_points(o, cfg, rng) for o in objects]
+    seeds = [_draw_seeds(rng) for _ in objects]  # drawn in object order: results independent of threading
+    if len(objects) >= 8:  # hidden-point removal (qhull) and sampling release the GIL in part: use threads
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=min(16, os.cpu_count() or 1)) as pool:
+            vis = list(pool.map(lambda a: _visible_surface_points(a[0], cfg, a[1]), zip(objects, seeds)))
+    else:
+        vis = [_visible_surface_points(o, cfg, sd) for o, sd in zip(objects, seeds)]
     M = max(len(v[0]) for v in vis)
     padded = np.zeros((len(vis), M, 3), dtype=np.float32)
     for k, (p, _, _) in enumerate(vis):
