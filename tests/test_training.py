@@ -127,11 +127,15 @@ def test_eval_maps_and_export_commands(tmp_path):
     r = make_runner(tmp_path / "run", "--task", "close_door", "--variant", "ours")
     r.learn(1)
     ck = str(tmp_path / "run" / "latest.pt")
-    rows = eval_cmd.main(["--checkpoint", ck, ck, "--device", "cpu", "--num-objects", "2", "--episodes", "1",
+    rows = eval_cmd.main(["--checkpoint", ck, ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
                           "--out", str(tmp_path / "eval")])
     assert len(rows) == 1 and rows[0]["seeds"] == 2 and rows[0]["train_asr"] is not None
     assert (tmp_path / "eval" / "results.md").read_text().startswith("| task")
     assert "close_door" in (tmp_path / "eval" / "results.csv").read_text()
+    assert rows[0]["clouds"] == "raycast"  # the default: true occlusion, CP scores every step
+    rows = eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
+                          "--splits", "test", "--cloud-mode", "train", "--out", str(tmp_path / "eval2")])
+    assert rows[0]["clouds"] == "presampled" and "presampled" in (tmp_path / "eval2" / "per_object.csv").read_text()
     affordance_maps.main(["--checkpoint", ck, "--split", "test", "--num-objects", "2", "--device", "cpu",
                           "--out", str(tmp_path / "maps")])
     pngs = sorted((tmp_path / "maps").glob("*.png"))

@@ -9,6 +9,11 @@ criterion held at any step. ASR = mean success over objects; MP = share of objec
 are aggregated to mean +- std. Writes ``results.md``, ``results.csv`` and ``per_object.csv`` to
 ``--out``. The Contact Predictor of the checkpoint predicts the maps of the evaluated objects
 (test objects were never in its contact buffers).
+
+Clouds (``--cloud-mode``): ``raycast`` by default, i.e. true occlusion rendered every step (the
+policy of a pre-sampled-cloud run then also meets the occlusion changes it never saw; the CP
+scores each env's cloud every step), ``presampled``, or ``train`` (whatever the run trained on).
+The mode is a column of the tables.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 
 def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
-                        num_objects: int | None = None):
+                        num_objects: int | None = None, cloud_mode: str = "raycast"):
     """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split."""
     import torch
 
@@ -45,9 +50,12 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     if num_objects:
         objs = objs[:num_objects]
     k = len(objs)
+    if cloud_mode == "train":
+        cloud_mode = info.get("cloud_mode", "presampled")
     env = make_env(info["task"], k * replicas, device=device, seed=int(info.get("seed", 0)) + 1000, objects=objs,
-                   cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=info.get("cloud_mode", "presampled"),
+                   cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=cloud_mode,
                    contact_source="none")
+    info = dict(info, eval_cloud_mode=cloud_mode)
     acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)))
     loop = AffordanceLoop(env, acfg)
     aff = ck.get("affordance") or {}
@@ -83,6 +91,8 @@ def main(argv=None):
     p.add_argument("--replicas", type=int, default=1, help="envs per object")
     p.add_argument("--num-objects", type=int, default=None, help="evaluate only the first N objects of each split")
     p.add_argument("--splits", nargs="+", default=["train", "test"])
+    p.add_argument("--cloud-mode", default="raycast", choices=["raycast", "presampled", "train"],
+                   help="point clouds during evaluation (default raycast: true occlusion every step)")
     p.add_argument("--out", default="runs/eval")
     args = p.parse_args(argv)
 
@@ -90,17 +100,20 @@ def main(argv=None):
 
     results: dict = {}
     per_object = []
+    modes: set = set()
     for ck in args.checkpoint:
         table, info = [], {}
         for split in args.splits:
-            rows, info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas, args.num_objects)
+            rows, info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas, args.num_objects,
+                                             cloud_mode=args.cloud_mode)
             table += rows
         m = seed_metrics(table)
         print(f"{ck}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items() if not k.endswith("objects")), flush=True)
         results.setdefault(info["task"], {}).setdefault(info["variant"], []).append(m)
-        per_object += [dict(r, checkpoint=ck) for r in object_rows(table)]
+        per_object += [dict(r, checkpoint=ck, clouds=info["eval_cloud_mode"]) for r in object_rows(table)]
+        modes.add(info["eval_cloud_mode"])
     metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
-    rows = summary_rows(results, metrics=metrics)
+    rows = [dict(r, clouds="/".join(sorted(modes))) for r in summary_rows(results, metrics=metrics)]
     os.makedirs(args.out, exist_ok=True)
     md = write_markdown_table(os.path.join(args.out, "results.md"), rows)
     write_csv_table(os.path.join(args.out, "results.csv"), rows)
