@@ -240,3 +240,13 @@ def test_bench_policy_smoke():
     res = bench_policy.main(["--batch", "2", "--points", "16", "--modes", "fp32", "bf16", "--iters", "1"])
     assert [r["mode"] for r in res["rows"]] == ["fp32", "bf16"]
     assert all(r["train_ms"] > 0 and r["infer_ms"] > 0 for r in res["rows"])
+
+
+def test_fresh_runs_start_envs_out_of_phase(tmp_path):
+    runner = make_runner(tmp_path, "--variant", "rl")
+    env = runner.env
+    torch.manual_seed(0)
+    runner.learn(1, init_at_random_ep_len=True)
+    lens = env.episode_length_buf.clone()
+    assert len(set(lens.tolist())) > 1  # no longer in lock step (4 steps from random starts)
+    assert int(lens.max()) < env.max_episode_length

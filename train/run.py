@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
                         "per 1000 samples of 2112 points in bf16); two runs sharing an 80 GB card: 4096")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--sync-episodes", action="store_true",
+                   help="start every env's first episode at step 0 (default: random first-episode lengths, so "
+                        "that a rollout holds all phases of an episode)")
     p.add_argument("--profile", action="store_true",
                    help="time act / env step / PPO update / CP update per iteration (CUDA events) -> LOG_DIR/perf.json")
     p.add_argument("--distributed", action="store_true",
@@ -176,7 +179,8 @@ def main(argv=None):
     if args.resume:
         runner.load(args.resume)
         print(f"[warp-afford] resumed from {args.resume} at iteration {runner.completed_iterations}", flush=True)
-    runner.learn(iters)
+    # A fresh run starts the envs out of phase (random first-episode lengths); a resumed one continues.
+    runner.learn(iters, init_at_random_ep_len=args.resume is None and not args.sync_episodes)
     print(f"[warp-afford] done: {runner.completed_iterations} iterations; checkpoints and logs in {log_dir}")
     return runner
 

@@ -161,7 +161,14 @@ class AffordRunner(OnPolicyRunner):
             torch.cuda.set_device(self.gpu_local_rank)
 
     def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
+        """``init_at_random_ep_len``: start every env at a random point of its first episode (torch's
+        seeded global RNG), so that the envs' episodes are out of phase and each rollout holds all
+        phases of an episode instead of the same 16 steps of every env (train/run.py sets it for a
+        fresh run, never on resume)."""
         env, cfg = self.env, self.cfg
+        if init_at_random_ep_len:
+            buf = env.episode_length_buf
+            buf.copy_(torch.randint(0, int(env.max_episode_length), tuple(buf.shape), device=buf.device))
         obs = env.get_observations().to(self.device)
         self.alg.train_mode()
         if self.is_distributed:
