@@ -330,3 +330,15 @@ def test_encoder_precision_option():
     enc.reuse_last = True
     enc(x.requires_grad_())
     copy.deepcopy(enc)  # the kept output (a non-leaf tensor) never travels with copies
+
+
+def test_compiled_encoder_matches_eager():
+    enc = PointNetEncoder(C)
+    comp = PointNetEncoder(C, compile=True)
+    comp.load_state_dict(enc.state_dict())
+    x = torch.randn(3, 40, C)
+    torch.testing.assert_close(comp(x), enc(x), rtol=1e-5, atol=1e-5)
+    comp(x).sum().backward()
+    enc(x).sum().backward()
+    for a, b in zip(comp.parameters(), enc.parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-4, atol=1e-5)

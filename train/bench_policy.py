@@ -64,15 +64,9 @@ def main(argv=None):
     for mode in args.modes:
         precision = "bf16" if mode.startswith("bf16") else "fp32"
         torch.manual_seed(0)
-        enc = PointNetEncoder(C, precision=precision).to(dev)
+        enc = PointNetEncoder(C, precision=precision, compile=mode.endswith("_compile")).to(dev)  # as --compile-policy
         head = torch.nn.Linear(enc.output_dim, 1).to(dev)
         fwd = enc
-        if mode.endswith("_compile"):
-            try:
-                fwd = torch.compile(enc)
-            except Exception as exc:  # report and go on
-                rows.append(dict(mode=mode, error=repr(exc)[:300]))
-                continue
         opt = torch.optim.Adam([*enc.parameters(), *head.parameters()], lr=1e-4)
 
         def infer():

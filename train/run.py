@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default=None, choices=["fp32", "tf32", "bf16"],
                    help="policy PointNet arithmetic on CUDA (default bf16: per-point MLP under bf16 autocast, "
                         "TF32 matmuls elsewhere); the CPU always runs fp32")
+    p.add_argument("--compile-policy", action="store_true",
+                   help="torch.compile the policy PointNet's per-point MLP + pooling (measure with bench_policy first)")
     p.add_argument("--minibatch-envs", type=int, default=8192,
                    help="samples per PPO minibatch at most: raises num_mini_batches above the reference's 8 when "
                         "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
@@ -141,6 +143,9 @@ def build(args):
             torch.backends.cudnn.allow_tf32 = True
         for part in ("actor", "critic"):
             train_cfg[part]["pointnet_cfg"]["precision"] = "bf16" if precision == "bf16" else "fp32"
+    if args.compile_policy:
+        for part in ("actor", "critic"):
+            train_cfg[part]["pointnet_cfg"]["compile"] = True
         # Minibatches of at most --minibatch-envs samples: the per-point activations of one
         # minibatch (samples x points x 256 channels x a few layers) must fit the card.
         samples = num_envs * args.steps_per_env

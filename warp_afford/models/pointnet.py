@@ -65,6 +65,8 @@ class PointNetEncoder(nn.Module):
         subtract_mean_coords: centre xyz (channels 0..2) and append the mean as 3 extra channels.
         precision: ``"fp32"`` or ``"bf16"`` (the per-point MLP and pooling under bf16 autocast on CUDA;
             the output is float32; on the CPU the encoder always runs in float32).
+        compile: run the per-point MLP + pooling through ``torch.compile`` (fuses the elementwise
+            work and the pooling reductions; opt-in: compile time, and a C++/Triton toolchain).
 
     Attributes:
         reuse_last: set by models that share this encoder (actor and critic): a call with the very
@@ -85,8 +87,11 @@ class PointNetEncoder(nn.Module):
         activation: str = "relu",
         subtract_mean_coords: bool = True,
         precision: str = "fp32",
+        compile: bool = False,
     ) -> None:
         super().__init__()
+        self.compile = bool(compile)
+        self._compiled = None
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
         self.precision = precision
@@ -127,11 +132,19 @@ class PointNetEncoder(nn.Module):
         return self.global_mlp(self._pooled(points))
 
     def _pooled(self, points: torch.Tensor) -> torch.Tensor:
+        if self.compile:
+            if self._compiled is None:
+                self._compiled = torch.compile(self._pooled_eager, dynamic=False)
+            return self._compiled(points)
+        return self._pooled_eager(points)
+
+    def _pooled_eager(self, points: torch.Tensor) -> torch.Tensor:
         return PlainPointNetEncoder.pooled(self, points)
 
     def __getstate__(self):  # copies and pickles never carry the reused output
         state = self.__dict__.copy()
         state["_last"] = None
+        state["_compiled"] = None
         return state
 
 
