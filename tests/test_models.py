@@ -333,12 +333,15 @@ def test_encoder_precision_option():
 
 
 def test_compiled_encoder_matches_eager():
-    enc = PointNetEncoder(C)
-    comp = PointNetEncoder(C, compile=True)
+    # float64: a float32 rounding difference could flip a max-pool argmax or a ReLU at ~0 and move a
+    # whole gradient entry; in float64 the two paths agree to ~1e-12.
+    torch.manual_seed(0)
+    enc = PointNetEncoder(C).double()
+    comp = PointNetEncoder(C, compile=True).double()
     comp.load_state_dict(enc.state_dict())
-    x = torch.randn(3, 40, C)
-    torch.testing.assert_close(comp(x), enc(x), rtol=1e-5, atol=1e-5)
+    x = torch.randn(3, 40, C, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(comp(x), enc(x), rtol=1e-9, atol=1e-9)
     comp(x).sum().backward()
     enc(x).sum().backward()
     for a, b in zip(comp.parameters(), enc.parameters()):
-        torch.testing.assert_close(a.grad, b.grad, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-8, atol=1e-9)
