@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 
 import pytest
+import torch
 
 SMALL_CLOUD = dict(cloud__num_points=256, cloud__num_surface=1024)
 
@@ -32,3 +33,12 @@ def small_env(task: str, object_ids, replicas: int = 1, **overrides):
 def door_env():
     """close_door over shipped doors 0 and 1, two replicas each (4 worlds)."""
     return small_env("close_door", [0, 1], replicas=2)
+
+
+@pytest.fixture(scope="module")
+def single_thread():
+    """Tiny ops: one intra-op thread is faster and robust to a busy machine (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

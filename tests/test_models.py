@@ -16,12 +16,8 @@ E, A, S, P, C = 8, 3, 5, 32, 6
 
 
 @pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Tiny ops: one intra-op thread is faster and robust to a busy machine (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _single_thread(single_thread):
+    """One intra-op thread for this module's tiny ops (conftest.single_thread)."""
 
 # torch 2.13 marks TorchScript and the TorchScript-based ONNX path as deprecated; they still work.
 _quiet_export = pytest.mark.filterwarnings(

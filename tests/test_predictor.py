@@ -19,12 +19,8 @@ from warp_afford.affordance import (
 
 
 @pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Tiny ops: one intra-op thread is faster and robust to a busy machine (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _single_thread(single_thread):
+    """One intra-op thread for this module's tiny ops (conftest.single_thread)."""
 
 
 def _door_cloud(n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

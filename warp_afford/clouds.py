@@ -57,22 +57,19 @@ def hidden_point_removal(points: np.ndarray, camera: np.ndarray, radius_factor: 
     return np.sort(v[v < len(points)])
 
 
-def visible_surface_points(obj, cfg: CloudCfg, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Surface samples of one object visible from ``cfg.views`` at the closed pose.
-
-    Returns:
-        points float32 [M, 3] (object frame, part at its closed pose), is_part bool [M], and the
-        part's closed pose T0 float64 [4, 4] (part frame -> object frame).
-    """
-    return _visible_surface_points(obj, cfg, _draw_seeds(rng))
-
-
 def _draw_seeds(rng: np.random.Generator) -> tuple[int, int]:
     """The two sampling seeds of one object (base, moving part), in the order they are drawn."""
     return int(rng.integers(2**31)), int(rng.integers(2**31))
 
 
-def _visible_surface_points(obj, cfg: CloudCfg, seeds: tuple[int, int]):
+def visible_surface_points(obj, cfg: CloudCfg, seeds: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Surface samples of one object visible from ``cfg.views`` at the closed pose (``seeds``: the
+    base and moving-part sampling seeds, see ``_draw_seeds``).
+
+    Returns:
+        points float32 [M, 3] (object frame, part at its closed pose), is_part bool [M], and the
+        part's closed pose T0 float64 [4, 4] (part frame -> object frame).
+    """
     import trimesh
 
     base = obj.base.surface_mesh()
@@ -117,9 +114,9 @@ def sample_object_clouds(objects, cfg: CloudCfg, rng: np.random.Generator, devic
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(max_workers=min(16, os.cpu_count() or 1)) as pool:
-            vis = list(pool.map(lambda a: _visible_surface_points(a[0], cfg, a[1]), zip(objects, seeds)))
+            vis = list(pool.map(lambda a: visible_surface_points(a[0], cfg, a[1]), zip(objects, seeds)))
     else:
-        vis = [_visible_surface_points(o, cfg, sd) for o, sd in zip(objects, seeds)]
+        vis = [visible_surface_points(o, cfg, sd) for o, sd in zip(objects, seeds)]
     M = max(len(v[0]) for v in vis)
     padded = np.zeros((len(vis), M, 3), dtype=np.float32)
     for k, (p, _, _) in enumerate(vis):

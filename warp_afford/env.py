@@ -364,11 +364,10 @@ class AffordEnv(VecEnv):
         graph = torch.cuda.CUDAGraph()
         stream = torch.cuda.Stream(device=dev)
         stream.wait_stream(torch.cuda.current_stream(dev))
-        wps = wp.stream_from_torch(stream)
-        U._STREAMS[(stream.device.index, stream.cuda_stream)] = wps  # one warp Stream for the capture stream
         self._capturing = True
         try:
             with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
+                wps = U.wp_stream(dev)  # the capture stream's Warp wrapper, the one the kernels launch on
                 wp.capture_begin(stream=wps, external=True)
                 try:
                     with wp.ScopedStream(wps, sync_enter=False, sync_exit=False):

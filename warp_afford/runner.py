@@ -305,7 +305,7 @@ class AffordRunner(OnPolicyRunner):
         pending = getattr(self, "_ep_pending", None)
         if pending is None:
             pending = self._ep_pending = []
-        pending.append(torch.stack([d.float(), lg.cur_reward_sum.clone(), lg.cur_episode_length.clone()]))
+        pending.append(torch.stack([d.float(), lg.cur_reward_sum, lg.cur_episode_length]))  # stack copies
         lg.cur_reward_sum.masked_fill_(d, 0.0)
         lg.cur_episode_length.masked_fill_(d, 0.0)
 
