@@ -4,7 +4,7 @@ Every function takes torch tensors (or warp arrays) on one device and returns to
 that device, zero-copy, launching on torch's current stream; float32 throughout. The same code
 runs on CPU Warp and CUDA.
 
-- :mod:`.dgt`: dynamic ground truth (paper eq. 1), brute force and hash-grid variants.
+- :mod:`.dgt`: dynamic ground truth (paper eq. 1), brute force.
 - :mod:`.fps`: farthest point sampling (one block per cloud, ragged clouds).
 - :mod:`.ball_query`: radius grouping for PointNet++ (first nsample points within a radius).
 - :mod:`.contact_buffer`: per-object contact buffer with uniform random eviction.
@@ -25,7 +25,7 @@ from .contacts import (
     extract_contacts,
     proxy_contacts,
 )
-from .dgt import DGTHashGrid, dynamic_ground_truth, dynamic_ground_truth_hashgrid
+from .dgt import dynamic_ground_truth
 from .fps import farthest_point_sample, gather_points
 from .pointcloud import (
     PartMeshes,
@@ -48,12 +48,10 @@ __all__ = [
     "ROLE_OTHER",
     "ROLE_PART",
     "ContactBuffer",
-    "DGTHashGrid",
     "PartMeshes",
     "backproject",
     "ball_query",
     "dynamic_ground_truth",
-    "dynamic_ground_truth_hashgrid",
     "extract_contacts",
     "farthest_point_sample",
     "finger_points",

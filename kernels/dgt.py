@@ -9,15 +9,15 @@ The maximum is taken per object (the public implementation used one maximum over
 known defect). An object with no records scores zero everywhere. With a mask, masked-out points
 score zero and are left out of the maximum.
 
-Two implementations with the same result:
+:func:`dynamic_ground_truth` is brute force: every point against every valid record of its object
+(two launches: counts + per-block maximum with one atomic per block, then normalisation).
 
-- :func:`dynamic_ground_truth`: brute force, every point against every valid record of its object
-  (two launches: counts + per-block maximum with one atomic per block, then normalisation).
-- :func:`dynamic_ground_truth_hashgrid`: a ``wp.HashGrid`` over all records grouped by object
-  (group id = object, invalid slots get group -1). On an H100 it was slower than brute force in
-  every configuration measured (r = 0.1 m on ~0.6 m objects, L = 512 to 16384: the 27 cells around
-  a point hold most records anyway, and the grid is rebuilt per call); it only pays off when r is
-  small against the object's extent. Brute force: K=44, N=8192, L=512 in 0.09 ms of kernel time.
+A ``wp.HashGrid`` variant (records grouped by object, rebuilt per call) was removed: on an NVIDIA
+H100 80GB HBM3 (warp 1.19.0, ``train/bench_kernels.py``, r = 0.1 m on ~0.6 m objects, N = 8192) it
+was slower than brute force in every case, ms per call, brute force / hash grid / torch.cdist
+reference: K=44 L=512 0.16 / 1.41 / 3.3; K=1024 L=512 1.02 / 41.5 / 74.6; K=44 L=4096
+0.67 / 4.0 / 25.5; K=44 L=16384 2.46 / 10.1 / 101. (The 27 cells around a point hold most
+records at this radius; a grid would only pay off for r small against the object's extent.)
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import warp as wp
 
 from . import _util as U
 
-__all__ = ["dynamic_ground_truth", "dynamic_ground_truth_hashgrid", "DGTHashGrid"]
+__all__ = ["dynamic_ground_truth"]
 
 # Each thread scores this many points (register blocking: one buffer load serves 4 points).
 _PPT = 4
@@ -154,134 +154,6 @@ def dynamic_ground_truth(points, buffer, counts, radius: float, eps: float = 1e-
             U.to_wp(counts),
             None if mask is None else U.to_wp(mask),
             r2,
-            U.to_wp(scores),
-            U.to_wp(max_count),
-        ],
-        dev,
-        block_dim=bd,
-    )
-    U.launch(_dgt_normalise_kernel, (K, N), [U.to_wp(scores), U.to_wp(max_count), float(eps)], dev)
-    return scores
-
-
-# ------------------------------------------------------------------------------------------------
-# Hash-grid variant
-# ------------------------------------------------------------------------------------------------
-
-
-@wp.kernel
-def _record_groups_kernel(
-    counts: wp.array(dtype=wp.int32),  # [K]
-    capacity: int,
-    groups: wp.array(dtype=wp.int32),  # [K*L]
-):
-    # Thread i = k*L + j marks record slot j of object k with group k if valid, else -1.
-    i = wp.tid()
-    k = i // capacity
-    j = i - k * capacity
-    g = int(-1)
-    if j < counts[k]:
-        g = k
-    groups[i] = g
-
-
-@wp.kernel
-def _dgt_grid_count_kernel(
-    grid: wp.uint64,
-    points: wp.array2d(dtype=wp.vec3),  # [K, N]
-    records: wp.array(dtype=wp.vec3),  # [K*L] (the buffer, flattened)
-    mask: wp.array2d(dtype=wp.bool),  # [K, N] or None
-    radius: float,
-    r2: float,
-    out_count: wp.array2d(dtype=wp.float32),  # [K, N]
-    out_max: wp.array(dtype=wp.int32),  # [K]
-):
-    # Thread (k, n) counts object k's records (hash-grid group k) within r of point n; the
-    # block's max count goes to out_max[k] with one atomic (threads map 1:1 to points).
-    k, blk, lane = wp.tid()
-    bd = wp.block_dim()
-    n = blk * bd + lane
-    c = int(0)
-    active = n < points.shape[1]
-    if active and mask:
-        active = mask[k, n]
-    if active:
-        p = points[k, n]
-        query = wp.hash_grid_query(grid, p, radius, k)
-        idx = int(0)
-        while wp.hash_grid_query_next(query, idx):
-            d = p - records[idx]
-            if wp.dot(d, d) < r2:
-                c += 1
-    if n < points.shape[1]:
-        out_count[k, n] = float(c)
-    bm = wp.tile_max(wp.tile(c))[0]
-    if lane == 0 and bm > 0:
-        wp.atomic_max(out_max, k, bm)
-
-
-class DGTHashGrid:
-    """A reusable ``wp.HashGrid`` (and group scratch) for :func:`dynamic_ground_truth_hashgrid`.
-
-    Args:
-        device: torch device (or string) of the buffers it will serve.
-        dims: hash-grid cells per axis (cells are hashed, so the grid does not need to span the scene).
-    """
-
-    def __init__(self, device, dims: int = 128):
-        self.device = torch.device(device)
-        self.grid = wp.HashGrid(dims, dims, dims, device=U.wp_device(self.device))
-        self._groups = None
-
-    def groups(self, n: int) -> torch.Tensor:
-        if self._groups is None or self._groups.numel() != n:
-            self._groups = torch.empty((n,), dtype=torch.int32, device=self.device)
-        return self._groups
-
-
-def dynamic_ground_truth_hashgrid(
-    points, buffer, counts, radius: float, eps: float = 1e-6, mask=None, grid: DGTHashGrid | None = None
-) -> torch.Tensor:
-    """Same result as :func:`dynamic_ground_truth`, via a hash grid over the records (large L).
-
-    The grid is built over all K*L buffer slots with group id = object (invalid slots -1), cell
-    size ``radius``; each point visits only its own object's candidates in the 27 neighbouring
-    cells. Pass a :class:`DGTHashGrid` to reuse the grid's memory between calls.
-    """
-    points, buffer, counts, mask, dev = _check_inputs(points, buffer, counts, mask)
-    K, N = points.shape[0], points.shape[1]
-    L = buffer.shape[1]
-    scores = torch.empty((K, N), dtype=torch.float32, device=dev)
-    max_count = torch.zeros((K,), dtype=torch.int32, device=dev)
-    if K == 0 or N == 0:
-        return scores
-    if L == 0:
-        return scores.zero_()
-    if grid is None:
-        grid = DGTHashGrid(dev)
-    elif grid.device != dev:
-        raise ValueError(f"grid is on {grid.device}, inputs on {dev}")
-    groups = grid.groups(K * L)
-    U.launch(_record_groups_kernel, (K * L,), [U.to_wp(counts), L, U.to_wp(groups)], dev)
-    records = U.to_wp_array(buffer.reshape(K * L, 3), wp.vec3)
-    if dev.type == "cuda":
-        with wp.ScopedStream(U.wp_stream(dev)):
-            grid.grid.build(records, float(radius), groups=U.to_wp_array(groups))
-    else:
-        with wp.ScopedDevice("cpu"):
-            grid.grid.build(records, float(radius), groups=U.to_wp_array(groups))
-    bd = U.tile_block_dim(dev)
-    nblk = (N + bd - 1) // bd
-    U.launch(
-        _dgt_grid_count_kernel,
-        (K, nblk, bd),
-        [
-            grid.grid.id,
-            U.to_wp(points, wp.vec3),
-            records,
-            None if mask is None else U.to_wp(mask),
-            float(radius),
-            float(radius) * float(radius),
             U.to_wp(scores),
             U.to_wp(max_count),
         ],

@@ -81,72 +81,16 @@ def _fps_kernel(
                 out_unique[b, j] = False
 
 
-@wp.func
-def _lexmax(a: wp.vec2, b: wp.vec2) -> wp.vec2:
-    # (distance, -index): larger distance wins, ties go to the larger -index (the lower index)
-    if a[0] > b[0]:
-        return a
-    if b[0] > a[0]:
-        return b
-    if a[1] >= b[1]:
-        return a
-    return b
-
-
-@wp.kernel(module="unique")  # own module: a CUDA build problem here cannot take _fps_kernel down with it
-def _fps_kernel_lex(
-    points: wp.array2d(dtype=wp.vec3),  # [B, N], N < 2^24 (indices exact in float32)
-    valid_counts: wp.array(dtype=wp.int32),  # [B] or None (all N valid)
-    start: int,
-    num_samples: int,
-    min_dist: wp.array2d(dtype=wp.float32),  # [B, N] scratch
-    out_idx: wp.array2d(dtype=wp.int32),  # [B, S]
-    out_unique: wp.array2d(dtype=wp.bool),  # [B, S]
-):
-    # Same as _fps_kernel (block b samples cloud b, lanes stride over its points), with one
-    # block-wide reduction per step over (distance, -index) pairs instead of a max then a min.
-    b, lane = wp.tid()
-    bd = wp.block_dim()
-    n = points.shape[1]
-    if valid_counts:
-        n = wp.clamp(valid_counts[b], 0, n)
-    if n > 0:  # uniform across the block
-        cur = start
-        if cur < 0 or cur >= n:
-            cur = 0
-        m = wp.min(num_samples, n)
-        for i in range(lane, n, bd):
-            min_dist[b, i] = float(wp.inf)
-        if lane == 0:
-            out_idx[b, 0] = cur
-        for j in range(1, m):
-            p = points[b, cur]
-            best = wp.vec2(-1.0, -2.0e9)
-            for i in range(lane, n, bd):
-                d = points[b, i] - p
-                md = wp.min(min_dist[b, i], wp.dot(d, d))
-                min_dist[b, i] = md
-                if md > best[0]:
-                    best = wp.vec2(md, -float(i))
-            win = wp.tile_reduce(_lexmax, wp.tile(best, preserve_type=True))[0]
-            cur = int(-win[1])
-            if lane == 0:
-                out_idx[b, j] = cur
-        if lane == 0:
-            for j in range(num_samples):
-                if j >= m:
-                    out_idx[b, j] = out_idx[b, j % m]
-                out_unique[b, j] = j < m
-    else:
-        if lane == 0:
-            for j in range(num_samples):
-                out_idx[b, j] = 0
-                out_unique[b, j] = False
-
-
 def farthest_point_sample(points, num_samples: int, start: int = 0, valid_counts=None, return_mask: bool = False,
-                          block_dim: int | None = None, impl: str = "two_pass"):
+                          block_dim: int | None = None):
     """Greedy farthest point sampling per cloud.
+
+    Each step takes two block reductions: a max of the lanes' best distances, then a min of the
+    indices that hold it. This two-pass step was measured faster than a lexicographic
+    single-reduction variant (one block reduction over (distance, -index) pairs; since removed) on
+    an NVIDIA H100 80GB HBM3 (warp 1.19.0, ``train/bench_kernels.py``), B=352, S=2048: N=8192
+    15.7 ms vs 17.4 ms at block 512, N=16384 33.1 ms vs 37.9 ms at block 1024; at block 256 the
+    two were about equal.
 
     Args:
         points: float32 [B, N, 3] (any frame).
@@ -156,9 +100,6 @@ def farthest_point_sample(points, num_samples: int, start: int = 0, valid_counts
         return_mask: also return the bool [B, S] mask of unique samples (False on the cyclic
             repeats used when S exceeds the valid count).
         block_dim: threads per cloud on CUDA (default 512 for N <= 8192, else 1024; the CPU uses 1).
-        impl: ``"two_pass"`` (default: a block max of the distances, then a block min of the
-            indices holding it; measured on an H100) or ``"lex"`` (one block reduction per step over
-            (distance, -index) pairs, N < 2^24; same result on the CPU, not yet run on CUDA).
 
     Returns:
         int32 [B, S] indices into dim 1 of ``points`` (and the mask if ``return_mask``).
@@ -182,11 +123,8 @@ def farthest_point_sample(points, num_samples: int, start: int = 0, valid_counts
             bd = 512 if N <= 8192 else 1024  # H100: fastest for 8192 / 16384 points (train/bench_kernels.py)
         else:
             bd = int(block_dim)
-        if impl not in ("lex", "two_pass"):
-            raise ValueError(f"impl must be 'lex' or 'two_pass', got {impl!r}")
-        kernel = _fps_kernel_lex if (impl == "lex" and N < (1 << 24)) else _fps_kernel
         U.launch(
-            kernel,
+            _fps_kernel,
             (B, bd),
             [
                 U.to_wp(points, wp.vec3),

@@ -4,9 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from warp_afford.kernels import dynamic_ground_truth, dynamic_ground_truth_hashgrid
-
-VARIANTS = [dynamic_ground_truth, dynamic_ground_truth_hashgrid]
+from warp_afford.kernels import dynamic_ground_truth
 
 
 def dgt_numpy(points, buffer, counts, radius, eps=1e-6, mask=None):
@@ -39,10 +37,9 @@ def _t(*a):
     return [torch.from_numpy(np.ascontiguousarray(x)) for x in a]
 
 
-@pytest.mark.parametrize("fn", VARIANTS)
-def test_random_against_numpy(case, fn):
+def test_random_against_numpy(case):
     pts, buf, counts = case
-    got = fn(*_t(pts, buf, counts), 0.1).numpy()
+    got = dynamic_ground_truth(*_t(pts, buf, counts), 0.1).numpy()
     ref = dgt_numpy(pts, buf, counts, 0.1)
     assert got.shape == (5, 300) and got.dtype == np.float32
     np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-7)
@@ -52,38 +49,34 @@ def test_random_against_numpy(case, fn):
         assert abs(got[k].max() - 1.0) < 1e-5
 
 
-@pytest.mark.parametrize("fn", VARIANTS)
-def test_mask(case, fn):
+def test_mask(case):
     pts, buf, counts = case
     rng = np.random.default_rng(1)
     mask = rng.random(pts.shape[:2]) < 0.5
-    got = fn(*_t(pts, buf, counts), 0.1, mask=torch.from_numpy(mask)).numpy()
+    got = dynamic_ground_truth(*_t(pts, buf, counts), 0.1, mask=torch.from_numpy(mask)).numpy()
     np.testing.assert_allclose(got, dgt_numpy(pts, buf, counts, 0.1, mask=mask), rtol=1e-6, atol=1e-7)
     assert np.all(got[~mask] == 0.0)
 
 
-@pytest.mark.parametrize("fn", VARIANTS)
-def test_one_record_outside_radius_and_eps(fn):
+def test_one_record_outside_radius_and_eps():
     pts = np.array([[[0, 0, 0], [0.05, 0, 0], [0.5, 0, 0], [0.0999, 0, 0]]], np.float32)
     buf = np.zeros((1, 4, 3), np.float32)
     buf[0, 0] = [0.0, 0.0, 0.0]
     buf[0, 1:] = [5.0, 5.0, 5.0]  # slots beyond counts must be ignored
-    got = fn(*_t(pts, buf, np.array([1], np.int32)), 0.1, eps=0.5).numpy()
+    got = dynamic_ground_truth(*_t(pts, buf, np.array([1], np.int32)), 0.1, eps=0.5).numpy()
     np.testing.assert_allclose(got[0], [1 / 1.5, 1 / 1.5, 0.0, 1 / 1.5], rtol=1e-6)
     # all records outside the radius -> all zero (max 0)
     far = np.full((1, 4, 3), 3.0, np.float32)
-    assert np.all(fn(*_t(pts, far, np.array([4], np.int32)), 0.1).numpy() == 0.0)
+    assert np.all(dynamic_ground_truth(*_t(pts, far, np.array([4], np.int32)), 0.1).numpy() == 0.0)
 
 
-def test_variants_agree_many_records():
+def test_many_records_against_numpy():
     rng = np.random.default_rng(2)
     pts = rng.uniform(-0.2, 0.2, (3, 200, 3)).astype(np.float32)
     buf = rng.normal(0.0, 0.05, (3, 500, 3)).astype(np.float32)
     counts = np.array([500, 250, 3], np.int32)
-    a = dynamic_ground_truth(*_t(pts, buf, counts), 0.05).numpy()
-    b = dynamic_ground_truth_hashgrid(*_t(pts, buf, counts), 0.05).numpy()
-    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(a, dgt_numpy(pts, buf, counts, 0.05), rtol=1e-6, atol=1e-7)
+    got = dynamic_ground_truth(*_t(pts, buf, counts), 0.05).numpy()
+    np.testing.assert_allclose(got, dgt_numpy(pts, buf, counts, 0.05), rtol=1e-6, atol=1e-7)
 
 
 def test_shape_validation():

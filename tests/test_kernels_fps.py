@@ -32,19 +32,17 @@ def clouds():
     return rng.normal(size=(4, 150, 3)).astype(np.float32)
 
 
-@pytest.mark.parametrize("impl", ["lex", "two_pass"])
-def test_order_matches_numpy(clouds, impl):
-    idx = farthest_point_sample(torch.from_numpy(clouds), 40, start=5, impl=impl)
+def test_order_matches_numpy(clouds):
+    idx = farthest_point_sample(torch.from_numpy(clouds), 40, start=5)
     assert idx.dtype == torch.int32 and idx.shape == (4, 40)
     for b in range(4):
         np.testing.assert_array_equal(idx[b].numpy(), fps_numpy(clouds[b], 40, start=5)[0])
 
 
-@pytest.mark.parametrize("impl", ["lex", "two_pass"])
-def test_ragged_one_point_and_oversampling(clouds, impl):
+def test_ragged_one_point_and_oversampling(clouds):
     valid = np.array([150, 10, 1, 0], np.int32)
     idx, uniq = farthest_point_sample(torch.from_numpy(clouds), 16, valid_counts=torch.from_numpy(valid),
-                                      return_mask=True, impl=impl)
+                                      return_mask=True)
     for b in range(4):
         ref_i, ref_u = fps_numpy(clouds[b], 16, n_valid=valid[b])
         np.testing.assert_array_equal(idx[b].numpy(), ref_i)
@@ -54,12 +52,11 @@ def test_ragged_one_point_and_oversampling(clouds, impl):
     assert uniq[3].sum() == 0
 
 
-@pytest.mark.parametrize("impl", ["lex", "two_pass"])
-def test_ties_lowest_index_and_start_out_of_range(impl):
+def test_ties_lowest_index_and_start_out_of_range():
     # integer grid: exact squared distances, many ties
     g = np.stack(np.meshgrid(np.arange(4), np.arange(3), np.arange(2), indexing="ij"), -1)
     g = g.reshape(1, -1, 3).astype(np.float32)
-    idx = farthest_point_sample(torch.from_numpy(g), 24, start=0, impl=impl)
+    idx = farthest_point_sample(torch.from_numpy(g), 24, start=0)
     np.testing.assert_array_equal(idx[0].numpy(), fps_numpy(g[0], 24)[0])
     assert sorted(idx[0].tolist()) == list(range(24))
     idx2 = farthest_point_sample(torch.from_numpy(g), 5, start=100)  # start outside -> 0

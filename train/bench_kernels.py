@@ -4,9 +4,9 @@ Measures, per case: the launcher's time per call (torch CUDA events around ``--i
 after ``--warmup`` calls, i.e. GPU time including any launch gaps) and, on CUDA, the summed time
 of the Warp kernels of one call (``wp.timing_begin(TIMING_KERNEL)``), against references:
 
-- DGT (brute force and hash grid) vs a ``torch.cdist`` reference (chunked over objects), with the
-  max abs difference of the scores;
-- FPS vs a vectorised torch greedy loop;
+- DGT (brute force) vs a ``torch.cdist`` reference (chunked over objects), with the max abs
+  difference of the scores;
+- FPS at block sizes 256/512/1024 on CUDA vs a vectorised torch greedy loop;
 - contact-buffer insert;
 - ray casting (2 part meshes per env, poses applied per ray) vs raw ``wp.mesh_query_ray``
   throughput on the same meshes and rays in the same run, plus back-projection and sampling.
@@ -138,33 +138,30 @@ def run_checks(dev) -> list[dict]:
         print(f"[check] {'PASS' if ok else 'FAIL'} {name} {detail}")
 
     g = torch.Generator().manual_seed(10)
-    # DGT: both variants vs torch (cdist) and vs CPU Warp, with a mask
+    # DGT vs torch (cdist) and vs CPU Warp, with a mask
     pts = torch.rand((44, 2048, 3), generator=g) * 0.6 - 0.3
     buf = torch.randn((44, 512, 3), generator=g) * 0.1
     cnt = torch.randint(0, 513, (44,), generator=g, dtype=torch.int32)
     cnt[:2] = torch.tensor([0, 1])
     mask = torch.rand((44, 2048), generator=g) < 0.8
-    for fn in (K.dynamic_ground_truth, K.dynamic_ground_truth_hashgrid):
-        a = fn(pts.to(dev), buf.to(dev), cnt.to(dev), 0.1, mask=mask.to(dev)).cpu()
-        b = fn(pts, buf, cnt, 0.1, mask=mask)
-        r = dgt_cdist(pts.to(dev), buf.to(dev), cnt.to(dev), 0.1, mask=mask.to(dev)).cpu()
-        bad = ((a - b).abs() > 1e-6).float().mean().item()
-        check(f"{fn.__name__} device==cpu", bad < 1e-4, f"mismatch fraction {bad:.2e}")
-        bad_r = ((a - r).abs() > 1e-5).float().mean().item()  # cdist rounds differently at |p - q| ~ r
-        check(f"{fn.__name__} vs torch.cdist", bad_r < 1e-3 and bool((a[0] == 0).all()),
-              f"mismatch fraction {bad_r:.2e}, max diff {float((a - r).abs().max()):.2e}")
+    a = K.dynamic_ground_truth(pts.to(dev), buf.to(dev), cnt.to(dev), 0.1, mask=mask.to(dev)).cpu()
+    b = K.dynamic_ground_truth(pts, buf, cnt, 0.1, mask=mask)
+    r = dgt_cdist(pts.to(dev), buf.to(dev), cnt.to(dev), 0.1, mask=mask.to(dev)).cpu()
+    bad = ((a - b).abs() > 1e-6).float().mean().item()
+    check("dynamic_ground_truth device==cpu", bad < 1e-4, f"mismatch fraction {bad:.2e}")
+    bad_r = ((a - r).abs() > 1e-5).float().mean().item()  # cdist rounds differently at |p - q| ~ r
+    check("dynamic_ground_truth vs torch.cdist", bad_r < 1e-3 and bool((a[0] == 0).all()),
+          f"mismatch fraction {bad_r:.2e}, max diff {float((a - r).abs().max()):.2e}")
     # FPS on an integer grid (exact distances, ties) and ragged counts
     grid = torch.stack(torch.meshgrid(torch.arange(16), torch.arange(16), torch.arange(8), indexing="ij"), -1)
     grid = grid.reshape(1, -1, 3).float().repeat(4, 1, 1)
     vc = torch.tensor([2048, 100, 1, 0], dtype=torch.int32)
     ib, mb = K.farthest_point_sample(grid, 300, start=7, valid_counts=vc, return_mask=True)
-    for impl in ("two_pass", "lex"):
-        try:
-            ia, ma = K.farthest_point_sample(grid.to(dev), 300, start=7, valid_counts=vc.to(dev), return_mask=True,
-                                             impl=impl)
-            check(f"fps {impl} device==cpu (ties, ragged)", torch.equal(ia.cpu(), ib) and torch.equal(ma.cpu(), mb))
-        except Exception as exc:
-            check(f"fps {impl} device==cpu (ties, ragged)", False, repr(exc)[:200])
+    try:
+        ia, ma = K.farthest_point_sample(grid.to(dev), 300, start=7, valid_counts=vc.to(dev), return_mask=True)
+        check("fps device==cpu (ties, ragged)", torch.equal(ia.cpu(), ib) and torch.equal(ma.cpu(), mb))
+    except Exception as exc:
+        check("fps device==cpu (ties, ragged)", False, repr(exc)[:200])
     rp = torch.randn((8, 4096, 3), generator=g)
     check("fps == torch greedy (random)", torch.equal(K.farthest_point_sample(rp.to(dev), 256).long().cpu(),
                                                       fps_torch(rp.to(dev), 256).cpu()))
@@ -245,19 +242,14 @@ def bench_dgt(dev, cfgs, iters, warmup, rows):
         buf = (torch.randn((Kn, L, 3), generator=g) * 0.1).to(dev)
         counts = torch.randint(0, L + 1, (Kn,), generator=g, dtype=torch.int32).to(dev)
         counts[0] = L
-        grid = K.DGTHashGrid(dev)
         ref = dgt_cdist(pts, buf, counts, 0.1)
-        fns = {
-            "dgt_bruteforce": lambda: K.dynamic_ground_truth(pts, buf, counts, 0.1),
-            "dgt_hashgrid": lambda: K.dynamic_ground_truth_hashgrid(pts, buf, counts, 0.1, grid=grid),
-        }
+        fn = lambda: K.dynamic_ground_truth(pts, buf, counts, 0.1)  # noqa: E731
         t_ref = time_call(lambda: dgt_cdist(pts, buf, counts, 0.1), dev, max(1, iters // 4), 1)
         rows.append(dict(case="dgt_torch_cdist", size=f"K={Kn} N={N} L={L}", ms=t_ref, kernel_ms=None))
-        for name, fn in fns.items():
-            err = float((fn() - ref).abs().max())
-            ms = time_call(fn, dev, iters, warmup)
-            rows.append(dict(case=name, size=f"K={Kn} N={N} L={L}", ms=ms, kernel_ms=kernel_time(fn, dev),
-                             speedup_vs_cdist=t_ref / ms, max_abs_err=err))
+        err = float((fn() - ref).abs().max())
+        ms = time_call(fn, dev, iters, warmup)
+        rows.append(dict(case="dgt_bruteforce", size=f"K={Kn} N={N} L={L}", ms=ms, kernel_ms=kernel_time(fn, dev),
+                         speedup_vs_cdist=t_ref / ms, max_abs_err=err))
 
 
 def bench_fps(dev, cfgs, iters, warmup, rows):
@@ -266,18 +258,16 @@ def bench_fps(dev, cfgs, iters, warmup, rows):
         pts = torch.randn((B, N, 3), generator=g).to(dev)
         t_ref = time_call(lambda: fps_torch(pts, S), dev, 1, 1)
         ref = fps_torch(pts, S)
-        variants = [(i, bd) for i in ("lex", "two_pass") for bd in (256, 512, 1024)] if dev.type == "cuda" else [
-            ("lex", None), ("two_pass", None)]
-        for impl, bd in variants:
-            fn = lambda bd=bd, impl=impl: K.farthest_point_sample(pts, S, block_dim=bd, impl=impl)  # noqa: E731
+        for bd in (256, 512, 1024) if dev.type == "cuda" else (None,):
+            fn = lambda bd=bd: K.farthest_point_sample(pts, S, block_dim=bd)  # noqa: E731
             try:
                 ms = time_call(fn, dev, iters, warmup)
-            except Exception as exc:  # keep benchmarking the other variants
-                rows.append(dict(case=f"fps_{impl}_block{bd or 1}", size=f"B={B} N={N} S={S}", ms=float("nan"),
+            except Exception as exc:  # keep benchmarking the other block sizes
+                rows.append(dict(case=f"fps_block{bd or 1}", size=f"B={B} N={N} S={S}", ms=float("nan"),
                                  kernel_ms=None, error=repr(exc)[:200]))
                 continue
             same = bool(torch.equal(fn().long(), ref))
-            rows.append(dict(case=f"fps_{impl}_block{bd or 1}", size=f"B={B} N={N} S={S}", ms=ms,
+            rows.append(dict(case=f"fps_block{bd or 1}", size=f"B={B} N={N} S={S}", ms=ms,
                              kernel_ms=kernel_time(fn, dev, reps=2), torch_loop_ms=t_ref, speedup_vs_torch=t_ref / ms,
                              equal_to_torch=same))
 
