@@ -39,6 +39,7 @@ __all__ = [
     "labels_from_shape_index",
     "look_at_pose",
     "pinhole_rays",
+    "policy_cloud",
     "raycast_depth_labels",
     "raycast_point_cloud",
     "sample_cloud",
@@ -221,6 +222,148 @@ def finger_points(finger_local, finger_pose_world, frame_pose_world=None) -> tor
             _finger_points_kernel,
             (E, 2 * F),
             [U.to_wp(loc, wp.vec3), U.to_wp(pose, wp.transform), frame_wp, U.to_wp(out, wp.vec3)],
+            dev,
+        )
+    return out
+
+
+@wp.kernel
+def _policy_cloud_kernel(
+    object_xyz: wp.array2d(dtype=wp.vec3),  # [E, N] object points already in the output frame, or None
+    object_flag: wp.array2d(dtype=wp.float32),  # [E, N] moving-part flag with object_xyz, or None
+    points: wp.array2d(dtype=wp.vec3),  # [K, N] canonical points, each in its part's frame (if object_xyz is None)
+    point_part: wp.array2d(dtype=wp.int32),  # [K, N] part slot of each canonical point
+    object_ids: wp.array(dtype=wp.int32),  # [E]
+    part_poses: wp.array2d(dtype=wp.transform),  # [E, P] part -> world
+    finger_local: wp.array2d(dtype=wp.vec3),  # [2, F] points in each finger's body frame
+    finger_pose: wp.array2d(dtype=wp.transform),  # [E, 2] finger body -> world
+    affordance: wp.array2d(dtype=wp.float32),  # [E, N] or None (zeros)
+    frame: wp.array(dtype=wp.transform),  # [E] output frame -> world, or None
+    n_obj: int,
+    out: wp.array3d(dtype=wp.float32),  # [E, N + 2F, 6]
+):
+    # Thread (e, i) writes all 6 channels of point i of env e's cloud: i < N an object point
+    # (xyz, part flag, affordance, 0), else finger point i - N (xyz, 0, 0, 1).
+    e, i = wp.tid()
+    xyz = wp.vec3()
+    flag = float(0.0)
+    aff = float(0.0)
+    finger = float(0.0)
+    if i < n_obj:
+        if object_xyz:
+            xyz = object_xyz[e, i]
+            flag = object_flag[e, i]
+        else:
+            k = object_ids[e]
+            pslot = point_part[k, i]
+            X = _to_frame(part_poses[e, wp.clamp(pslot, 0, part_poses.shape[1] - 1)], frame, e)
+            xyz = wp.transform_point(X, points[k, i])
+            if pslot != 0:
+                flag = 1.0
+        if affordance:
+            aff = affordance[e, i]
+    else:
+        F = finger_local.shape[1]
+        j = i - n_obj
+        f = j // F
+        X = _to_frame(finger_pose[e, f], frame, e)
+        xyz = wp.transform_point(X, finger_local[f, j - f * F])
+        finger = 1.0
+    out[e, i, 0] = xyz[0]
+    out[e, i, 1] = xyz[1]
+    out[e, i, 2] = xyz[2]
+    out[e, i, 3] = flag
+    out[e, i, 4] = aff
+    out[e, i, 5] = finger
+
+
+def policy_cloud(
+    finger_local, finger_pose_world, *, points=None, point_part=None, object_ids=None, part_poses_world=None,
+    object_xyz=None, object_part_flag=None, affordance=None, frame_pose_world=None, out=None,
+) -> torch.Tensor:
+    """The policy's point cloud of every env, all 6 channels written in one launch.
+
+    Channels per point: ``xyz`` (output frame), moving-part flag, affordance, finger flag. Points
+    ``0..N-1`` are the object's, ``N..N+2F-1`` the two fingers' (as :func:`finger_points`). The
+    object points come either from canonical clouds moved with their parts (``points``,
+    ``point_part``, ``object_ids``, ``part_poses_world``: as :func:`transform_points_by_part`; the
+    part flag is ``point_part != 0``) or ready-made (``object_xyz`` float32 [E, N, 3] already in the
+    output frame, with ``object_part_flag`` float32 [E, N], e.g. a ray-cast cloud).
+
+    Args:
+        finger_local: float32 [2, F, 3] (or [F, 3] for both fingers), finger body frames.
+        finger_pose_world: [E, 2, 7] finger body poses.
+        points, point_part, object_ids, part_poses_world: float32 [K, N, 3], int [K, N], int32 [E],
+            [E, P, 7] (pre-sampled object clouds).
+        object_xyz, object_part_flag: float32 [E, N, 3] and [E, N] (instead of the four above).
+        affordance: optional float32 [E, N] (default zeros).
+        frame_pose_world: optional [E, 7] output frame (default world; applied to canonical and
+            finger points only: ``object_xyz`` is taken as given).
+        out: optional contiguous float32 [E, N + 2F, 6] to write into.
+
+    Returns:
+        float32 [E, N + 2F, 6].
+    """
+    loc = U.as_torch(finger_local, "finger_local")
+    if loc.dim() == 2:
+        loc = loc.unsqueeze(0).expand(2, -1, -1)
+    loc = U.float3(loc, "finger_local", (2, None))
+    F = loc.shape[1]
+    fpose = U.pose7(finger_pose_world, "finger_pose_world", (None, 2))
+    E = fpose.shape[0]
+    frame, frame_wp = _frame_arg(frame_pose_world, E)
+    if object_xyz is not None:
+        if points is not None or part_poses_world is not None:
+            raise ValueError("pass either object_xyz (+ object_part_flag) or points/point_part/object_ids/part_poses_world")
+        oxyz = U.float3(object_xyz, "object_xyz", (E, None))
+        N = oxyz.shape[1]
+        if object_part_flag is None:
+            raise ValueError("object_xyz needs object_part_flag (float32 [E, N])")
+        oflag = U.as_torch(object_part_flag, "object_part_flag")
+        U.check_shape(oflag, "object_part_flag", (E, N))
+        oflag = oflag.to(torch.float32).contiguous()
+        pts = torch.zeros((1, 1, 3), dtype=torch.float32, device=oxyz.device)
+        part = torch.zeros((1, 1), dtype=torch.int32, device=oxyz.device)
+        ids = torch.zeros((E,), dtype=torch.int32, device=oxyz.device)
+        poses = torch.zeros((E, 1, 7), dtype=torch.float32, device=oxyz.device)
+        obj_args = [U.to_wp(oxyz, wp.vec3), U.to_wp(oflag)]
+    else:
+        if points is None or point_part is None or object_ids is None or part_poses_world is None:
+            raise ValueError("policy_cloud needs points, point_part, object_ids and part_poses_world "
+                             "(or object_xyz + object_part_flag)")
+        pts = U.float3(points, "points", (None, None))
+        K, N = pts.shape[0], pts.shape[1]
+        part = U.int32(point_part, "point_part", (K, N))
+        ids = U.int32(object_ids, "object_ids", (E,))
+        poses = U.pose7(part_poses_world, "part_poses_world", (E, None))
+        oxyz = oflag = None
+        obj_args = [None, None]
+    aff = None
+    if affordance is not None:
+        aff = U.as_torch(affordance, "affordance")
+        U.check_shape(aff, "affordance", (E, N))
+        if aff.dtype != torch.float32:
+            raise ValueError(f"affordance must be float32, got {aff.dtype}")
+        aff = aff.contiguous()
+    dev = U.same_device(loc, fpose, frame, pts, part, ids, poses, oxyz, aff)
+    out = _out_arg(out, (E, N + 2 * F, 6), dev)
+    if E and N + 2 * F:
+        U.launch(
+            _policy_cloud_kernel,
+            (E, N + 2 * F),
+            [
+                *obj_args,
+                U.to_wp(pts, wp.vec3),
+                U.to_wp(part),
+                U.to_wp(ids),
+                U.to_wp(poses, wp.transform),
+                U.to_wp(loc, wp.vec3),
+                U.to_wp(fpose, wp.transform),
+                None if aff is None else U.to_wp(aff),
+                frame_wp,
+                int(N),
+                U.to_wp(out),
+            ],
             dev,
         )
     return out

@@ -15,6 +15,7 @@ from warp_afford.kernels import (
     labels_from_shape_index,
     look_at_pose,
     pinhole_rays,
+    policy_cloud,
     raycast_depth_labels,
     raycast_point_cloud,
     sample_cloud,
@@ -108,6 +109,87 @@ def test_finger_points():
     two = np.stack([loc, -loc])
     got2 = finger_points(T(two), T(poses)).numpy()
     np.testing.assert_allclose(got2[0, F:], apply_pose(poses[0, 1].astype(np.float64), -loc), atol=1e-5)
+
+
+def policy_cloud_numpy(loc2, fposes, frame, aff, pts=None, part=None, ids=None, poses=None, xyz=None, flag=None):
+    """float64 NumPy twin of policy_cloud: [E, N + 2F, 6]."""
+    E, F = fposes.shape[0], loc2.shape[1]
+    N = xyz.shape[1] if xyz is not None else pts.shape[1]
+    out = np.zeros((E, N + 2 * F, 6))
+    for e in range(E):
+        inv = (lambda w: w) if frame is None else (lambda w, f=frame[e].astype(np.float64): apply_inverse(f, w))
+        if xyz is not None:
+            out[e, :N, :3], out[e, :N, 3] = xyz[e], flag[e]
+        else:
+            k = ids[e]
+            for n in range(N):
+                pslot = int(np.clip(part[k, n], 0, poses.shape[1] - 1))
+                out[e, n, :3] = inv(apply_pose(poses[e, pslot].astype(np.float64), pts[k, n][None]))[0]
+                out[e, n, 3] = float(part[k, n] != 0)
+        out[e, :N, 4] = 0.0 if aff is None else aff[e]
+        for f in range(2):
+            out[e, N + f * F:N + (f + 1) * F, :3] = inv(apply_pose(fposes[e, f].astype(np.float64), loc2[f]))
+        out[e, N:, 5] = 1.0
+    return out
+
+
+def test_policy_cloud_presampled_against_numpy():
+    rng = np.random.default_rng(3)
+    K, N, E, F, P = 3, 40, 5, 4, 2
+    pts = rng.normal(size=(K, N, 3)).astype(np.float32)
+    part = rng.integers(0, 2, (K, N)).astype(np.int32)
+    part[0, :3] = [0, 1, 5]  # an out-of-range slot is clamped to the last part
+    ids = np.array([2, 0, 1, 2, 0], np.int32)
+    poses = random_poses(rng, E * P).reshape(E, P, 7)
+    loc2 = rng.normal(size=(2, F, 3)).astype(np.float32) * 0.01
+    fposes = random_poses(rng, 2 * E).reshape(E, 2, 7)
+    frame = random_poses(rng, E)
+    aff = rng.random((E, N)).astype(np.float32)
+    got = policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
+                       part_poses_world=T(poses), affordance=T(aff), frame_pose_world=T(frame)).numpy()
+    want = policy_cloud_numpy(loc2, fposes, frame, aff, pts=pts, part=part, ids=ids, poses=poses)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    # env 1 shows object 0: slot 0 -> base flag 0, slot 1 -> part flag 1, slot 5 -> clamped to the part
+    np.testing.assert_array_equal(got[1, :3, 3], [0.0, 1.0, 1.0])
+    # same xyz as the two separate kernels it replaces; no affordance -> channel 4 is zero
+    sep = transform_points_by_part(T(pts), T(part), T(ids), T(poses), frame_pose_world=T(frame)).numpy()
+    np.testing.assert_allclose(got[:, :N, :3], sep, atol=1e-6)
+    fing = finger_points(T(loc2), T(fposes), frame_pose_world=T(frame)).numpy()
+    np.testing.assert_allclose(got[:, N:, :3], fing, atol=1e-6)
+    no_aff = policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
+                          part_poses_world=T(poses)).numpy()
+    assert (no_aff[..., 4] == 0).all()
+    np.testing.assert_allclose(no_aff, policy_cloud_numpy(loc2, fposes, None, None, pts=pts, part=part, ids=ids,
+                                                          poses=poses), atol=1e-5)
+    out = torch.full((E, N + 2 * F, 6), 7.0)
+    assert policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
+                        part_poses_world=T(poses), out=out) is out
+    assert not (out == 7.0).any()  # every channel of every point written
+
+
+def test_policy_cloud_given_xyz_one_point_and_empty():
+    rng = np.random.default_rng(4)
+    E, F = 2, 3
+    loc2 = rng.normal(size=(2, F, 3)).astype(np.float32) * 0.01
+    fposes = random_poses(rng, 2 * E).reshape(E, 2, 7)
+    frame = random_poses(rng, E)
+    xyz = rng.normal(size=(E, 1, 3)).astype(np.float32)  # one object point per env
+    flag = np.array([[1.0], [0.0]], np.float32)
+    aff = np.array([[0.25], [1.0]], np.float32)
+    got = policy_cloud(T(loc2), T(fposes), object_xyz=T(xyz), object_part_flag=T(flag) > 0.5, affordance=T(aff),
+                       frame_pose_world=T(frame)).numpy()
+    np.testing.assert_allclose(got, policy_cloud_numpy(loc2, fposes, frame, aff, xyz=xyz, flag=flag), atol=1e-5)
+    np.testing.assert_array_equal(got[:, 0, :3], xyz[:, 0])  # given xyz is taken as is (no frame change)
+    # no envs: an empty result, no launch
+    empty = policy_cloud(T(loc2), T(fposes[:0]), object_xyz=T(xyz[:0]), object_part_flag=T(flag[:0]))
+    assert empty.shape == (0, 1 + 2 * F, 6)
+    # bad input names the argument
+    with pytest.raises(ValueError, match="object_part_flag"):
+        policy_cloud(T(loc2), T(fposes), object_xyz=T(xyz))
+    with pytest.raises(ValueError, match="affordance"):
+        policy_cloud(T(loc2), T(fposes), object_xyz=T(xyz), object_part_flag=T(flag), affordance=T(aff[:, :0]))
+    with pytest.raises(ValueError, match="part_poses_world"):
+        policy_cloud(T(loc2), T(fposes), points=T(xyz))
 
 
 # ---------------------------------------------------------------- ray casting

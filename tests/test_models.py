@@ -341,3 +341,23 @@ def test_compiled_encoder_matches_eager():
     enc(x).sum().backward()
     for a, b in zip(comp.parameters(), enc.parameters()):
         torch.testing.assert_close(a.grad, b.grad, rtol=1e-8, atol=1e-9)
+    assert comp.compile and comp._compiled is not None  # really compiled, not the eager fallback
+
+
+def test_compile_failure_warns_and_runs_eagerly(monkeypatch):
+    def broken_compile(fn, **kw):
+        def run(*a):
+            raise RuntimeError("no C compiler found")
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    torch.manual_seed(0)
+    enc = PointNetEncoder(C)
+    comp = PointNetEncoder(C, compile=True)
+    comp.load_state_dict(enc.state_dict())
+    x = torch.randn(2, 16, C)
+    with pytest.warns(UserWarning, match="no C compiler found"):
+        y = comp(x)
+    torch.testing.assert_close(y, enc(x))
+    assert not comp.compile  # later calls go straight to the eager path
+    torch.testing.assert_close(comp(x), enc(x))

@@ -4,7 +4,8 @@
 
 Measures, in one process and one scene:
 - ``env_sps``: env steps/s of ``AffordEnv.step`` with a random policy (clouds, rewards, resets, obs),
-- ``physics_sps``: env steps/s of the bare Newton/MuJoCo Warp substeps alone (same CUDA graph),
+- ``physics_sps``: env steps/s of the bare Newton/MuJoCo Warp substeps alone (same CUDA graph), driven
+  by the same random-action PD control (so the solver does the same work as in the env),
 - ``ratio`` = physics_sps / env_sps (goal <= 1.2 for the task env; the cloud mode is reported); on
   CUDA the env step runs as one CUDA graph (``step_graph``: whether its verified capture is in use)
   and ``eager_ratio`` is the same step launched op by op,
@@ -80,7 +81,13 @@ def main(argv=None):
             env.step(a)
 
     def run_physics(steps):
+        # The bare Newton step of the same scene under the same kind of control: the random
+        # actions become PD targets (step 1 of the env step, a few elementwise ops), then the
+        # MuJoCo Warp substeps. Without the control the arm hangs still, the solver converges in
+        # fewer iterations and the ratio is meaningless (2x off at 16k envs on an H100).
         for _ in range(steps):
+            a = torch.rand(E, env.num_actions, generator=gen, device=env.device) * 2 - 1
+            env._apply_actions(a)
             env._simulate()
 
     def timed(fn, steps):

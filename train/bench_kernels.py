@@ -368,6 +368,51 @@ def bench_transforms(dev, E, Kn, N, iters, warmup, rows):
     rows.append(dict(case="max_affordance_point", size=f"E={E} N={N}", ms=ms2, kernel_ms=kernel_time(fn2, dev)))
 
 
+def bench_policy_cloud(dev, E, Kn, N, F, iters, warmup, rows):
+    """The env's per-step cloud: one policy_cloud launch vs the composite it replaced (two
+    transform kernels + per-channel strided torch writes into the [E, N + 2F, 6] tensor)."""
+    g = torch.Generator(device="cpu").manual_seed(4)
+    pts = torch.randn((Kn, N, 3), generator=g).to(dev)
+    part = (torch.rand((Kn, N), generator=g) > 0.5).to(torch.int32).to(dev)
+    ids = (torch.arange(E) % Kn).to(torch.int32).to(dev)
+
+    def poses(n):
+        q = torch.nn.functional.normalize(torch.randn((n, 4), generator=g), dim=1)
+        return torch.cat([torch.randn((n, 3), generator=g), q], 1)
+
+    part_poses = poses(E * 2).reshape(E, 2, 7).to(dev)
+    fposes = poses(E * 2).reshape(E, 2, 7).to(dev)
+    frame = poses(E).to(dev)
+    loc = (torch.randn((2, F, 3), generator=g) * 0.01).to(dev)
+    aff = torch.rand((E, N), generator=g).to(dev)
+    mask = part[ids.long()].float()
+    out = torch.empty((E, N + 2 * F, 6), device=dev)
+    xyz = torch.empty((E, N, 3), device=dev)
+
+    def fused():
+        K.policy_cloud(loc, fposes, points=pts, point_part=part, object_ids=ids, part_poses_world=part_poses,
+                       affordance=aff, frame_pose_world=frame, out=out)
+
+    def composite():
+        out[:, :N, :3] = K.transform_points_by_part(pts, part, ids, part_poses, out=xyz, frame_pose_world=frame)
+        out[:, :N, 3] = mask
+        out[:, N:, :3] = K.finger_points(loc, fposes, frame_pose_world=frame)
+        out[:, :N, 4] = aff
+        out[:, N:, 3:5] = 0.0
+        out[:, :N, 5] = 0.0
+        out[:, N:, 5] = 1.0
+
+    composite()
+    ref = out.clone()
+    fused()
+    err = float((out - ref).abs().max())
+    ms_c = time_call(composite, dev, iters, warmup)
+    ms_f = time_call(fused, dev, iters, warmup)
+    gb = out.numel() * 4 / 1e9
+    rows.append(dict(case="policy_cloud", size=f"E={E} N={N} F={F}", ms=ms_f, kernel_ms=kernel_time(fused, dev),
+                     composite_ms=ms_c, speedup_vs_composite=ms_c / ms_f, out_gb=gb, max_abs_err=err))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda:0" if torch.cuda.is_available() else "cpu")
@@ -376,12 +421,12 @@ def main():
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--out", default=None, help="JSON output path")
     ap.add_argument("--check", action="store_true", help="also compare every kernel on --device with CPU Warp")
-    ap.add_argument("--only", default=None, help="comma list of benchmark groups: dgt,fps,buffer,raycast,transforms")
+    ap.add_argument("--only", default=None, help="comma list of benchmark groups: dgt,fps,buffer,raycast,transforms,cloud")
     args = ap.parse_args()
     dev = torch.device(args.device)
     wp.init()
     checks = run_checks(dev) if args.check else []
-    only = set(args.only.split(",")) if args.only else {"dgt", "fps", "buffer", "raycast", "transforms"}
+    only = set(args.only.split(",")) if args.only else {"dgt", "fps", "buffer", "raycast", "transforms", "cloud"}
     iters = args.iters or (3 if args.small else 50)
     rows: list[dict] = []
     w = args.warmup
@@ -402,6 +447,7 @@ def main():
         guarded("raycast", bench_raycast, dev, E=2, Kn=2, H=16, W=16, subdiv=2, cap=256, Npts=64, iters=iters,
                 warmup=w, rows=rows)
         guarded("transforms", bench_transforms, dev, E=4, Kn=2, N=256, iters=iters, warmup=w, rows=rows)
+        guarded("cloud", bench_policy_cloud, dev, E=4, Kn=2, N=256, F=8, iters=iters, warmup=w, rows=rows)
     else:
         guarded("dgt", bench_dgt, dev, [(44, 8192, 512), (1024, 8192, 512), (44, 8192, 4096), (44, 8192, 16384)],
                 iters, w, rows)
@@ -410,6 +456,7 @@ def main():
         guarded("raycast", bench_raycast, dev, E=4096, Kn=44, H=128, W=128, subdiv=5, cap=16384, Npts=2048,
                 iters=iters, warmup=w, rows=rows)
         guarded("transforms", bench_transforms, dev, E=352, Kn=44, N=8192, iters=iters, warmup=w, rows=rows)
+        guarded("cloud", bench_policy_cloud, dev, E=16368, Kn=44, N=2048, F=32, iters=iters, warmup=w, rows=rows)
 
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu"
     print(f"\nwarp-afford kernels on {dev} ({name}), warp {wp.__version__}, torch {torch.__version__}")

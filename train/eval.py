@@ -19,6 +19,7 @@ The mode is a column of the tables.
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
 
@@ -64,7 +65,10 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
         loop._refresh_scores()
         loop._update_env_maps()
     loop.freeze()
-    cfg = ck.get("train_cfg") or default_train_cfg()
+    cfg = copy.deepcopy(ck.get("train_cfg") or default_train_cfg())
+    for part in ("actor", "critic"):  # eval batches are small and their sizes vary: eager encoder
+        if isinstance(cfg.get(part, {}).get("pointnet_cfg"), dict):
+            cfg[part]["pointnet_cfg"]["compile"] = False
     runner = AffordRunner(env, cfg, loop=None, log_dir=None, device=device, progress=False)
     runner.alg.load(ck, {"actor": True}, strict=True)
     policy = runner.get_inference_policy(device)

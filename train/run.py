@@ -54,8 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default=None, choices=["fp32", "tf32", "bf16"],
                    help="policy PointNet arithmetic on CUDA (default bf16: per-point MLP under bf16 autocast, "
                         "TF32 matmuls elsewhere); the CPU always runs fp32")
-    p.add_argument("--compile-policy", action="store_true",
-                   help="torch.compile the policy PointNet's per-point MLP + pooling (measure with bench_policy first)")
+    p.add_argument("--compile-policy", action=argparse.BooleanOptionalAction, default=None,
+                   help="torch.compile the policy PointNet's per-point MLP + pooling (default on CUDA: 3.1x faster "
+                        "training step than eager bf16 on an H100, train/bench_policy.py; needs the Triton that "
+                        "CUDA builds of torch ship and a C compiler; --no-compile-policy opts out; off by default on the CPU)")
     p.add_argument("--minibatch-envs", type=int, default=8192,
                    help="samples per PPO minibatch at most: raises num_mini_batches above the reference's 8 when "
                         "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
@@ -143,17 +145,17 @@ def build(args):
             torch.backends.cudnn.allow_tf32 = True
         for part in ("actor", "critic"):
             train_cfg[part]["pointnet_cfg"]["precision"] = "bf16" if precision == "bf16" else "fp32"
-    if args.compile_policy:
-        for part in ("actor", "critic"):
-            train_cfg[part]["pointnet_cfg"]["compile"] = True
         # Minibatches of at most --minibatch-envs samples: the per-point activations of one
         # minibatch (samples x points x 256 channels x a few layers) must fit the card.
         samples = num_envs * args.steps_per_env
         nmb = max(train_cfg["algorithm"]["num_mini_batches"], -(-samples // max(1, args.minibatch_envs)))
         train_cfg["algorithm"]["num_mini_batches"] = nmb
+    compile_policy = (not cpu) if args.compile_policy is None else bool(args.compile_policy)
+    for part in ("actor", "critic"):
+        train_cfg[part]["pointnet_cfg"]["compile"] = compile_policy
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
-                contact_source=args.contact_source, precision=precision,
+                contact_source=args.contact_source, precision=precision, compile_policy=compile_policy,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"])
     return env, loop, train_cfg, info
 

@@ -176,7 +176,6 @@ class PointClouds:
         self.num_object_points = self.cfg.num_points
         self._part_index = self.object_part_mask.to(torch.int32)
         self._obj_xyz = torch.empty(env.num_envs, self.cfg.num_points, 3, device=dev)
-        self._obj_mask = self.object_part_mask[env.object_id].float()
         self.raycast = None
         if self.cfg.mode == "raycast":
             from .raycast import RaycastClouds
@@ -197,21 +196,19 @@ class PointClouds:
         )
 
     def compute(self, env) -> torch.Tensor:
-        """float32 [E, N + 2F, 6] clouds of the current state (xyz in the robot frame)."""
-        from .kernels import finger_points
+        """float32 [E, N + 2F, 6] clouds of the current state (xyz in the robot frame).
 
-        E, N = env.num_envs, self.num_object_points
-        out = torch.empty(E, N + self.finger_local.shape[0] * self.finger_local.shape[1], 6, device=env.device)
+        One kernel writes every channel of every point (xyz, part flag, affordance, finger flag):
+        the [E, P, 6] tensor is the largest one of the step (0.8 GB at 16k envs), so it is written
+        once instead of once per channel group."""
+        from .kernels import policy_cloud
+
+        common = dict(affordance=env.affordance, frame_pose_world=env.mount_pose_world)
         if self.raycast is not None:
-            xyz, part_mask, _ = self.raycast.compute(env)
-            out[:, :N, :3] = xyz
-            out[:, :N, 3] = part_mask.float()
-        else:
-            out[:, :N, :3] = self.object_points_robot(env)
-            out[:, :N, 3] = self._obj_mask
-        out[:, N:, :3] = finger_points(self.finger_local, env.finger_pose_world, frame_pose_world=env.mount_pose_world)
-        out[:, :N, 4] = env.affordance
-        out[:, N:, 3:5] = 0.0
-        out[:, :N, 5] = 0.0
-        out[:, N:, 5] = 1.0
-        return out
+            xyz, part_mask, _ = self.raycast.compute(env)  # xyz already in the robot frame
+            return policy_cloud(self.finger_local, env.finger_pose_world, object_xyz=xyz,
+                                object_part_flag=part_mask.float(), **common)
+        return policy_cloud(
+            self.finger_local, env.finger_pose_world, points=self.object_points, point_part=self._part_index,
+            object_ids=env.object_id32, part_poses_world=env.object_poses_world, **common,
+        )

@@ -221,15 +221,7 @@ class AffordEnv(VecEnv):
         cfg = self.cfg
         self._mark("start")
         # 1. actions -> accumulated joint targets (clamped to limits) and finger efforts.
-        a = torch.clamp(actions.to(self.device, torch.float32), -1.0, 1.0)
-        a = torch.nan_to_num(a, nan=0.0)
-        self.targets.copy_(torch.clamp(
-            self.targets + a[:, : self.num_pd] * (cfg.dt * cfg.action_scale),
-            self.dof_lower[: self.num_pd], self.dof_upper[: self.num_pd],
-        ))
-        self._target_q[:, : self.num_pd] = self.targets
-        self._joint_f[:, self.num_pd : self.num_actions] = a[:, self.num_pd :] * cfg.scene.robot.finger_effort
-        self.prev_actions.copy_(a)
+        self._apply_actions(actions)
 
         # 2. physics: substeps of MuJoCo Warp (a CUDA graph on GPU; inside the step graph, captured with it).
         self._mark("actions")
@@ -293,6 +285,20 @@ class AffordEnv(VecEnv):
         obs = self.get_observations()
         self._mark("observations")
         return obs, rewards, dones.to(torch.long), self.extras
+
+    def _apply_actions(self, actions: torch.Tensor):
+        """Actions [E, A] in [-1, 1] -> accumulated PD joint targets (clamped to the joint limits)
+        and finger efforts, written in place into the Newton control; NaN actions count as 0."""
+        cfg = self.cfg
+        a = torch.clamp(actions.to(self.device, torch.float32), -1.0, 1.0)
+        a = torch.nan_to_num(a, nan=0.0)
+        self.targets.copy_(torch.clamp(
+            self.targets + a[:, : self.num_pd] * (cfg.dt * cfg.action_scale),
+            self.dof_lower[: self.num_pd], self.dof_upper[: self.num_pd],
+        ))
+        self._target_q[:, : self.num_pd] = self.targets
+        self._joint_f[:, self.num_pd : self.num_actions] = a[:, self.num_pd :] * cfg.scene.robot.finger_effort
+        self.prev_actions.copy_(a)
 
     # ------------------------------------------------------------------------------------------
     # The whole step as one CUDA graph.

@@ -66,7 +66,9 @@ class PointNetEncoder(nn.Module):
         precision: ``"fp32"`` or ``"bf16"`` (the per-point MLP and pooling under bf16 autocast on CUDA;
             the output is float32; on the CPU the encoder always runs in float32).
         compile: run the per-point MLP + pooling through ``torch.compile`` (fuses the elementwise
-            work and the pooling reductions; opt-in: compile time, and a C++/Triton toolchain).
+            work and the pooling reductions: training step 3.1x faster than eager bf16 on an H100,
+            ``train/bench_policy.py``; ``train/run.py`` turns it on for CUDA). If the first call fails
+            to compile (no Triton / C compiler), a warning says so and the encoder runs eagerly.
 
     Attributes:
         reuse_last: set by models that share this encoder (actor and critic): a call with the very
@@ -134,7 +136,19 @@ class PointNetEncoder(nn.Module):
     def _pooled(self, points: torch.Tensor) -> torch.Tensor:
         if self.compile:
             if self._compiled is None:
-                self._compiled = torch.compile(self._pooled_eager, dynamic=False)
+                compiled = torch.compile(self._pooled_eager, dynamic=False)
+                try:
+                    out = compiled(points)  # the first call compiles: a missing toolchain fails here
+                except Exception as exc:
+                    import warnings
+
+                    warnings.warn(f"torch.compile of the policy PointNet failed ({type(exc).__name__}: "
+                                  f"{str(exc)[:200]}); running it eagerly (same math, about 3x slower to train "
+                                  "on a GPU; pass --no-compile-policy to silence)")
+                    self.compile = False
+                    return self._pooled_eager(points)
+                self._compiled = compiled
+                return out
             return self._compiled(points)
         return self._pooled_eager(points)
 
