@@ -45,10 +45,14 @@ case "$stage" in
     ;;
   train)
     minutes=$1; task=${2:-pull_drawer}; seed=${3:-0}; runs=${4:-/tmp/runs}
+    # A run whose checkpoint is already in RUNS_DIR (carried over from an earlier device call or
+    # session) continues from it: long budgets accumulate over several calls.
     for v in ours rl; do
+      dir="$runs/${task}_${v}_s${seed}"
+      resume=(); [ -f "$dir/latest.pt" ] && resume=(--resume "$dir/latest.pt")
       timeout $(( ${minutes%.*} * 60 + 150 )) python train/run.py --task "$task" --variant "$v" --seed "$seed" \
-        --num-envs 4092 --max-minutes "$minutes" --max-iterations 100000 --no-progress --profile --minibatch-envs 4096 \
-        --checkpoint-every 25 --log-dir "$runs/${task}_${v}_s${seed}" > "$out/train_${task}_${v}_s${seed}.log" 2>&1 &
+        --num-envs 4092 --max-minutes "$minutes" --max-iterations 100000 --no-progress --profile \
+        --checkpoint-every 25 --log-dir "$dir" "${resume[@]}" >> "$out/train_${task}_${v}_s${seed}.log" 2>&1 &
     done
     wait
     for v in ours rl; do cp "$runs/${task}_${v}_s${seed}/perf.json" "$out/perf_${task}_${v}_s${seed}.json" 2>/dev/null; done
