@@ -13,6 +13,9 @@ Measures, in one process and one scene:
 - GPU memory in use on the device after the build (``torch.cuda.mem_get_info``: includes Warp's pool),
 - a per-stage profile of the eager env step (CUDA events: actions, physics, checks+contacts, hooks,
   reward+resets, observations).
+``--loop ours`` attaches the training's affordance loop (contact-buffer insert, affordance map,
+MPO: the "hooks" stage of the profile) so that contact extraction plus buffer insertion per step
+is measured as training runs it.
 ``--distinct N`` uses N procedural objects (``generate_set``) instead of the shipped set, e.g.
 ``--distinct 1024 --num-envs 4096`` for the memory test at 1024 distinct objects x 4 replicas.
 """
@@ -37,6 +40,9 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--device", default=None)
     p.add_argument("--cloud-mode", default="presampled")
+    p.add_argument("--loop", default=None, metavar="VARIANT",
+                   help="attach the training's affordance loop of this variant (e.g. ours): the step then also "
+                        "inserts contacts into the buffers and refreshes the affordance map and MPO, as in training")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
 
@@ -65,6 +71,10 @@ def main(argv=None):
         free0, total = torch.cuda.mem_get_info()
     t0 = time.perf_counter()
     env = make_env(args.task, E, device=device, objects=objs, cloud__mode=args.cloud_mode)
+    if args.loop:
+        from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
+
+        AffordanceLoop(env, AffordanceCfg(variant=args.loop, cp_small=not cuda))  # registers its step hooks
     if cuda:
         torch.cuda.synchronize()
     t_build = time.perf_counter() - t0
@@ -112,7 +122,7 @@ def main(argv=None):
     profile = env.profile_report()
     env.enable_profile(False)
     res = dict(
-        task=args.task, device=device, card=torch.cuda.get_device_name() if cuda else "cpu",
+        task=args.task, loop=args.loop, device=device, card=torch.cuda.get_device_name() if cuda else "cpu",
         num_envs=E, objects=k, replicas=n, cloud_mode=args.cloud_mode, steps=args.steps,
         build_s=t_build, gpu_mem_gib=mem_used,
         env_sps=E * args.steps / t_env, physics_sps=E * args.steps / t_phys,

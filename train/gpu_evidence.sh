@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU evidence in stages that each fit one 10-minute device call (see docs/results/README.md).
-#   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 4k/16k envs, ray cast at 4k
+#   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 1k/4k/16k envs, with the affordance loop, ray cast at 4k, cloud kernel
 #   bash train/gpu_evidence.sh bench2  OUT_DIR            # kernels, env at 1k envs
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs
@@ -14,12 +14,17 @@ export PYTHONUNBUFFERED=1
 case "$stage" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
-    for n in 4096 16384; do
-      timeout 170 python train/bench_env.py --task pull_drawer --num-envs $n --steps 60 --out "$out/bench_env.jsonl" \
-        > "$out/bench_env_$n.log" 2>&1 || echo "bench_env $n failed: $?" >> "$out/failures.txt"
+    # 1012 envs first: on a fresh machine it also pays the first CUDA compile of every module (~3 min)
+    for n in 1024 4096 16384; do
+      timeout $([ $n = 1024 ] && echo 300 || echo 150) python train/bench_env.py --task pull_drawer --num-envs $n \
+        --steps 60 --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 || echo "bench_env $n failed: $?" >> "$out/failures.txt"
     done
+    timeout 120 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 40 --loop ours \
+      --out "$out/bench_env.jsonl" > "$out/bench_loop.log" 2>&1 || echo "loop failed: $?" >> "$out/failures.txt"
     timeout 100 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 30 --cloud-mode raycast \
       --out "$out/bench_env.jsonl" > "$out/bench_raycast.log" 2>&1 || echo "raycast failed: $?" >> "$out/failures.txt"
+    timeout 60 python train/bench_kernels.py --only cloud --out "$out/bench_cloud.json" > "$out/bench_cloud.log" 2>&1 \
+      || echo "cloud failed: $?" >> "$out/failures.txt"
     ;;
   bench2)
     timeout 120 python train/bench_policy.py --out "$out/bench_policy.json" > "$out/bench_policy.log" 2>&1 \
