@@ -195,6 +195,17 @@ def _finger_points_kernel(
     out[e, i] = wp.transform_point(X, finger_local[f, i - f * F])
 
 
+def _finger_args(finger_local, finger_pose_world, frame_pose_world):
+    """Checked (finger_local [2, F, 3], finger_pose_world [E, 2, 7], frame, frame as a warp arg)."""
+    loc = U.as_torch(finger_local, "finger_local")
+    if loc.dim() == 2:
+        loc = loc.unsqueeze(0).expand(2, -1, -1)
+    loc = U.float3(loc, "finger_local", (2, None))
+    pose = U.pose7(finger_pose_world, "finger_pose_world", (None, 2))
+    frame, frame_wp = _frame_arg(frame_pose_world, pose.shape[0])
+    return loc, pose, frame, frame_wp
+
+
 def finger_points(finger_local, finger_pose_world, frame_pose_world=None) -> torch.Tensor:
     """Finger points of both fingers of every env.
 
@@ -207,14 +218,8 @@ def finger_points(finger_local, finger_pose_world, frame_pose_world=None) -> tor
     Returns:
         float32 [E, 2F, 3]: points 0..F-1 on finger 0, F..2F-1 on finger 1.
     """
-    loc = U.as_torch(finger_local, "finger_local")
-    if loc.dim() == 2:
-        loc = loc.unsqueeze(0).expand(2, -1, -1)
-    loc = U.float3(loc, "finger_local", (2, None))
-    F = loc.shape[1]
-    pose = U.pose7(finger_pose_world, "finger_pose_world", (None, 2))
-    E = pose.shape[0]
-    frame, frame_wp = _frame_arg(frame_pose_world, E)
+    loc, pose, frame, frame_wp = _finger_args(finger_local, finger_pose_world, frame_pose_world)
+    E, F = pose.shape[0], loc.shape[1]
     dev = U.same_device(loc, pose, frame)
     out = torch.empty((E, 2 * F, 3), dtype=torch.float32, device=dev)
     if E and F:
@@ -304,14 +309,8 @@ def policy_cloud(
     Returns:
         float32 [E, N + 2F, 6].
     """
-    loc = U.as_torch(finger_local, "finger_local")
-    if loc.dim() == 2:
-        loc = loc.unsqueeze(0).expand(2, -1, -1)
-    loc = U.float3(loc, "finger_local", (2, None))
-    F = loc.shape[1]
-    fpose = U.pose7(finger_pose_world, "finger_pose_world", (None, 2))
-    E = fpose.shape[0]
-    frame, frame_wp = _frame_arg(frame_pose_world, E)
+    loc, fpose, frame, frame_wp = _finger_args(finger_local, finger_pose_world, frame_pose_world)
+    E, F = fpose.shape[0], loc.shape[1]
     if object_xyz is not None:
         if points is not None or part_poses_world is not None:
             raise ValueError("pass either object_xyz (+ object_part_flag) or points/point_part/object_ids/part_poses_world")
