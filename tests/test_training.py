@@ -250,3 +250,26 @@ def test_fresh_runs_start_envs_out_of_phase(tmp_path):
     lens = env.episode_length_buf.clone()
     assert len(set(lens.tolist())) > 1  # no longer in lock step (4 steps from random starts)
     assert int(lens.max()) < env.max_episode_length
+
+
+def test_runner_cfg_per_device():
+    # The CUDA branch is plain config arithmetic: checked here without a GPU (a regression: the
+    # minibatch cap was once applied only together with --compile-policy).
+    import run
+
+    p = run.build_parser()
+    cfg, precision, comp = run.runner_cfg(p.parse_args([]), 4092, cpu=False)
+    assert (precision, comp) == ("bf16", True)  # CUDA defaults: bf16 autocast, compiled encoder
+    assert cfg["algorithm"]["num_mini_batches"] == 8  # 4092 x 16 samples, at most 8192 per minibatch
+    assert cfg["actor"]["pointnet_cfg"] == cfg["critic"]["pointnet_cfg"]
+    assert cfg["actor"]["pointnet_cfg"]["precision"] == "bf16" and cfg["actor"]["pointnet_cfg"]["compile"]
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--minibatch-envs", "4096", "--no-compile-policy"]), 4092, cpu=False)
+    assert cfg["algorithm"]["num_mini_batches"] == 16 and not comp
+    assert cfg["actor"]["pointnet_cfg"]["compile"] is False
+    cfg, precision, comp = run.runner_cfg(p.parse_args(["--precision", "tf32"]), 352, cpu=False)
+    assert precision == "tf32" and cfg["actor"]["pointnet_cfg"]["precision"] == "fp32"
+    assert cfg["algorithm"]["num_mini_batches"] == 8  # never fewer than the reference's 8
+    cfg, precision, comp = run.runner_cfg(p.parse_args([]), 4, cpu=True)
+    assert (precision, comp, cfg["algorithm"]["num_mini_batches"]) == ("fp32", False, 2)
+    _, _, comp = run.runner_cfg(p.parse_args(["--compile-policy"]), 4, cpu=True)
+    assert comp  # an explicit request is honoured on the CPU too

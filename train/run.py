@@ -82,6 +82,37 @@ def distributed_rank(args) -> tuple[int, int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
 
 
+def runner_cfg(args, num_envs: int, cpu: bool):
+    """rsl-rl runner cfg for the device: (train_cfg, precision, compile_policy).
+
+    CPU: float32, eager encoder, 2 minibatches. CUDA: bf16 per-point MLP + TF32 (``--precision``),
+    ``torch.compile``d encoder (``--[no-]compile-policy``), and at least enough minibatches that
+    none holds more than ``--minibatch-envs`` samples."""
+    import torch
+
+    from warp_afford.models import default_train_cfg
+
+    train_cfg = default_train_cfg(num_steps_per_env=args.steps_per_env, save_interval=args.checkpoint_every)
+    precision = "fp32" if cpu else (args.precision or "bf16")
+    if cpu:
+        train_cfg["algorithm"]["num_mini_batches"] = 2
+    else:
+        if precision in ("tf32", "bf16"):
+            torch.backends.cuda.matmul.allow_tf32 = True
+            torch.backends.cudnn.allow_tf32 = True
+        for part in ("actor", "critic"):
+            train_cfg[part]["pointnet_cfg"]["precision"] = "bf16" if precision == "bf16" else "fp32"
+        # Minibatches of at most --minibatch-envs samples: the per-point activations of one
+        # minibatch (samples x points x 256 channels x a few layers) must fit the card.
+        samples = num_envs * args.steps_per_env
+        nmb = max(train_cfg["algorithm"]["num_mini_batches"], -(-samples // max(1, args.minibatch_envs)))
+        train_cfg["algorithm"]["num_mini_batches"] = nmb
+    compile_policy = (not cpu) if args.compile_policy is None else bool(args.compile_policy)
+    for part in ("actor", "critic"):
+        train_cfg[part]["pointnet_cfg"]["compile"] = compile_policy
+    return train_cfg, precision, compile_policy
+
+
 def build(args):
     """Env, affordance loop and runner cfg from parsed args (shared with eval.py and the tests)."""
     import torch
@@ -89,7 +120,6 @@ def build(args):
     from warp_afford import make_env, resolve_device
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
     from warp_afford.assets import load_objects, shipped_split
-    from warp_afford.models import default_train_cfg
     from warp_afford.tasks import get_task
 
     rank, local_rank, world = distributed_rank(args)
@@ -135,24 +165,7 @@ def build(args):
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     loop = AffordanceLoop(env, acfg, seed=args.seed)
     torch.manual_seed(args.seed + 7919 * rank)  # decorrelated action noise across ranks
-    train_cfg = default_train_cfg(num_steps_per_env=args.steps_per_env, save_interval=args.checkpoint_every)
-    precision = "fp32" if cpu else (args.precision or "bf16")
-    if cpu:
-        train_cfg["algorithm"]["num_mini_batches"] = 2
-    else:
-        if precision in ("tf32", "bf16"):
-            torch.backends.cuda.matmul.allow_tf32 = True
-            torch.backends.cudnn.allow_tf32 = True
-        for part in ("actor", "critic"):
-            train_cfg[part]["pointnet_cfg"]["precision"] = "bf16" if precision == "bf16" else "fp32"
-        # Minibatches of at most --minibatch-envs samples: the per-point activations of one
-        # minibatch (samples x points x 256 channels x a few layers) must fit the card.
-        samples = num_envs * args.steps_per_env
-        nmb = max(train_cfg["algorithm"]["num_mini_batches"], -(-samples // max(1, args.minibatch_envs)))
-        train_cfg["algorithm"]["num_mini_batches"] = nmb
-    compile_policy = (not cpu) if args.compile_policy is None else bool(args.compile_policy)
-    for part in ("actor", "critic"):
-        train_cfg[part]["pointnet_cfg"]["compile"] = compile_policy
+    train_cfg, precision, compile_policy = runner_cfg(args, num_envs, cpu)
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
                 contact_source=args.contact_source, precision=precision, compile_policy=compile_policy,
