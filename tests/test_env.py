@@ -37,6 +37,43 @@ def test_scene_two_objects_two_replicas(door_env):
     assert torch.isfinite(obs["policy"]).all() and torch.isfinite(obs["points"]).all()
 
 
+def test_observed_cloud_channels_against_numpy(door_env):
+    """Every channel of the policy's cloud from the env's own state, recomputed in NumPy (float64)."""
+    from warp_afford.assets.spec import quat_to_matrix
+
+    env = door_env
+    saved = env.affordance.clone()
+    try:
+        env.affordance.copy_(torch.rand(env.affordance.shape, generator=torch.Generator().manual_seed(0)))
+        pts = env.get_observations()["points"].numpy()
+        N = env.clouds.num_object_points
+        canon = env.clouds.object_points.numpy().astype(np.float64)
+        part_mask = env.clouds.object_part_mask.numpy()
+        poses = env.object_poses_world.numpy().astype(np.float64)  # [E, 2, 7]: base, moving part
+        fposes = env.finger_pose_world.numpy().astype(np.float64)
+        mount = env.mount_pose_world.numpy().astype(np.float64)
+        floc = env.clouds.finger_local.numpy().astype(np.float64)
+        F = floc.shape[1]
+
+        def to_robot(e, pose, x):
+            w = x @ quat_to_matrix(pose[3:]).T + pose[:3]
+            return (w - mount[e, :3]) @ quat_to_matrix(mount[e, 3:])
+
+        for e in range(env.num_envs):
+            k = int(env.object_id[e])
+            m = part_mask[k]
+            want = np.where(m[:, None], to_robot(e, poses[e, 1], canon[k]), to_robot(e, poses[e, 0], canon[k]))
+            np.testing.assert_allclose(pts[e, :N, :3], want, atol=2e-5)
+            np.testing.assert_array_equal(pts[e, :N, 3], m.astype(np.float32))
+            np.testing.assert_array_equal(pts[e, :N, 4], env.affordance[e].numpy())
+            for f in range(2):
+                np.testing.assert_allclose(pts[e, N + f * F:N + (f + 1) * F, :3], to_robot(e, fposes[e, f], floc[f]),
+                                           atol=2e-5)
+        assert (pts[:, :N, 5] == 0).all() and (pts[:, N:, 5] == 1).all() and (pts[:, N:, 3:5] == 0).all()
+    finally:
+        env.affordance.copy_(saved)
+
+
 def test_each_world_simulates_its_own_geometry(door_env):
     """MuJoCo Warp's per-world geom sizes equal each world's own object (Newton #2314 guard)."""
     sc = door_env.scene
