@@ -206,6 +206,38 @@ def _env_with_loop(mode):
     return env
 
 
+def test_mpo_equals_max_affordance_point_of_the_moved_cloud():
+    """Pre-sampled mode: the MPO from per-object sums moved with the part poses equals the kernel's
+    max-affordance point over the observed (moved) cloud, in the robot frame, with the door opening."""
+    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
+    from warp_afford.kernels import max_affordance_point
+    from warp_afford.scripted import ScriptedPolicy
+
+    env = small_env("open_door", [0, 1])
+    loop = AffordanceLoop(env, AffordanceCfg(variant="ours", cp_small=True))
+    g = torch.Generator().manual_seed(3)
+    loop.scores = torch.rand(loop.scores.shape, generator=g)
+    loop.scores[0, :40] = 0.95 + 0.05 * torch.rand(40, generator=g)  # a band of many selected points
+    loop._update_env_maps()
+    import newton
+
+    pol = ScriptedPolicy(env)
+    N = env.clouds.num_object_points
+
+    def check(obs):
+        want = max_affordance_point(obs["points"][:, :N, :3].contiguous(), env.affordance, delta=loop.cfg.mpo_delta)
+        torch.testing.assert_close(env.mpo_robot, want, atol=1e-5, rtol=0)
+
+    for _ in range(3):  # the arm moves
+        check(env.step(pol())[0])
+    env._q[:, env.scene.part_dof_local] = 0.9  # the door swings open: part points move, base points stay
+    newton.eval_fk(env.model, env.state.joint_q, env.state.joint_qd, env.state)
+    before = env.mpo_robot.clone()
+    loop._update_mpo()
+    check(env.get_observations())
+    assert (env.mpo_robot - before).abs().max() > 0.05  # the selected door points moved with the door
+
+
 @pytest.mark.parametrize("which", ["plain", "ours_presampled", "ours_raycast"])
 def test_step_makes_no_host_round_trip(monkeypatch, door_env, which):
     """Also with the affordance loop's hooks (buffer insert, MPO, MPR; per-step CP in ray-cast mode)."""

@@ -175,7 +175,6 @@ class PointClouds:
         """float32 [2, F, 3]: finger points in each finger's frame."""
         self.num_object_points = self.cfg.num_points
         self._part_index = self.object_part_mask.to(torch.int32)
-        self._obj_xyz = torch.empty(env.num_envs, self.cfg.num_points, 3, device=dev)
         self.raycast = None
         if self.cfg.mode == "raycast":
             from .raycast import RaycastClouds
@@ -185,15 +184,6 @@ class PointClouds:
     def part_frame_points(self) -> torch.Tensor:
         """float32 [K, N, 3]: the canonical clouds (what the Contact Predictor sees)."""
         return self.object_points
-
-    def object_points_robot(self, env) -> torch.Tensor:
-        """float32 [E, N, 3]: each env's object points at the current state, robot frame (pre-sampled order)."""
-        from .kernels import transform_points_by_part
-
-        return transform_points_by_part(
-            self.object_points, self._part_index, env.object_id32, env.object_poses_world,
-            out=self._obj_xyz, frame_pose_world=env.mount_pose_world,
-        )
 
     def compute(self, env) -> torch.Tensor:
         """float32 [E, N + 2F, 6] clouds of the current state (xyz in the robot frame).

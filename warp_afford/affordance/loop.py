@@ -96,6 +96,11 @@ class AffordanceLoop:
                       for o in env.scene.objects]), dtype=torch.float32, device=dev)
         self.scores = torch.zeros(K, pts.shape[1], device=dev)
         """float32 [K, N]: current CP scores per object point."""
+        self._mpo_sums = torch.zeros(K, 2, 3, device=dev)
+        """float32 [K, 2, 3]: sums of the max-affordance-selected canonical points of each object, base
+        (object frame) and moving part (part frame) apart (updated in place with the scores)."""
+        self._mpo_counts = torch.zeros(K, 2, device=dev)
+        """float32 [K, 2]: how many points each of those sums holds."""
         self.success_rate = torch.zeros(K, device=dev)
         """float32 [K]: EMA of each object's episode success."""
         self.predictor = None
@@ -156,17 +161,29 @@ class AffordanceLoop:
         if not self.cfg.uses_affordance or self.per_step_inference:
             return
         self.env.affordance.copy_(self.scores[self.env.object_id])
+        # The max-affordance selection (score >= max - delta) depends only on the per-object scores:
+        # sum the selected canonical points once per object here, per part (each moves rigidly).
+        sel = self.scores >= self.scores.amax(1, keepdim=True) - self.cfg.mpo_delta  # [K, N]
+        part = self.env.clouds.object_part_mask
+        w = torch.stack([sel & ~part, sel & part], 1).float()  # [K, 2, N]
+        self._mpo_sums.copy_(torch.einsum("kpn,knc->kpc", w, self.env.clouds.object_points))
+        self._mpo_counts.copy_(w.sum(-1))
         self._update_mpo()
 
     def _update_mpo(self):
-        """Max-affordance point of every env's current cloud, robot frame (pre-sampled mode)."""
-        from ..kernels import max_affordance_point
+        """Max-affordance point of every env's current cloud, robot frame (pre-sampled mode): the mean
+        of the selected points, from the per-object sums moved with the base and part poses (O(E) per
+        step; the same as ``max_affordance_point`` over the moved cloud up to rounding)."""
+        from ..tmath import inverse_transform_point, quat_rotate
 
         env = self.env
         if not self.cfg.uses_affordance or self.per_step_inference or not (self.cfg.uses_mpo or self.cfg.uses_mpr):
             return
-        pts_robot = env.clouds.object_points_robot(env)
-        env.mpo_robot.copy_(max_affordance_point(pts_robot, env.affordance, delta=self.cfg.mpo_delta))
+        poses = env.object_poses_world[:, :2]  # [E, 2, 7]: base, moving part -> world
+        s, c = self._mpo_sums[env.object_id], self._mpo_counts[env.object_id]  # [E, 2, 3], [E, 2]
+        total_world = (quat_rotate(poses[..., 3:7], s) + c[..., None] * poses[..., :3]).sum(1)
+        mean_world = total_world / c.sum(1, keepdim=True).clamp(min=1.0)
+        env.mpo_robot.copy_(inverse_transform_point(env.mount_pose_world, mean_world))
 
     def mpr(self, env) -> torch.Tensor:
         """float32 [E]: max-affordance point reward, weighted by the task's MPR weight."""
