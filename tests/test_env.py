@@ -392,3 +392,19 @@ def test_reset_noise_is_drawn_once_per_step_and_restored_with_the_state(door_env
     assert torch.equal(env._reset_uniform, u1)  # generator state travels with the env state
     env.step(torch.zeros(env.num_envs, env.num_actions))
     assert not torch.equal(env._reset_uniform, u1)
+
+
+def test_profile_report_per_stage(door_env):
+    env = door_env
+    env.enable_profile()
+    try:
+        for _ in range(2):
+            env.step(torch.zeros(env.num_envs, env.num_actions))
+        rep = env.profile_report()
+        assert list(rep) == ["actions", "physics", "checks+contacts", "hooks (buffer, MPO)", "reward+resets",
+                             "observations"]
+        assert all(v >= 0.0 for v in rep.values()) and rep["physics"] > 0.0
+        assert env.profile_report() == {}  # the record was reset (profiling stays on)
+    finally:
+        env.enable_profile(False)
+    assert env.profile_report() == {}

@@ -411,34 +411,24 @@ class AffordEnv(VecEnv):
     # ------------------------------------------------------------------------------------------
     def enable_profile(self, on: bool = True):
         """Time the stages of step() (CUDA events on GPU: no host sync until ``profile_report``)."""
-        self._profile = [] if on else None
+        from .timing import StageTimer
+
+        self._profile = StageTimer(self.device) if on else None
 
     def _mark(self, name: str):
-        if self._profile is None:
-            return
-        if self.device.type == "cuda":
-            ev = torch.cuda.Event(enable_timing=True)
-            ev.record()
-            self._profile.append((name, ev))
-        else:
-            import time
-
-            self._profile.append((name, time.perf_counter()))
+        if self._profile is not None:
+            self._profile.mark(name)
 
     def profile_report(self) -> dict:
         """Mean milliseconds per step of each stage since ``enable_profile``; resets the record."""
-        rec, self._profile = self._profile or [], []
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        out: dict = {}
-        steps = 0
-        for (_, a), (name, b) in zip(rec, rec[1:]):
-            if name == "start":
-                continue
-            dt = a.elapsed_time(b) if self.device.type == "cuda" else (b - a) * 1e3
-            out[name] = out.get(name, 0.0) + dt
-        steps = sum(1 for n, _ in rec if n == "start")
-        return {k: v / max(steps, 1) for k, v in out.items()}
+        if self._profile is None:
+            return {}
+        timer = self._profile
+        self.enable_profile()
+        totals = timer.totals()
+        totals.pop("start", None)  # the gaps between steps
+        steps = max(timer.count("start"), 1)
+        return {k: v / steps for k, v in totals.items()}
 
     @staticmethod
     def _or_bits(arrays) -> torch.Tensor:

@@ -17,6 +17,8 @@ import numpy as np
 import torch
 from rsl_rl.runners import OnPolicyRunner
 
+from .timing import StageTimer
+
 
 def _rng_state(device: torch.device) -> dict:
     d = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
@@ -52,36 +54,11 @@ def _to_device(x, device):
     return x
 
 
-class _Timer:
-    """Stage times of one iteration: CUDA events on a GPU (read once, at ``report``), host clock on CPU.
-    ``mark(name)`` closes the stage that started at the previous mark and names it ``name``."""
-
-    def __init__(self, device):
-        self.on = device is not None
-        self.cuda = self.on and str(device).startswith("cuda")
-        self.marks: list = []
+class _NoTimer:
+    """A StageTimer that records nothing (profiling off)."""
 
     def mark(self, name: str) -> None:
-        if not self.on:
-            return
-        if self.cuda:
-            ev = torch.cuda.Event(enable_timing=True)
-            ev.record()
-        else:
-            ev = time.perf_counter()
-        self.marks.append((name, ev))
-
-    def report(self) -> dict:
-        """Milliseconds per stage name, summed over the iteration."""
-        if not self.marks:
-            return {}
-        if self.cuda:
-            self.marks[-1][1].synchronize()
-        out: dict = {}
-        for (_, a), (name, b) in zip(self.marks, self.marks[1:]):
-            dt = a.elapsed_time(b) if self.cuda else (b - a) * 1e3
-            out[name] = out.get(name, 0.0) + dt
-        return out
+        pass
 
 
 def _nan_flags(obs, rewards: torch.Tensor, flags: torch.Tensor | None) -> torch.Tensor:
@@ -130,6 +107,8 @@ class AffordRunner(OnPolicyRunner):
         self.profile = False
         """Time the stages of each iteration (CUDA events: one sync per iteration) into ``perf``."""
         self.perf: dict = {}
+        self._ep_pending: list = []
+        """Per step of the current rollout: float32 [3, E] (done, episode return, episode length) on device."""
 
     # ------------------------------------------------------------------------------------------
     def _configure_multi_gpu(self) -> None:
@@ -195,7 +174,7 @@ class AffordRunner(OnPolicyRunner):
             t0 = time.time()
             if hasattr(env, "reset_log_window"):
                 env.reset_log_window()
-            timer = _Timer(self.device if self.profile else None)
+            timer = StageTimer(self.device) if self.profile else _NoTimer()
             with torch.inference_mode():
                 nan_seen = None
                 for _ in range(cfg["num_steps_per_env"]):
@@ -232,7 +211,7 @@ class AffordRunner(OnPolicyRunner):
                     obs = env.get_observations().to(self.device)
             learn_time = time.time() - t1
             if self.profile:
-                self._add_perf(timer.report(), env.num_envs * cfg["num_steps_per_env"], collect_time + learn_time)
+                self._add_perf(timer.totals(), env.num_envs * cfg["num_steps_per_env"], collect_time + learn_time)
             self.current_learning_iteration = it
             self.completed_iterations = it + 1
             self.last_stats = dict(stats)
@@ -302,18 +281,14 @@ class AffordRunner(OnPolicyRunner):
         lg.cur_reward_sum += rewards
         lg.cur_episode_length += 1
         d = dones > 0
-        pending = getattr(self, "_ep_pending", None)
-        if pending is None:
-            pending = self._ep_pending = []
-        pending.append(torch.stack([d.float(), lg.cur_reward_sum, lg.cur_episode_length]))  # stack copies
+        self._ep_pending.append(torch.stack([d.float(), lg.cur_reward_sum, lg.cur_episode_length]))  # stack copies
         lg.cur_reward_sum.masked_fill_(d, 0.0)
         lg.cur_episode_length.masked_fill_(d, 0.0)
 
     def _episode_stats_flush(self) -> None:
-        pending = getattr(self, "_ep_pending", None)
-        if not pending:
+        if not self._ep_pending:
             return
-        rec = torch.stack(pending).cpu()  # [T, 3, E]: one transfer per iteration
+        rec = torch.stack(self._ep_pending).cpu()  # [T, 3, E]: one transfer per iteration
         self._ep_pending = []
         for t in range(rec.shape[0]):
             done = rec[t, 0] > 0
