@@ -321,10 +321,7 @@ def policy_cloud(
         oflag = U.as_torch(object_part_flag, "object_part_flag")
         U.check_shape(oflag, "object_part_flag", (E, N))
         oflag = oflag.to(torch.float32).contiguous()
-        pts = torch.zeros((1, 1, 3), dtype=torch.float32, device=oxyz.device)
-        part = torch.zeros((1, 1), dtype=torch.int32, device=oxyz.device)
-        ids = torch.zeros((E,), dtype=torch.int32, device=oxyz.device)
-        poses = torch.zeros((E, 1, 7), dtype=torch.float32, device=oxyz.device)
+        pts = part = ids = poses = None  # null arrays: the kernel's given-xyz branch never reads them
         obj_args = [U.to_wp(oxyz, wp.vec3), U.to_wp(oflag)]
     else:
         if points is None or point_part is None or object_ids is None or part_poses_world is None:
@@ -352,10 +349,10 @@ def policy_cloud(
             (E, N + 2 * F),
             [
                 *obj_args,
-                U.to_wp(pts, wp.vec3),
-                U.to_wp(part),
-                U.to_wp(ids),
-                U.to_wp(poses, wp.transform),
+                None if pts is None else U.to_wp(pts, wp.vec3),
+                None if part is None else U.to_wp(part),
+                None if ids is None else U.to_wp(ids),
+                None if poses is None else U.to_wp(poses, wp.transform),
                 U.to_wp(loc, wp.vec3),
                 U.to_wp(fpose, wp.transform),
                 None if aff is None else U.to_wp(aff),
