@@ -8,7 +8,11 @@ num_mini_batches times per iteration), with the memory that the per-point activa
 a lower bound from memory traffic (the [B, P, 256] activations written and read by the
 per-point layers, at the card's bandwidth given by ``--bandwidth-gbs``). Modes: ``fp32`` (TF32
 matmuls), ``bf16`` (autocast, the training default on CUDA), ``*_compile`` (``torch.compile`` of
-the encoder). The CPU runs it with small sizes for a smoke test only.
+the encoder), ``bf16_fused`` (the fused Triton kernels of ``warp_afford.models.fused_pointnet``).
+Every mode is also checked against the float32 encoder on the first 256 clouds (same weights):
+``out_rel_err`` (max abs error of the feature / its max abs) and ``grad_cos`` (cosine similarity of
+the whole weight gradient of a fixed loss) say that the fast modes compute the same thing. The CPU
+runs it with small sizes for a smoke test only.
 """
 
 from __future__ import annotations
@@ -60,11 +64,26 @@ def main(argv=None):
         sync()
         return (time.perf_counter() - t) / iters * 1e3
 
+    xs = x[: min(B, 256)]
+    torch.manual_seed(0)
+    ref_enc = PointNetEncoder(C, precision="fp32").to(dev)
+
+    def out_and_grad(enc):
+        enc.zero_grad(set_to_none=True)
+        out = enc(xs)
+        out.square().mean().backward()
+        grad = torch.cat([p.grad.flatten() for p in enc.parameters()])
+        enc.zero_grad(set_to_none=True)
+        return out.detach().float(), grad
+
+    ref_out, ref_grad = out_and_grad(ref_enc)
+
     rows = []
     for mode in args.modes:
         precision = "bf16" if mode.startswith("bf16") else "fp32"
         torch.manual_seed(0)
-        enc = PointNetEncoder(C, precision=precision, compile=mode.endswith("_compile")).to(dev)  # as --compile-policy
+        enc = PointNetEncoder(C, precision=precision, compile=mode.endswith("_compile"),
+                              fused=mode.endswith("_fused")).to(dev)  # as --compile-policy / --fused-policy
         head = torch.nn.Linear(enc.output_dim, 1).to(dev)
         fwd = enc
         opt = torch.optim.Adam([*enc.parameters(), *head.parameters()], lr=1e-4)
@@ -79,6 +98,9 @@ def main(argv=None):
             opt.step()
 
         try:
+            o, gr = out_and_grad(enc)
+            out_err = ((o - ref_out).abs().max() / ref_out.abs().max()).item()
+            grad_cos = torch.nn.functional.cosine_similarity(gr, ref_grad, dim=0).item()
             if cuda:
                 torch.cuda.reset_peak_memory_stats(dev)
             ms_inf = timed(infer, args.iters)
@@ -96,7 +118,8 @@ def main(argv=None):
         flops = 2 * B * P * ((C + 3) * 256 + 256 * 256)
         rows.append(dict(mode=mode, batch=B, points=P, infer_ms=ms_inf, train_ms=ms_train,
                          infer_tflops=flops / ms_inf / 1e9, train_tflops=3 * flops / ms_train / 1e9,
-                         traffic_bound_infer_ms=bound_inf, traffic_bound_train_ms=bound_train, peak_gib=peak))
+                         traffic_bound_infer_ms=bound_inf, traffic_bound_train_ms=bound_train, peak_gib=peak,
+                         out_rel_err=out_err, grad_cos=grad_cos))
         print(json.dumps(rows[-1]), flush=True)
     res = dict(device=str(dev), card=torch.cuda.get_device_name(dev) if cuda else "cpu", torch=torch.__version__,
                rows=rows)

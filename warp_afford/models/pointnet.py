@@ -69,6 +69,10 @@ class PointNetEncoder(nn.Module):
             work and the pooling reductions: training step 3.1x faster than eager bf16 on an H100,
             ``train/bench_policy.py``; ``train/run.py`` turns it on for CUDA). If the first call fails
             to compile (no Triton / C compiler), a warning says so and the encoder runs eagerly.
+        fused: run the per-point MLP + pooling as the fused Triton kernels of
+            :mod:`warp_afford.models.fused_pointnet` (no per-point activations in memory; needs ReLU,
+            two per-point layers and CUDA). Where they cannot run (no Triton, CPU input, another
+            layout) a warning says why once and ``compile`` / eager is used instead.
 
     Attributes:
         reuse_last: set by models that share this encoder (actor and critic): a call with the very
@@ -90,9 +94,12 @@ class PointNetEncoder(nn.Module):
         subtract_mean_coords: bool = True,
         precision: str = "fp32",
         compile: bool = False,
+        fused: bool = False,
     ) -> None:
         super().__init__()
         self.compile = bool(compile)
+        self.fused = bool(fused)
+        self._fused_warned = False
         self._compiled = None
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
@@ -107,6 +114,7 @@ class PointNetEncoder(nn.Module):
         if subtract_mean_coords and in_channels < 3:
             raise ValueError("subtract_mean_coords needs xyz in the first 3 channels")
         self.in_channels = int(in_channels)
+        self.activation = activation.lower()
         self.subtract_mean_coords = bool(subtract_mean_coords)
         self.max_channels = int(max_channels)
         self.output_dim = int(output_dim)
@@ -134,6 +142,16 @@ class PointNetEncoder(nn.Module):
         return self.global_mlp(self._pooled(points))
 
     def _pooled(self, points: torch.Tensor) -> torch.Tensor:
+        if self.fused:
+            why = self._fused_blocker(points)
+            if not why:
+                return self._pooled_fused(points)
+            if not self._fused_warned:
+                import warnings
+
+                warnings.warn(f"fused PointNet kernels not used: {why}; running the "
+                              f"{'compiled' if self.compile else 'eager'} encoder (same math)")
+                self._fused_warned = True
         if self.compile:
             if self._compiled is None:
                 compiled = torch.compile(self._pooled_eager, dynamic=False)
@@ -154,6 +172,30 @@ class PointNetEncoder(nn.Module):
 
     def _pooled_eager(self, points: torch.Tensor) -> torch.Tensor:
         return PlainPointNetEncoder.pooled(self, points)
+
+    def _fused_blocker(self, points: torch.Tensor) -> str:
+        """Why the fused kernels cannot encode ``points`` ('' when they can)."""
+        from warp_afford.models.fused_pointnet import fused_available
+
+        if self.activation != "relu" or len(self.point_mlp) != 4:
+            return "they implement two ReLU per-point layers only"
+        if points.requires_grad:
+            return "the input points require a gradient"
+        ok, why = fused_available(points.device)
+        return "" if ok else why
+
+    def _pooled_fused(self, points: torch.Tensor) -> torch.Tensor:
+        from warp_afford.models.fused_pointnet import fused_point_mlp_pool
+
+        if self.subtract_mean_coords:
+            xyz = points[..., :3]
+            mean = xyz.mean(dim=-2, keepdim=True)
+            points = torch.cat([xyz - mean, points[..., 3:], mean.expand_as(xyz)], dim=-1)
+        l1, l2 = self.point_mlp[0], self.point_mlp[2]
+        dot = torch.bfloat16 if (self.precision == "bf16" and points.is_cuda) else torch.float32
+        block_n = 64 if self.max_channels % 64 == 0 and (l2.out_features - self.max_channels) % 64 == 0 else 16
+        return fused_point_mlp_pool(points.float(), l1.weight, l1.bias, l2.weight, l2.bias, self.max_channels,
+                                    dot_dtype=dot, block_n=block_n)
 
     def __getstate__(self):  # copies and pickles never carry the reused output
         state = self.__dict__.copy()

@@ -1,0 +1,39 @@
+"""The fused policy-PointNet kernels (Triton) against their torch twin, under Triton's CPU interpreter."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("triton", reason="triton is in the dev extra; CUDA builds of torch ship it")
+
+
+def test_fused_kernels_match_torch_reference_under_interpreter():
+    env = dict(os.environ, TRITON_INTERPRET="1")
+    worker = Path(__file__).with_name("_fused_worker.py")
+    res = subprocess.run([sys.executable, str(worker)], env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "ALL OK" in res.stdout, res.stdout + res.stderr
+
+
+def test_fused_unavailable_on_cpu_without_interpreter_warns_and_matches_eager(monkeypatch):
+    from warp_afford.models.fused_pointnet import fused_available, fused_point_mlp_pool
+    from warp_afford.models.pointnet import PointNetEncoder
+
+    monkeypatch.delenv("TRITON_INTERPRET", raising=False)
+    ok, why = fused_available("cpu")
+    assert not ok and "cpu" in why
+    w = [torch.zeros(8, 9), torch.zeros(8), torch.zeros(16, 8), torch.zeros(16)]
+    with pytest.raises(RuntimeError, match="CUDA"):
+        fused_point_mlp_pool(torch.zeros(1, 4, 9), *w, 8)
+    torch.manual_seed(0)
+    enc = PointNetEncoder(6, point_dims=(32, 32), max_channels=16, global_dims=(16,), output_dim=8, fused=True)
+    pts = torch.randn(2, 20, 6)
+    with pytest.warns(UserWarning, match="fused PointNet kernels not used"):
+        a = enc(pts)
+    enc.fused = False
+    assert torch.equal(a, enc(pts))

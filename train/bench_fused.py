@@ -1,0 +1,114 @@
+"""Benchmark + check of the fused policy-PointNet kernels (``warp_afford.models.fused_pointnet``).
+
+    python train/bench_fused.py --batch 4092 --points 2112 --out bench_fused.json
+
+For each kernel configuration (points per tile, channels per program, warps) in one process: the
+forward and the forward + backward time of the per-point MLP + pooling at the given batch, next to
+the same computation by torch (bf16 autocast, eager and ``torch.compile``) in the same run, and the
+error of each against a float32 torch reference on the first 64 clouds (relative max error of the
+pooled output, cosine similarity and relative error of the weight gradients).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+CONFIGS = [(64, 64, 4, 4), (64, 64, 4, 8), (128, 64, 8, 8), (32, 64, 4, 4), (64, 128, 8, 8), (64, 32, 4, 4)]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch", type=int, default=4092)
+    p.add_argument("--points", type=int, default=2112)
+    p.add_argument("--iters", type=int, default=10)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+
+    import torch
+
+    from warp_afford.models.fused_pointnet import fused_point_mlp_pool, reference_point_mlp_pool
+
+    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    cuda = dev.type == "cuda"
+    B, P, C, D, K = args.batch, args.points, 9, 256, 128
+    torch.manual_seed(0)
+    x = torch.rand(B, P, C, device=dev)
+    l1, l2 = torch.nn.Linear(C, D).to(dev), torch.nn.Linear(D, D).to(dev)
+    ps = [l1.weight, l1.bias, l2.weight, l2.bias]
+    g_out = torch.randn(B, D, device=dev)
+
+    def sync():
+        if cuda:
+            torch.cuda.synchronize()
+
+    def timed(fn):
+        fn(); fn(); sync()
+        t = time.perf_counter()
+        for _ in range(args.iters):
+            fn()
+        sync()
+        return (time.perf_counter() - t) / args.iters * 1e3
+
+    def grads(fn, xx, gg):
+        for q in ps:
+            q.grad = None
+        out = fn(xx)
+        (out * gg).sum().backward()
+        return out.detach().float(), torch.cat([q.grad.flatten() for q in ps])
+
+    xs, gs = x[:64], g_out[:64]
+    ref_out, ref_grad = grads(lambda xx: reference_point_mlp_pool(xx, *ps, K), xs, gs)
+
+    def errors(fn):
+        o, gr = grads(fn, xs, gs)
+        return dict(out_rel_err=((o - ref_out).abs().max() / ref_out.abs().max()).item(),
+                    grad_cos=torch.nn.functional.cosine_similarity(gr, ref_grad, dim=0).item(),
+                    grad_rel_err=((gr - ref_grad).norm() / ref_grad.norm()).item())
+
+    def torch_bf16(xx):
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):
+            return reference_point_mlp_pool(xx, *ps, K).float()
+
+    compiled = torch.compile(torch_bf16, dynamic=False) if cuda else torch_bf16
+    candidates = [("torch_bf16", torch_bf16), ("torch_bf16_compile", compiled)]
+    for bm, bn, wf, wb in CONFIGS:
+        candidates.append((f"fused_bm{bm}_bn{bn}_w{wf}{wb}",
+                           lambda xx, c=(bm, bn, wf, wb): fused_point_mlp_pool(
+                               xx, *ps, K, block_m=c[0], block_n=c[1], num_warps=(c[2], c[3]))))
+    flops = 2 * B * P * (C * D + D * D)
+    rows = []
+    for name, fn in candidates:
+        try:
+            err = errors(fn)
+
+            def infer(fn=fn):
+                with torch.no_grad():
+                    fn(x)
+
+            def train(fn=fn):
+                for q in ps:
+                    q.grad = None
+                (fn(x) * g_out).sum().backward()
+
+            row = dict(name=name, **err, fwd_ms=timed(infer), fwd_bwd_ms=timed(train))
+            row["fwd_tflops"] = flops / row["fwd_ms"] / 1e9
+        except Exception as exc:  # a configuration that does not fit the card (registers, shared memory)
+            row = dict(name=name, error=f"{type(exc).__name__}: {str(exc)[:300]}")
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    res = dict(card=torch.cuda.get_device_name() if cuda else "cpu", torch=torch.__version__, batch=B, points=P,
+               rows=rows)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=1)
+    return res
+
+
+if __name__ == "__main__":
+    main()
