@@ -259,17 +259,21 @@ def test_runner_cfg_per_device():
 
     p = run.build_parser()
     cfg, precision, comp = run.runner_cfg(p.parse_args([]), 4092, cpu=False)
-    assert (precision, comp) == ("bf16", True)  # CUDA defaults: bf16 autocast, compiled encoder
+    assert (precision, comp) == ("bf16", "compile")  # CUDA defaults: bf16 autocast, compiled encoder
     assert cfg["algorithm"]["num_mini_batches"] == 8  # 4092 x 16 samples, at most 8192 per minibatch
     assert cfg["actor"]["pointnet_cfg"] == cfg["critic"]["pointnet_cfg"]
     assert cfg["actor"]["pointnet_cfg"]["precision"] == "bf16" and cfg["actor"]["pointnet_cfg"]["compile"]
     cfg, _, comp = run.runner_cfg(p.parse_args(["--minibatch-envs", "4096", "--no-compile-policy"]), 4092, cpu=False)
-    assert cfg["algorithm"]["num_mini_batches"] == 16 and not comp
+    assert cfg["algorithm"]["num_mini_batches"] == 16 and comp == "eager"
     assert cfg["actor"]["pointnet_cfg"]["compile"] is False
     cfg, precision, comp = run.runner_cfg(p.parse_args(["--precision", "tf32"]), 352, cpu=False)
     assert precision == "tf32" and cfg["actor"]["pointnet_cfg"]["precision"] == "fp32"
     assert cfg["algorithm"]["num_mini_batches"] == 8  # never fewer than the reference's 8
     cfg, precision, comp = run.runner_cfg(p.parse_args([]), 4, cpu=True)
-    assert (precision, comp, cfg["algorithm"]["num_mini_batches"]) == ("fp32", False, 2)
+    assert (precision, comp, cfg["algorithm"]["num_mini_batches"]) == ("fp32", "eager", 2)
     _, _, comp = run.runner_cfg(p.parse_args(["--compile-policy"]), 4, cpu=True)
-    assert comp  # an explicit request is honoured on the CPU too
+    assert comp == "compile"  # an explicit request is honoured on the CPU too
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-policy"]), 4092, cpu=False)
+    assert comp == "fused" and cfg["actor"]["pointnet_cfg"]["fused"] and cfg["critic"]["pointnet_cfg"]["fused"]
+    with pytest.raises(SystemExit, match="--fused-policy needs a CUDA device"):
+        run.runner_cfg(p.parse_args(["--fused-policy"]), 4, cpu=True)

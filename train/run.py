@@ -58,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch.compile the policy PointNet's per-point MLP + pooling (default on CUDA: 3.1x faster "
                         "training step than eager bf16 on an H100, train/bench_policy.py; needs the Triton that "
                         "CUDA builds of torch ship and a C compiler; --no-compile-policy opts out; off by default on the CPU)")
+    p.add_argument("--fused-policy", action=argparse.BooleanOptionalAction, default=None,
+                   help="run the policy PointNet's per-point MLP + pooling as fused Triton kernels "
+                        "(warp_afford/models/fused_pointnet.py: no per-point activations in memory; CUDA only; "
+                        "default off; train/bench_fused.py measures it against torch)")
     p.add_argument("--minibatch-envs", type=int, default=8192,
                    help="samples per PPO minibatch at most: raises num_mini_batches above the reference's 8 when "
                         "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
@@ -83,7 +87,10 @@ def distributed_rank(args) -> tuple[int, int, int]:
 
 
 def runner_cfg(args, num_envs: int, cpu: bool):
-    """rsl-rl runner cfg for the device: (train_cfg, precision, compile_policy).
+    """rsl-rl runner cfg for the device: (train_cfg, precision, policy_kernel).
+
+    ``policy_kernel`` is how the policy PointNet's per-point MLP + pooling runs: ``"fused"`` (the
+    Triton kernels, ``--fused-policy``), ``"compile"`` (``torch.compile``) or ``"eager"``.
 
     CPU: float32, eager encoder, 2 minibatches. CUDA: bf16 per-point MLP + TF32 (``--precision``),
     ``torch.compile``d encoder (``--[no-]compile-policy``), and at least enough minibatches that
@@ -108,9 +115,13 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         nmb = max(train_cfg["algorithm"]["num_mini_batches"], -(-samples // max(1, args.minibatch_envs)))
         train_cfg["algorithm"]["num_mini_batches"] = nmb
     compile_policy = (not cpu) if args.compile_policy is None else bool(args.compile_policy)
+    fused = bool(args.fused_policy)
+    if cpu and fused:
+        raise SystemExit("--fused-policy needs a CUDA device (the fused PointNet kernels are Triton GPU kernels)")
     for part in ("actor", "critic"):
         train_cfg[part]["pointnet_cfg"]["compile"] = compile_policy
-    return train_cfg, precision, compile_policy
+        train_cfg[part]["pointnet_cfg"]["fused"] = fused
+    return train_cfg, precision, "fused" if fused else ("compile" if compile_policy else "eager")
 
 
 def build(args):
@@ -165,10 +176,10 @@ def build(args):
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     loop = AffordanceLoop(env, acfg, seed=args.seed)
     torch.manual_seed(args.seed + 7919 * rank)  # decorrelated action noise across ranks
-    train_cfg, precision, compile_policy = runner_cfg(args, num_envs, cpu)
+    train_cfg, precision, policy_kernel = runner_cfg(args, num_envs, cpu)
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
-                contact_source=args.contact_source, precision=precision, compile_policy=compile_policy,
+                contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"])
     return env, loop, train_cfg, info
 
