@@ -19,7 +19,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-CONFIGS = [(64, 64, 4, 4), (64, 64, 4, 8), (128, 64, 8, 8), (32, 64, 4, 4), (64, 128, 8, 8), (64, 32, 4, 4)]
+CONFIGS = [(64, 64, 4, 4), (64, 64, 8, 8), (128, 64, 8, 8), (64, 128, 8, 8), (32, 64, 4, 4)]
 
 
 def main(argv=None):
@@ -76,11 +76,12 @@ def main(argv=None):
             return reference_point_mlp_pool(xx, *ps, K).float()
 
     compiled = torch.compile(torch_bf16, dynamic=False) if cuda else torch_bf16
-    candidates = [("torch_bf16", torch_bf16), ("torch_bf16_compile", compiled)]
+    candidates = [("torch_bf16", torch_bf16)]
     for bm, bn, wf, wb in CONFIGS:
         candidates.append((f"fused_bm{bm}_bn{bn}_w{wf}{wb}",
                            lambda xx, c=(bm, bn, wf, wb): fused_point_mlp_pool(
                                xx, *ps, K, block_m=c[0], block_n=c[1], num_warps=(c[2], c[3]))))
+    candidates.append(("torch_bf16_compile", compiled))  # last: its compile takes the longest
     flops = 2 * B * P * (C * D + D * D)
     rows = []
     for name, fn in candidates:
