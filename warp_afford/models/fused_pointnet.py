@@ -76,7 +76,7 @@ if triton is not None:
     ):
         # thread-to-data: program (b, nb) owns cloud b and output channels [nb*BN, nb*BN + BN); it walks
         # the cloud's points in tiles of BM rows, keeping a running max / argmax / sum per channel.
-        b = tl.program_id(0)
+        b = tl.program_id(0).to(tl.int64)  # 64-bit offsets: B * P * C passes 2**31 at ~100k clouds
         nb = tl.program_id(1)
         cols = nb * BN + tl.arange(0, BN)
         ch = tl.arange(0, CP)
@@ -140,7 +140,7 @@ if triton is not None:
         is_max_block = nb * BN < K
         b_lo = gi * clouds_per_prog
         for bi in range(0, clouds_per_prog):
-            b = b_lo + bi
+            b = (b_lo + bi).to(tl.int64)
             if b < B:
                 g = tl.load(g_ptr + b * D2 + cols)  # [BN]
                 if is_max_block:
