@@ -32,7 +32,14 @@ def main(argv=None):
 
     import torch
 
-    from warp_afford.models.fused_pointnet import fused_point_mlp_pool, reference_point_mlp_pool
+    # loaded from its file: this benchmark needs only torch and triton (no Warp / Newton install)
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "warp_afford", "models", "fused_pointnet.py")
+    spec = importlib.util.spec_from_file_location("fused_pointnet", path)
+    fp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fp)
+    fused_point_mlp_pool, reference_point_mlp_pool = fp.fused_point_mlp_pool, fp.reference_point_mlp_pool
 
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     cuda = dev.type == "cuda"
