@@ -3,8 +3,10 @@
 #   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 1k/4k/16k envs, with the affordance loop, ray cast at 4k, cloud kernel
 #   bash train/gpu_evidence.sh bench2  OUT_DIR            # kernels, env at 1k envs
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
-#   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs
+#   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
+#   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags)
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
+#        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
 # Figures land in OUT_DIR as JSON lines / logs; the card is recorded in every bench row.
 set -u
@@ -34,6 +36,11 @@ case "$stage" in
     timeout 100 python train/bench_env.py --task pull_drawer --num-envs 1024 --steps 100 --out "$out/bench_env.jsonl" \
       > "$out/bench_env_1024.log" 2>&1 || echo "bench_env 1024 failed: $?" >> "$out/failures.txt"
     ;;
+  fused)
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
+    timeout 200 python train/bench_fused.py --iters 5 --out "$out/bench_fused.json" > "$out/bench_fused.log" 2>&1 \
+      || echo "fused failed: $?" >> "$out/failures.txt"
+    ;;
   memory)
     timeout 200 python train/bench_env.py --task open_door --distinct 1024 --num-envs 4096 --steps 20 \
       --out "$out/bench_env.jsonl" > "$out/bench_mem.log" 2>&1 || echo "memory failed: $?" >> "$out/failures.txt"
@@ -41,7 +48,7 @@ case "$stage" in
   smoke)
     for v in ours rl; do
       timeout $([ $v = ours ] && echo 210 || echo 120) python train/run.py --task pull_drawer --variant $v --seed 0 --num-envs 4092 --max-iterations 3 \
-        --no-progress --profile --checkpoint-every 100 --log-dir /tmp/smoke_$v > "$out/smoke_$v.log" 2>&1 \
+        --no-progress --profile --checkpoint-every 100 ${FLAGS:-} --log-dir /tmp/smoke_$v > "$out/smoke_$v.log" 2>&1 \
         || echo "smoke $v failed: $?" >> "$out/failures.txt"
       cp /tmp/smoke_$v/perf.json "$out/smoke_perf_$v.json" 2>/dev/null
     done
@@ -50,14 +57,15 @@ case "$stage" in
     ;;
   train)
     minutes=$1; task=${2:-pull_drawer}; seed=${3:-0}; runs=${4:-/tmp/runs}
+    nenv=${NUM_ENVS:-4092}; ckpt=$([ "$nenv" -lt 1000 ] && echo 500 || echo 25)  # about one checkpoint a minute
     # A run whose checkpoint is already in RUNS_DIR (carried over from an earlier device call or
     # session) continues from it: long budgets accumulate over several calls.
     for v in ours rl; do
       dir="$runs/${task}_${v}_s${seed}"
       resume=(); [ -f "$dir/latest.pt" ] && resume=(--resume "$dir/latest.pt")
       timeout $(( ${minutes%.*} * 60 + 150 )) python train/run.py --task "$task" --variant "$v" --seed "$seed" \
-        --num-envs 4092 --max-minutes "$minutes" --max-iterations 100000 --no-progress --profile \
-        --checkpoint-every 25 --log-dir "$dir" "${resume[@]}" >> "$out/train_${task}_${v}_s${seed}.log" 2>&1 &
+        --num-envs "$nenv" --max-minutes "$minutes" --max-iterations 1000000 --no-progress --profile \
+        --checkpoint-every "$ckpt" --log-dir "$dir" "${resume[@]}" >> "$out/train_${task}_${v}_s${seed}.log" 2>&1 &
     done
     wait
     for v in ours rl; do cp "$runs/${task}_${v}_s${seed}/perf.json" "$out/perf_${task}_${v}_s${seed}.json" 2>/dev/null; done
@@ -69,5 +77,5 @@ case "$stage" in
     done
     wait
     ;;
-  *) echo "unknown stage $stage (bench | bench2 | memory | smoke | train | eval)"; exit 2 ;;
+  *) echo "unknown stage $stage (bench | bench2 | fused | memory | smoke | train | eval)"; exit 2 ;;
 esac
