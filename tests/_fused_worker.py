@@ -103,6 +103,17 @@ def main() -> None:
     if (a - b).abs().max() > 1e-5:
         sys.exit(f"encoder: fused and eager outputs differ by {(a - b).abs().max().item()}")
     print("encoder: fused == eager")
+    # a fused path that disagrees with the eager one at its first call is turned off, loudly
+    import warnings
+
+    enc = PointNetEncoder(6, point_dims=(64, 64), max_channels=32, global_dims=(32,), output_dim=16, fused=True)
+    enc._pooled_fused_impl = lambda p: torch.full((p.shape[0], 64), float("nan"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        a = enc(pts)
+    if enc.fused or not any("disagree" in str(w.message) for w in caught) or not torch.isfinite(a).all():
+        sys.exit("encoder: a disagreeing fused path was not turned off with a warning")
+    print("encoder: a bad fused path is caught")
     print("ALL OK")
 
 

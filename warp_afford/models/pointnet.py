@@ -100,6 +100,7 @@ class PointNetEncoder(nn.Module):
         self.compile = bool(compile)
         self.fused = bool(fused)
         self._fused_warned = False
+        self._fused_checked = False
         self._compiled = None
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
@@ -184,7 +185,27 @@ class PointNetEncoder(nn.Module):
         ok, why = fused_available(points.device)
         return "" if ok else why
 
+    fused_rtol = 3e-2  # bf16 operands: the eager bf16 path and the fused one round differently
+
     def _pooled_fused(self, points: torch.Tensor) -> torch.Tensor:
+        if not self._fused_checked:
+            self._fused_checked = True
+            with torch.no_grad():
+                sample = points[:64]
+                want = self._pooled_eager(sample).float()
+                got = self._pooled_fused_impl(sample)
+                err = ((got - want).abs().max() / want.abs().max().clamp_min(1e-6)).item()
+            if not err <= self.fused_rtol:  # also catches NaN
+                import warnings
+
+                warnings.warn(f"fused PointNet kernels disagree with the eager encoder (relative error {err:.3g} > "
+                              f"{self.fused_rtol}); running the {'compiled' if self.compile else 'eager'} encoder "
+                              "instead (please report this with your GPU and Triton version)")
+                self.fused = False
+                return self._pooled(points)
+        return self._pooled_fused_impl(points)
+
+    def _pooled_fused_impl(self, points: torch.Tensor) -> torch.Tensor:
         from warp_afford.models.fused_pointnet import fused_point_mlp_pool
 
         if self.subtract_mean_coords:
@@ -201,6 +222,7 @@ class PointNetEncoder(nn.Module):
         state = self.__dict__.copy()
         state["_last"] = None
         state["_compiled"] = None
+        state["_fused_checked"] = False
         return state
 
 
