@@ -40,6 +40,13 @@ def _activation(name: str) -> nn.Module:
     return table[name.lower()]()
 
 
+def _centre_xyz(points: torch.Tensor) -> torch.Tensor:
+    """``[B, P, C] -> [B, P, C + 3]``: xyz (channels 0..2) minus the cloud mean, the other channels, the mean."""
+    xyz = points[..., :3]
+    mean = xyz.mean(dim=-2, keepdim=True)
+    return torch.cat([xyz - mean, points[..., 3:], mean.expand_as(xyz)], dim=-1)
+
+
 def _mlp(in_dim: int, dims: Sequence[int], activation: str, inplace: bool = False) -> nn.Sequential:
     layers: list[nn.Module] = []
     for d in dims:
@@ -209,9 +216,7 @@ class PointNetEncoder(nn.Module):
         from warp_afford.models.fused_pointnet import fused_point_mlp_pool
 
         if self.subtract_mean_coords:
-            xyz = points[..., :3]
-            mean = xyz.mean(dim=-2, keepdim=True)
-            points = torch.cat([xyz - mean, points[..., 3:], mean.expand_as(xyz)], dim=-1)
+            points = _centre_xyz(points)
         l1, l2 = self.point_mlp[0], self.point_mlp[2]
         dot = torch.bfloat16 if (self.precision == "bf16" and points.is_cuda) else torch.float32
         block_n = 64 if self.max_channels % 64 == 0 and (l2.out_features - self.max_channels) % 64 == 0 else 16
@@ -241,9 +246,7 @@ class PlainPointNetEncoder(nn.Module):
     def pooled(self, points: torch.Tensor) -> torch.Tensor:
         """``[B, P, C] -> [B, point_dims[-1]]``: per-point MLP, then max-pool / mean-pool halves."""
         if self.subtract_mean_coords:
-            xyz = points[..., :3]
-            mean = xyz.mean(dim=-2, keepdim=True)
-            points = torch.cat([xyz - mean, points[..., 3:], mean.expand_as(xyz)], dim=-1)
+            points = _centre_xyz(points)
         feat = self.point_mlp(points)  # [B, P, D]
         k = self.max_channels
         return torch.cat([feat[..., :k].amax(dim=-2), feat[..., k:].mean(dim=-2)], dim=-1)
