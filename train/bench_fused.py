@@ -19,6 +19,45 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+def timed_ms(fn, iters: int, cuda: bool) -> float:
+    """Mean wall time of ``fn()`` in ms over ``iters`` calls, after two warm-up calls (compile, autotune)."""
+    import torch
+
+    def sync():
+        if cuda:
+            torch.cuda.synchronize()
+
+    fn()
+    fn()
+    sync()
+    t = time.perf_counter()
+    for _ in range(iters):
+        fn()
+    sync()
+    return (time.perf_counter() - t) / iters * 1e3
+
+
+def agreement(out, grad, ref_out, ref_grad) -> dict:
+    """How closely an output / flat weight gradient match the float32 reference ones."""
+    import torch
+
+    return dict(out_rel_err=((out - ref_out).abs().max() / ref_out.abs().max()).item(),
+                grad_cos=torch.nn.functional.cosine_similarity(grad, ref_grad, dim=0).item(),
+                grad_rel_err=((grad - ref_grad).norm() / ref_grad.norm()).item())
+
+
+def finish(rows: list, out_path: str | None, **meta) -> dict:
+    """The result (card, torch version, rows) written to ``out_path`` as JSON when given."""
+    import torch
+
+    cuda = torch.cuda.is_available()
+    res = dict(card=torch.cuda.get_device_name() if cuda else "cpu", torch=torch.__version__, **meta, rows=rows)
+    if out_path:
+        with open(out_path, "w") as f:
+            json.dump(res, f, indent=1)
+    return res
+
+
 CONFIGS = [(64, 64, 4, 4), (64, 64, 8, 8), (128, 64, 8, 8), (64, 128, 8, 8), (32, 64, 4, 4)]
 
 
@@ -50,18 +89,6 @@ def main(argv=None):
     ps = [l1.weight, l1.bias, l2.weight, l2.bias]
     g_out = torch.randn(B, D, device=dev)
 
-    def sync():
-        if cuda:
-            torch.cuda.synchronize()
-
-    def timed(fn):
-        fn(); fn(); sync()
-        t = time.perf_counter()
-        for _ in range(args.iters):
-            fn()
-        sync()
-        return (time.perf_counter() - t) / args.iters * 1e3
-
     def grads(fn, xx, gg):
         for q in ps:
             q.grad = None
@@ -73,10 +100,7 @@ def main(argv=None):
     ref_out, ref_grad = grads(lambda xx: reference_point_mlp_pool(xx, *ps, K), xs, gs)
 
     def errors(fn):
-        o, gr = grads(fn, xs, gs)
-        return dict(out_rel_err=((o - ref_out).abs().max() / ref_out.abs().max()).item(),
-                    grad_cos=torch.nn.functional.cosine_similarity(gr, ref_grad, dim=0).item(),
-                    grad_rel_err=((gr - ref_grad).norm() / ref_grad.norm()).item())
+        return agreement(*grads(fn, xs, gs), ref_out, ref_grad)
 
     def torch_bf16(xx):
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):
@@ -104,18 +128,14 @@ def main(argv=None):
                     q.grad = None
                 (fn(x) * g_out).sum().backward()
 
-            row = dict(name=name, **err, fwd_ms=timed(infer), fwd_bwd_ms=timed(train))
+            row = dict(name=name, **err, fwd_ms=timed_ms(infer, args.iters, cuda),
+                       fwd_bwd_ms=timed_ms(train, args.iters, cuda))
             row["fwd_tflops"] = flops / row["fwd_ms"] / 1e9
         except Exception as exc:  # a configuration that does not fit the card (registers, shared memory)
             row = dict(name=name, error=f"{type(exc).__name__}: {str(exc)[:300]}")
         rows.append(row)
         print(json.dumps(row), flush=True)
-    res = dict(card=torch.cuda.get_device_name() if cuda else "cpu", torch=torch.__version__, batch=B, points=P,
-               rows=rows)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=1)
-    return res
+    return finish(rows, args.out, batch=B, points=P)
 
 
 if __name__ == "__main__":

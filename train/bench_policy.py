@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import sys
-import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
@@ -40,6 +39,7 @@ def main(argv=None):
 
     import torch
 
+    from bench_fused import agreement, finish, timed_ms
     from warp_afford.models import PointNetEncoder
 
     dev = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -49,20 +49,6 @@ def main(argv=None):
     B, P, C = args.batch, args.points, args.channels
     gen = torch.Generator(device=dev).manual_seed(0)
     x = torch.rand(B, P, C, device=dev, generator=gen)
-
-    def sync():
-        if cuda:
-            torch.cuda.synchronize(dev)
-
-    def timed(fn, iters):
-        fn()
-        fn()  # warm-up (compile, autotune)
-        sync()
-        t = time.perf_counter()
-        for _ in range(iters):
-            fn()
-        sync()
-        return (time.perf_counter() - t) / iters * 1e3
 
     xs = x[: min(B, 256)]
     torch.manual_seed(0)
@@ -98,13 +84,11 @@ def main(argv=None):
             opt.step()
 
         try:
-            o, gr = out_and_grad(enc)
-            out_err = ((o - ref_out).abs().max() / ref_out.abs().max()).item()
-            grad_cos = torch.nn.functional.cosine_similarity(gr, ref_grad, dim=0).item()
+            agree = agreement(*out_and_grad(enc), ref_out, ref_grad)
             if cuda:
                 torch.cuda.reset_peak_memory_stats(dev)
-            ms_inf = timed(infer, args.iters)
-            ms_train = timed(train_step, args.iters)
+            ms_inf = timed_ms(infer, args.iters, cuda)
+            ms_train = timed_ms(train_step, args.iters, cuda)
             peak = torch.cuda.max_memory_allocated(dev) / 2**30 if cuda else None
         except Exception as exc:
             rows.append(dict(mode=mode, error=repr(exc)[:300]))
@@ -119,14 +103,9 @@ def main(argv=None):
         rows.append(dict(mode=mode, batch=B, points=P, infer_ms=ms_inf, train_ms=ms_train,
                          infer_tflops=flops / ms_inf / 1e9, train_tflops=3 * flops / ms_train / 1e9,
                          traffic_bound_infer_ms=bound_inf, traffic_bound_train_ms=bound_train, peak_gib=peak,
-                         out_rel_err=out_err, grad_cos=grad_cos))
+                         **agree))
         print(json.dumps(rows[-1]), flush=True)
-    res = dict(device=str(dev), card=torch.cuda.get_device_name(dev) if cuda else "cpu", torch=torch.__version__,
-               rows=rows)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=1)
-    return res
+    return finish(rows, args.out, device=str(dev))
 
 
 if __name__ == "__main__":

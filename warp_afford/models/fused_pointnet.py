@@ -238,10 +238,12 @@ class _FusedPointMLPPool(torch.autograd.Function):
         if cpp is None:  # enough programs to fill a GPU, few enough partials to sum cheaply
             cpp = max(1, -(-bsz // 256))
         groups = max(1, -(-bsz // cpp))
-        dw2 = torch.zeros(groups, d2, d1, device=x.device, dtype=torch.float32)
-        db2 = torch.zeros(groups, d2, device=x.device, dtype=torch.float32)
-        dw1 = torch.zeros(groups, nb, d1, cp, device=x.device, dtype=torch.float32)
-        db1 = torch.zeros(groups, nb, d1, device=x.device, dtype=torch.float32)
+        # every program writes its whole slot: no memset, except for an empty batch (no launch)
+        new = torch.empty if bsz > 0 else torch.zeros
+        dw2 = new(groups, d2, d1, device=x.device, dtype=torch.float32)
+        db2 = new(groups, d2, device=x.device, dtype=torch.float32)
+        dw1 = new(groups, nb, d1, cp, device=x.device, dtype=torch.float32)
+        db1 = new(groups, nb, d1, device=x.device, dtype=torch.float32)
         if bsz > 0:
             _bwd_kernel[(groups, nb)](
                 x, w1, b1, w2, b2, out, idx, g, dw2, db2, dw1, db1,
