@@ -58,7 +58,21 @@ def finish(rows: list, out_path: str | None, **meta) -> dict:
     return res
 
 
-CONFIGS = [(64, 64, 4, 4), (64, 64, 8, 8), (128, 64, 8, 8), (64, 128, 8, 8), (32, 64, 4, 4)]
+# (points per tile, channels per program, forward warps, backward warps). Session 6 on an H200 timed
+# (64,64,4,4) (64,64,8,8) (128,64,8,8) (64,128,8,8) (32,64,4,4): smaller point tiles were faster.
+CONFIGS = [(64, 64, 4, 4), (32, 64, 4, 4), (16, 64, 4, 4), (32, 128, 4, 4), (32, 64, 2, 2), (16, 64, 2, 2),
+           (32, 32, 4, 4)]
+
+
+def parse_configs(text: str) -> list[tuple[int, int, int, int]]:
+    """``"32x64x4x4,16x64x2x2"`` -> [(32, 64, 4, 4), (16, 64, 2, 2)]."""
+    out = []
+    for item in filter(None, text.split(",")):
+        parts = item.lower().split("x")
+        if len(parts) != 4 or not all(q.isdigit() for q in parts):
+            raise SystemExit(f"--configs: {item!r} is not BMxBNxWFxWB (e.g. 32x64x4x4)")
+        out.append(tuple(int(q) for q in parts))
+    return out
 
 
 def main(argv=None):
@@ -67,7 +81,10 @@ def main(argv=None):
     p.add_argument("--points", type=int, default=2112)
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--out", default=None)
+    p.add_argument("--configs", default=None, help="kernel configurations BMxBNxWFxWB, comma separated "
+                   "(points per tile, channels per program, forward / backward warps); default: the sweep above")
     args = p.parse_args(argv)
+    configs = parse_configs(args.configs) if args.configs else CONFIGS
 
     import torch
 
@@ -77,6 +94,7 @@ def main(argv=None):
     path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "warp_afford", "models", "fused_pointnet.py")
     spec = importlib.util.spec_from_file_location("fused_pointnet", path)
     fp = importlib.util.module_from_spec(spec)
+    sys.modules["fused_pointnet"] = fp  # torch.compile (dynamo) looks the module up by name
     spec.loader.exec_module(fp)
     fused_point_mlp_pool, reference_point_mlp_pool = fp.fused_point_mlp_pool, fp.reference_point_mlp_pool
 
@@ -107,12 +125,12 @@ def main(argv=None):
             return reference_point_mlp_pool(xx, *ps, K).float()
 
     compiled = torch.compile(torch_bf16, dynamic=False) if cuda else torch_bf16
-    candidates = [("torch_bf16", torch_bf16)]
-    for bm, bn, wf, wb in CONFIGS:
+    # the compiled baseline second: it is the one to beat, and a run cut short still has it
+    candidates = [("torch_bf16", torch_bf16), ("torch_bf16_compile", compiled)]
+    for bm, bn, wf, wb in configs:
         candidates.append((f"fused_bm{bm}_bn{bn}_w{wf}{wb}",
                            lambda xx, c=(bm, bn, wf, wb): fused_point_mlp_pool(
                                xx, *ps, K, block_m=c[0], block_n=c[1], num_warps=(c[2], c[3]))))
-    candidates.append(("torch_bf16_compile", compiled))  # last: its compile takes the longest
     flops = 2 * B * P * (C * D + D * D)
     rows = []
     for name, fn in candidates:

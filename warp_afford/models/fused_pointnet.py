@@ -255,7 +255,7 @@ class _FusedPointMLPPool(torch.autograd.Function):
 
 def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor,
                          b2: torch.Tensor, max_channels: int, *, dot_dtype: torch.dtype | None = None,
-                         block_m: int = 64, block_n: int = 64, clouds_per_prog: int | None = None,
+                         block_m: int = 32, block_n: int = 64, clouds_per_prog: int | None = None,
                          num_warps: tuple[int, int] = (4, 4)) -> torch.Tensor:
     """Two ReLU per-point layers + max/mean pooling, fused: ``[B, P, C] -> [B, D2]`` float32.
 
@@ -266,6 +266,8 @@ def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2
         dot_dtype: operand dtype of the GEMMs (float32 accumulation): bf16 by default on CUDA,
             float32 on the CPU interpreter (which has no bf16 dot).
         block_m: points per tile. block_n: layer-2 channels per program (divides both pooled halves).
+            The defaults (32, 64, 4 + 4 warps) were the fastest of the session-6 sweep on an H200 at
+            4092 x 2112 points (`train/bench_fused.py`: 6.5 ms forward, 31.3 ms forward + backward).
         clouds_per_prog: clouds reduced by one backward program (default: enough for ~256 groups).
         num_warps: warps per program of the forward and the backward kernel.
     """
