@@ -242,6 +242,25 @@ def test_bench_policy_smoke():
     assert all(r["train_ms"] > 0 and r["infer_ms"] > 0 for r in res["rows"])
 
 
+def test_bench_cp_smoke(tmp_path):
+    import json
+
+    import bench_cp
+
+    out = tmp_path / "cp.json"
+    res = bench_cp.main(["--objects", "3", "--points", "64", "--batch", "2", "--iters", "1", "--small", "--out", str(out)])
+    row = res["rows"][0]
+    assert row["update_steps"] == 2 * 2  # 2 rounds x ceil(3 / 2) minibatches
+    assert all(row[k] > 0 for k in ("update_ms", "predict_ms", "recalibrate_bn_ms", "train_step_ms"))
+    assert len(row["fps_ms"]) == len(row["ball_query_ms"]) > 0
+    assert json.load(open(out))["objects"] == 3
+    cloud = bench_cp.box_surface_clouds(2, 50, seed=1)
+    assert cloud.shape == (2, 50, 3)
+    # every point lies on a face of its box: one coordinate at the box's extent
+    on_face = (abs(abs(cloud) - abs(cloud).max(axis=1, keepdims=True)) < 1e-6).any(-1)
+    assert on_face.all()
+
+
 def test_fresh_runs_start_envs_out_of_phase(tmp_path):
     runner = make_runner(tmp_path, "--variant", "rl")
     env = runner.env

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU evidence in stages that each fit one 10-minute device call (see docs/results/README.md).
 #   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 1k/4k/16k envs, with the affordance loop, ray cast at 4k, cloud kernel
-#   bash train/gpu_evidence.sh bench2  OUT_DIR            # kernels, env at 1k envs
+#   bash train/gpu_evidence.sh bench2  OUT_DIR            # policy encoder, Contact Predictor update, kernels, env at 1k envs
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
 #   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags)
@@ -31,6 +31,8 @@ case "$stage" in
   bench2)
     timeout 120 python train/bench_policy.py --out "$out/bench_policy.json" > "$out/bench_policy.log" 2>&1 \
       || echo "policy failed: $?" >> "$out/failures.txt"
+    timeout 120 python train/bench_cp.py --profile --out "$out/bench_cp.json" > "$out/bench_cp.log" 2>&1 \
+      || echo "cp failed: $?" >> "$out/failures.txt"
     timeout 90 python train/bench_kernels.py --out "$out/bench_kernels.json" > "$out/bench_kernels.log" 2>&1 \
       || echo "kernels failed: $?" >> "$out/failures.txt"
     timeout 100 python train/bench_env.py --task pull_drawer --num-envs 1024 --steps 100 --out "$out/bench_env.jsonl" \
