@@ -16,6 +16,9 @@ Measures, in one process and one scene:
 ``--loop ours`` attaches the training's affordance loop (contact-buffer insert, affordance map,
 MPO: the "hooks" stage of the profile) so that contact extraction plus buffer insertion per step
 is measured as training runs it.
+``--kernels`` adds the 25 most expensive GPU kernels of 10 eager env steps and of 10 bare physics
+steps (torch.profiler; Warp's and MuJoCo Warp's kernels are listed with torch's), to say which
+kernels make up the env's overhead.
 ``--distinct N`` uses N procedural objects (``generate_set``) instead of the shipped set, e.g.
 ``--distinct 1024 --num-envs 4096`` for the memory test at 1024 distinct objects x 4 replicas.
 """
@@ -31,6 +34,23 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 
+def kernel_table(fn, steps: int, cuda: bool, rows: int = 25) -> str:
+    """torch.profiler's table of the ``rows`` most expensive kernels (device time) of ``fn(steps)``."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    if cuda:
+        torch.cuda.synchronize()
+    with profile(activities=acts) as prof:
+        fn(steps)
+        if cuda:
+            torch.cuda.synchronize()
+    table = prof.key_averages().table(sort_by="cuda_time_total" if cuda else "cpu_time_total", row_limit=rows)
+    print(table, flush=True)
+    return table
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="pull_drawer")
@@ -43,6 +63,8 @@ def main(argv=None):
     p.add_argument("--loop", default=None, metavar="VARIANT",
                    help="attach the training's affordance loop of this variant (e.g. ours): the step then also "
                         "inserts contacts into the buffers and refreshes the affordance map and MPO, as in training")
+    p.add_argument("--kernels", action="store_true",
+                   help="list the most expensive GPU kernels of eager env steps vs bare physics steps (torch.profiler)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
 
@@ -121,6 +143,9 @@ def main(argv=None):
     run_env(min(args.steps, 50))
     profile = env.profile_report()
     env.enable_profile(False)
+    kernels = None
+    if args.kernels:
+        kernels = {name: kernel_table(fn, 10, cuda) for name, fn in (("env_eager", run_env), ("physics", run_physics))}
     res = dict(
         task=args.task, loop=args.loop, device=device, card=torch.cuda.get_device_name() if cuda else "cpu",
         num_envs=E, objects=k, replicas=n, cloud_mode=args.cloud_mode, steps=args.steps,
@@ -129,7 +154,7 @@ def main(argv=None):
         ratio=t_env / t_phys, step_graph=graph_active, step_graph_verify_diff=env.step_graph_verify_diff,
         eager_env_sps=None if t_eager is None else E * args.steps / t_eager,
         eager_ratio=None if t_eager is None else t_eager / t_phys,
-        profile_ms_per_step=profile,
+        profile_ms_per_step=profile, kernels_per_10_steps=kernels,
         nonfinite_resets=int(env.num_nonfinite_resets), overflow_resets=int(env.num_overflow_resets),
         warp=wp.__version__, torch=torch.__version__,
     )

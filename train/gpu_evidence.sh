@@ -19,7 +19,7 @@ case "$stage" in
     # 1012 envs first: on a fresh machine it also pays the first CUDA compile of every module (~3 min)
     for n in 1024 4096 16384; do
       timeout $([ $n = 1024 ] && echo 300 || echo 150) python train/bench_env.py --task pull_drawer --num-envs $n \
-        --steps 60 --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 || echo "bench_env $n failed: $?" >> "$out/failures.txt"
+        --steps 60 $([ $n = 4096 ] && echo --kernels) --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 || echo "bench_env $n failed: $?" >> "$out/failures.txt"
     done
     timeout 120 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 40 --loop ours \
       --out "$out/bench_env.jsonl" > "$out/bench_loop.log" 2>&1 || echo "loop failed: $?" >> "$out/failures.txt"
