@@ -6,7 +6,8 @@
 #   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags)
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
-#        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092)
+#        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
+#         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
 # Figures land in OUT_DIR as JSON lines / logs; the card is recorded in every bench row.
 set -u
@@ -59,18 +60,32 @@ case "$stage" in
     ;;
   train)
     minutes=$1; task=${2:-pull_drawer}; seed=${3:-0}; runs=${4:-/tmp/runs}
+    seeds=${SEEDS:-$seed}  # SEEDS="0 1 2": every variant x seed side by side on the one card
     nenv=${NUM_ENVS:-4092}; ckpt=$([ "$nenv" -lt 1000 ] && echo 500 || echo 25)  # about one checkpoint a minute
     # A run whose checkpoint is already in RUNS_DIR (carried over from an earlier device call or
-    # session) continues from it: long budgets accumulate over several calls.
-    for v in ours rl; do
-      dir="$runs/${task}_${v}_s${seed}"
+    # session) continues from it: long budgets accumulate over several calls. At 352 envs one run
+    # leaves most of the card idle (small kernels), so several seeds cost little more than one.
+    for s in $seeds; do for v in ours rl; do
+      dir="$runs/${task}_${v}_s${s}"
       resume=(); [ -f "$dir/latest.pt" ] && resume=(--resume "$dir/latest.pt")
-      timeout $(( ${minutes%.*} * 60 + 150 )) python train/run.py --task "$task" --variant "$v" --seed "$seed" \
+      timeout $(( ${minutes%.*} * 60 + 150 )) python train/run.py --task "$task" --variant "$v" --seed "$s" \
         --num-envs "$nenv" --max-minutes "$minutes" --max-iterations 1000000 --no-progress --profile \
-        --checkpoint-every "$ckpt" --log-dir "$dir" "${resume[@]}" >> "$out/train_${task}_${v}_s${seed}.log" 2>&1 &
-    done
+        --checkpoint-every "$ckpt" --log-dir "$dir" "${resume[@]}" >> "$out/train_${task}_${v}_s${s}.log" 2>&1 &
+    done; done
     wait
-    for v in ours rl; do cp "$runs/${task}_${v}_s${seed}/perf.json" "$out/perf_${task}_${v}_s${seed}.json" 2>/dev/null; done
+    for s in $seeds; do for v in ours rl; do
+      cp "$runs/${task}_${v}_s${s}/perf.json" "$out/perf_${task}_${v}_s${s}.json" 2>/dev/null
+    done; done
+    # EVAL=1: evaluate right away (pre-sampled clouds as trained, 16 episodes per env), one table
+    # per variant with mean +- std over the seeds.
+    if [ "${EVAL:-0}" = 1 ]; then
+      for v in ours rl; do
+        cks=(); for s in $seeds; do cks+=("$runs/${task}_${v}_s${s}/latest.pt"); done
+        timeout ${EVAL_TIMEOUT:-240} python train/eval.py --checkpoint "${cks[@]}" --cloud-mode train \
+          --out "$out/eval_${task}_${v}" > "$out/eval_${task}_${v}.log" 2>&1 &
+      done
+      wait
+    fi
     ;;
   eval)
     for ck in "$@"; do
