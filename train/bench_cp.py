@@ -12,7 +12,9 @@ batch-norm recalibration, then inference on every object's canonical cloud):
 - ``train_step_ms`` / ``forward_train_ms``: one minibatch (forward + backward + Adam) / its forward;
 - ``recalibrate_bn_ms``, ``predict_ms``: the two no-grad passes over all objects;
 - ``fps_ms`` / ``ball_query_ms``: the sampling and grouping of each SA level at minibatch size,
-  through the same functions the network calls (the Warp kernels when available).
+  through the same functions the network calls (the Warp kernels when available);
+  ``sampling_share_of_update`` estimates their share of ``update_ms``.
+The CP's cost per PPO iteration in training is ``update_ms`` + ``predict_ms`` (the refreshed map).
 
 The clouds are synthetic (points on the faces of random boxes of 0.3-0.8 m, the scale of the
 shipped cabinets), so the ball queries see realistic neighbour counts. ``--profile`` adds the
@@ -118,8 +120,11 @@ def main(argv=None):
     rows["fps_ms"], rows["ball_query_ms"] = fps, bq
     steps = args.rounds * -(-args.objects // args.batch)
     rows["update_steps"] = steps
-    rows["sampling_share_of_update"] = (sum(r["ms"] for r in fps) + sum(r["ms"] for r in bq)) * (
-        steps + 2 * -(-args.objects // args.batch)) / max(rows["update_ms"], 1e-9)
+    # Estimate: every training step and every batch-norm recalibration chunk samples and groups once
+    # at minibatch size (the recalibration runs over the objects in chunks of --batch).
+    passes = steps + -(-args.objects // args.batch)
+    rows["sampling_share_of_update"] = (sum(r["ms"] for r in fps) + sum(r["ms"] for r in bq)) * passes / max(
+        rows["update_ms"], 1e-9)
 
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
