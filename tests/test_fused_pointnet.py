@@ -37,3 +37,21 @@ def test_fused_unavailable_on_cpu_without_interpreter_warns_and_matches_eager(mo
         a = enc(pts)
     enc.fused = False
     assert torch.equal(a, enc(pts))
+
+
+def test_fused_encoder_with_an_unsupported_layout_warns_and_falls_back():
+    from warp_afford.models.fused_pointnet import fused_block_n
+    from warp_afford.models.pointnet import PointNetEncoder
+
+    assert fused_block_n(256, 256, 128) == 64 and fused_block_n(64, 64, 16) == 16 and fused_block_n(64, 64, 32) == 32
+    with pytest.raises(ValueError, match="max_channels=8"):
+        fused_block_n(64, 64, 8)
+    with pytest.raises(ValueError, match="D1=48"):
+        fused_block_n(48, 64, 32)
+    torch.manual_seed(0)
+    enc = PointNetEncoder(6, point_dims=(64, 64), max_channels=8, global_dims=(16,), output_dim=8, fused=True)
+    pts = torch.randn(2, 20, 6)
+    with pytest.warns(UserWarning, match="max_channels=8"):
+        a = enc(pts)
+    enc.fused = False
+    assert torch.equal(a, enc(pts))

@@ -42,7 +42,7 @@ except ImportError:  # pragma: no cover - exercised where triton is absent
     triton = None
     tl = None
 
-__all__ = ["fused_available", "fused_point_mlp_pool", "reference_point_mlp_pool"]
+__all__ = ["fused_available", "fused_block_n", "fused_point_mlp_pool", "reference_point_mlp_pool"]
 
 
 def fused_available(device: torch.device | str) -> tuple[bool, str]:
@@ -55,6 +55,18 @@ def fused_available(device: torch.device | str) -> tuple[bool, str]:
     if os.environ.get("TRITON_INTERPRET") == "1":
         return True, ""
     return False, f"the fused PointNet runs on CUDA (or on the CPU under TRITON_INTERPRET=1), not on {device}"
+
+
+def fused_block_n(d1: int, d2: int, max_channels: int) -> int:
+    """The widest channel block (64, 32 or 16) that the layout ``[C, d1, d2]`` with ``max_channels``
+    max-pooled channels allows; ValueError naming the bad size when none does."""
+    for name, v in (("D1", d1), ("D2", d2)):
+        if v & (v - 1) or v < 16:
+            raise ValueError(f"{name}={v}: the fused kernels need powers of two >= 16")
+    for bn in (64, 32, 16):
+        if max_channels % bn == 0 and (d2 - max_channels) % bn == 0:
+            return bn
+    raise ValueError(f"max_channels={max_channels} and D2 - max_channels={d2 - max_channels} must be multiples of 16")
 
 
 def reference_point_mlp_pool(x, w1, b1, w2, b2, max_channels: int) -> torch.Tensor:
@@ -194,10 +206,10 @@ def _check(x, w1, b1, w2, b2, max_channels, block_n):
     d2, d1b = w2.shape
     if x.shape[-1] != c or d1b != d1 or b1.shape != (d1,) or b2.shape != (d2,):
         raise ValueError(f"shape mismatch: x {tuple(x.shape)}, W1 {tuple(w1.shape)}, W2 {tuple(w2.shape)}")
-    for name, v in (("D1", d1), ("D2", d2), ("block_n", block_n)):
-        if v & (v - 1) or v < 16:
-            raise ValueError(f"{name}={v}: the fused kernels need powers of two >= 16")
-    if max_channels % block_n or (d2 - max_channels) % block_n or d2 % block_n:
+    fused_block_n(d1, d2, max_channels)  # the layout itself (powers of two, halves of 16s)
+    if block_n & (block_n - 1) or block_n < 16:
+        raise ValueError(f"block_n={block_n}: the fused kernels need powers of two >= 16")
+    if max_channels % block_n or (d2 - max_channels) % block_n:
         raise ValueError(f"max_channels={max_channels} and D2={d2} must be multiples of block_n={block_n}")
     if x.requires_grad:
         raise ValueError("the fused PointNet gives no gradient to its input points (observations); "
@@ -271,9 +283,7 @@ def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2
         clouds_per_prog: clouds reduced by one backward program (default: enough for ~256 groups).
         num_warps: warps per program of the forward and the backward kernel.
     """
-    if triton is None:
-        raise RuntimeError("fused_point_mlp_pool needs triton (`pip install triton`)")
-    ok, why = fused_available(x.device)
+    ok, why = fused_available(x.device)  # also says when triton is missing
     if not ok:
         raise RuntimeError(why)
     if dot_dtype is None:

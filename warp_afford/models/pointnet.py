@@ -183,10 +183,14 @@ class PointNetEncoder(nn.Module):
 
     def _fused_blocker(self, points: torch.Tensor) -> str:
         """Why the fused kernels cannot encode ``points`` ('' when they can)."""
-        from warp_afford.models.fused_pointnet import fused_available
+        from warp_afford.models.fused_pointnet import fused_available, fused_block_n
 
         if self.activation != "relu" or len(self.point_mlp) != 4:
             return "they implement two ReLU per-point layers only"
+        try:
+            fused_block_n(self.point_mlp[0].out_features, self.point_mlp[2].out_features, self.max_channels)
+        except ValueError as exc:
+            return str(exc)
         if points.requires_grad:
             return "the input points require a gradient"
         ok, why = fused_available(points.device)
@@ -213,13 +217,13 @@ class PointNetEncoder(nn.Module):
         return self._pooled_fused_impl(points)
 
     def _pooled_fused_impl(self, points: torch.Tensor) -> torch.Tensor:
-        from warp_afford.models.fused_pointnet import fused_point_mlp_pool
+        from warp_afford.models.fused_pointnet import fused_block_n, fused_point_mlp_pool
 
         if self.subtract_mean_coords:
             points = _centre_xyz(points)
         l1, l2 = self.point_mlp[0], self.point_mlp[2]
         dot = torch.bfloat16 if (self.precision == "bf16" and points.is_cuda) else torch.float32
-        block_n = 64 if self.max_channels % 64 == 0 and (l2.out_features - self.max_channels) % 64 == 0 else 16
+        block_n = fused_block_n(l1.out_features, l2.out_features, self.max_channels)
         return fused_point_mlp_pool(points.float(), l1.weight, l1.bias, l2.weight, l2.bias, self.max_channels,
                                     dot_dtype=dot, block_n=block_n)
 
