@@ -651,7 +651,7 @@ class AffordEnv(VecEnv):
         self.num_nonfinite_resets.copy_(d["nonfinite_resets"])
         self.num_overflow_resets.copy_(d["overflow_resets"])
         self.num_solver_limit_steps.copy_(d.get("solver_limit_steps", torch.zeros((), dtype=torch.long)))
-        self.generator.set_state(d["generator"])
+        self.generator.set_state(d["generator"].cpu())
         if "log_window" in d:
             self._succ_window.copy_(d["log_window"][0])
             self._done_window.copy_(d["log_window"][1])

@@ -28,11 +28,11 @@ def _rng_state(device: torch.device) -> dict:
 
 
 def _set_rng_state(d: dict, device: torch.device):
-    torch.set_rng_state(d["torch"])
+    torch.set_rng_state(d["torch"].cpu())
     np.random.set_state(d["numpy"])
     random.setstate(d["python"])
     if device.type == "cuda" and "cuda" in d:
-        torch.cuda.set_rng_state(d["cuda"], device)
+        torch.cuda.set_rng_state(d["cuda"].cpu(), device)
 
 
 def _to_cpu(x):
@@ -48,7 +48,7 @@ def _to_cpu(x):
 def _to_device(x, device):
     if isinstance(x, torch.Tensor):
         # RNG states (uint8 ByteTensors) stay on the CPU.
-        return x if x.dtype == torch.uint8 else x.to(device)
+        return x.cpu() if x.dtype == torch.uint8 else x.to(device)
     if isinstance(x, dict):
         return {k: _to_device(v, device) for k, v in x.items()}
     return x

@@ -324,7 +324,7 @@ class ContactPredictorTrainer:
         self.num_updates = int(state.get("num_updates", 0))
         self.num_steps = int(state.get("num_steps", 0))
         if "generator" in state:
-            self.generator.set_state(state["generator"])
+            self.generator.set_state(state["generator"].cpu())
 
 
 def affordance_concentration(
