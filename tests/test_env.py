@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 import torch
@@ -408,3 +410,67 @@ def test_profile_report_per_stage(door_env):
     finally:
         env.enable_profile(False)
     assert env.profile_report() == {}
+
+
+@pytest.mark.skipif(not (shutil.which("g++") or shutil.which("c++")), reason="torch.compile on the CPU needs a C++ compiler")
+def test_compiled_torch_stages_match_the_eager_step():
+    """EnvCfg.compile_stages (on by default on CUDA): the torch stages through torch.compile give
+    the eager step's outputs and state, with the affordance loop's MPR / MPO attached, time-outs and
+    a non-finite env reset on the way (the CPU inductor backend here, Triton on a GPU)."""
+    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
+
+    envs = []
+    for flag in (False, True):
+        env = small_env("pull_drawer", [0, 1], episode_length=3, compile_stages=flag)
+        AffordanceLoop(env, AffordanceCfg(variant="ours", cp_small=True))
+        env.affordance.copy_(torch.linspace(0.0, 1.0, env.affordance.numel()).view_as(env.affordance))
+        envs.append(env)
+    gen = torch.Generator().manual_seed(1)
+    n_done = 0
+    for i in range(7):
+        a = torch.rand(2, 11, generator=gen) * 2 - 1
+        if i == 4:
+            for env in envs:
+                env._qd[1, 2] = float("nan")
+        (o0, r0, d0, x0), (o1, r1, d1, x1) = (env.step(a) for env in envs)
+        torch.testing.assert_close(o1["policy"], o0["policy"], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(o1["points"], o0["points"], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5)
+        assert torch.equal(d1, d0) and torch.equal(x1["success"], x0["success"])
+        n_done += int(d0.sum())
+        for k in x0["log"]:
+            torch.testing.assert_close(x1["log"][k], x0["log"][k])
+    assert int(envs[0].num_nonfinite_resets) == int(envs[1].num_nonfinite_resets) == 1
+    assert n_done == 4  # both time out at step 3; env 1 breaks (NaN) at step 5, env 0 times out at step 6
+    torch.testing.assert_close(envs[1].targets, envs[0].targets)
+    assert sorted(envs[1].compiled_stages) == ["apply_actions", "check_physics", "policy_obs", "reward_and_reset"]
+    assert envs[0].compiled_stages == []
+
+
+def test_double_buffered_outputs_keep_only_the_cloud(door_env):
+    """step_graph_buffers=2: a replay's cloud is handed out as is (its buffer is next written two
+    steps later); the policy state, rewards, dones and extras are still copies."""
+    env = door_env
+    out = env._step_impl(torch.zeros(env.num_envs, env.num_actions))
+    obs, rew, dones, extras = env._detach_outputs(out, keep_points=True)
+    assert obs["points"] is out[0]["points"]
+    assert obs["policy"].data_ptr() != out[0]["policy"].data_ptr() and torch.equal(obs["policy"], out[0]["policy"])
+    assert rew.data_ptr() != out[1].data_ptr() and extras["success"].data_ptr() != out[3]["success"].data_ptr()
+    copied = env._detach_outputs(out)[0]
+    assert copied["points"].data_ptr() != out[0]["points"].data_ptr()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="the step graph is CUDA only")
+def test_step_graph_outputs_stay_valid_through_the_next_step():  # pragma: no cover - needs a GPU
+    from warp_afford import make_env
+
+    objs = [shipped("drawer")[i] for i in (0, 1)]
+    env = make_env("pull_drawer", 4, device="cuda", objects=objs)
+    gen = torch.Generator(device="cuda").manual_seed(0)
+    outs = []
+    for _ in range(4):
+        obs = env.step(torch.rand(4, env.num_actions, generator=gen, device="cuda") * 2 - 1)[0]
+        outs.append((obs, obs["points"].clone()))
+        if len(outs) >= 2:  # the previous step's cloud is untouched by this step
+            assert torch.equal(outs[-2][0]["points"], outs[-2][1])
+    assert len(env._step_graph) == 2 and env.step_graph_verify_diff is not None

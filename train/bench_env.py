@@ -8,7 +8,9 @@ Measures, in one process and one scene:
   by the same random-action PD control (so the solver does the same work as in the env),
 - ``ratio`` = physics_sps / env_sps (goal <= 1.2 for the task env; the cloud mode is reported); on
   CUDA the env step runs as one CUDA graph (``step_graph``: whether its verified capture is in use)
-  and ``eager_ratio`` is the same step launched op by op,
+  with its torch stages compiled (``compiled_stages``); ``uncompiled_ratio`` is the same graph with
+  the torch stages op by op (the A/B of ``EnvCfg.compile_stages``), and ``eager_ratio`` the step
+  without the graph,
 - scene build time (Newton model + SolverMuJoCo, and the whole make_env),
 - GPU memory in use on the device after the build (``torch.cuda.mem_get_info``: includes Warp's pool),
 - a per-stage profile of the eager env step (CUDA events: actions, physics, checks+contacts, hooks,
@@ -119,7 +121,7 @@ def main(argv=None):
         # fewer iterations and the ratio is meaningless (2x off at 16k envs on an H100).
         for _ in range(steps):
             a = torch.rand(E, env.num_actions, generator=gen, device=env.device) * 2 - 1
-            env._apply_actions(a)
+            env._stage("apply_actions")(a)  # as the env step runs it (compiled on CUDA)
             env._simulate()
 
     def timed(fn, steps):
@@ -135,9 +137,14 @@ def main(argv=None):
     t_phys = timed(run_physics, args.steps)
     t_env = timed(run_env, args.steps)  # on CUDA: the whole step as one verified CUDA graph
     graph_active = env._step_graph is not None and bool(env.cfg.step_graph)
-    t_eager = None
+    compiled = env.compiled_stages
+    t_plain = t_eager = None
     if cuda:
-        env.cfg.step_graph = False  # the same step, launched op by op
+        if compiled:  # A/B in the same run: the same graph with the torch stages not compiled
+            env.set_compile_stages(False)
+            t_plain = timed(run_env, args.steps)
+            env.set_compile_stages(True)
+        env.cfg.step_graph = False  # the same step, launched stage by stage (op by op where not compiled)
         t_eager = timed(run_env, args.steps)
     env.enable_profile()
     run_env(min(args.steps, 50))
@@ -152,6 +159,9 @@ def main(argv=None):
         build_s=t_build, gpu_mem_gib=mem_used,
         env_sps=E * args.steps / t_env, physics_sps=E * args.steps / t_phys,
         ratio=t_env / t_phys, step_graph=graph_active, step_graph_verify_diff=env.step_graph_verify_diff,
+        compiled_stages=compiled,
+        uncompiled_env_sps=None if t_plain is None else E * args.steps / t_plain,
+        uncompiled_ratio=None if t_plain is None else t_plain / t_phys,
         eager_env_sps=None if t_eager is None else E * args.steps / t_eager,
         eager_ratio=None if t_eager is None else t_eager / t_phys,
         profile_ms_per_step=profile, kernels_per_10_steps=kernels,

@@ -54,6 +54,17 @@ class EnvCfg:
     if it fails or differs. Removes the per-step host launch overhead (hundreds of small launches)."""
     step_graph_atol: float = 1.0e-3
     """Largest |graph - eager| difference of the verification step's outputs that is accepted."""
+    step_graph_buffers: int = 2
+    """Output buffers of the step graph (1 or 2). With 2, two graphs are captured that write
+    alternate buffers, so the observation cloud of step t stays valid through step t + 1 (what
+    rsl-rl needs: it stores step t's observations after step t + 1) without a copy of the
+    [E, P, 6] cloud after every replay; 1 keeps one graph and copies the cloud (half the graph memory)."""
+    compile_stages: bool | None = None
+    """Run the step's torch stages (actions, physics checks, reward + bookkeeping + resets, policy
+    observation) through ``torch.compile``, which fuses their ~170 small elementwise ops into a few
+    kernels; the Warp and Newton calls between them are unchanged. None (default): on for CUDA
+    devices where Triton is installed, off on the CPU. Same math: a failed compile warns and runs
+    the stage eagerly."""
     cloud: object = None
     """Point-cloud options (``warp_afford.clouds.CloudCfg``); None gives the defaults."""
     contact_source: str = "physics"
@@ -169,6 +180,11 @@ class AffordEnv(VecEnv):
         self._world_mask_wp = wp.from_torch(self._world_mask)
         self._reset_uniform = torch.zeros(E, self.num_actions, **f32)
         """float32 [E, A]: U(0, 1) draws for the next reset's joint noise (drawn before each step)."""
+        self._art_mask = torch.zeros(self.model.articulation_count, dtype=torch.bool, device=dev)
+        self._art_mask_wp = wp.from_torch(self._art_mask)
+        """bool [E * articulations per world]: the articulations whose world is reset this step."""
+        self._stages: dict = {}
+        self._compile_stages = _want_compile(self.cfg.compile_stages, self.device)
         self._graph = None
         self._capturing = False
         self._step_graph = None
@@ -208,7 +224,11 @@ class AffordEnv(VecEnv):
     # The data path of one env step.
     # ------------------------------------------------------------------------------------------
     def step(self, actions: torch.Tensor):
-        """One control step of every env: (obs TensorDict, rewards [E], dones int64 [E], extras)."""
+        """One control step of every env: (obs TensorDict, rewards [E], dones int64 [E], extras).
+
+        With the CUDA step graph and ``step_graph_buffers=2`` the returned ``obs["points"]`` is one
+        of the graph's two output buffers: valid until the step after next (clone it to keep it
+        longer); every other output is a fresh copy."""
         self._draw_reset_noise()  # outside the graph: the torch generator advances on the host
         if self._step_graph_enabled():
             return self._step_graphed(actions)
@@ -217,29 +237,23 @@ class AffordEnv(VecEnv):
     def _step_impl(self, actions: torch.Tensor):
         """The step itself. Every persistent tensor is updated in place (a captured CUDA graph reads
         and writes the same addresses on every replay); nothing here reads host-side state that
-        changes from step to step."""
-        cfg = self.cfg
+        changes from step to step. ``_stage(name)`` is the torch stage ``_name`` (compiled on CUDA,
+        see ``EnvCfg.compile_stages``); everything else is a Warp / Newton launch."""
         self._mark("start")
         # 1. actions -> accumulated joint targets (clamped to limits) and finger efforts.
-        self._apply_actions(actions)
+        self._stage("apply_actions")(actions)
+        self._mark("actions")
 
         # 2. physics: substeps of MuJoCo Warp (a CUDA graph on GPU; inside the step graph, captured with it).
-        self._mark("actions")
         if self._capturing:
             self._substeps()
         else:
             self._simulate()
         self._mark("physics")
 
-        # 3. detect non-finite or exploded physics and capacity overflow, on device.
-        bad_physics = ~(torch.isfinite(self._q).all(1) & torch.isfinite(self._qd).all(1)) | (
-            self._qd.abs().amax(1) > cfg.max_joint_speed
-        )
-        overflow_bits = self._or_bits(self._overflows)  # int32 [E], OR over the substeps
-        overflow = (overflow_bits & self._capacity_bits) != 0  # capacity exceeded: contacts/constraints lost
-        self.num_solver_limit_steps += ((overflow_bits & self._iteration_bits) != 0).sum()
-        broken = bad_physics | overflow
-        self._sanitize(broken)
+        # 3. detect non-finite or exploded physics and capacity overflow, on device (broken envs
+        #    are made finite here and reset below).
+        bad_physics, overflow, broken = self._stage("check_physics")()
 
         # 4. robot-part contacts in the part frame (-> the learning code's contact buffer).
         self.contacts_part = self._extract_contacts(broken)
@@ -248,43 +262,85 @@ class AffordEnv(VecEnv):
             hook(self)
         self._mark("hooks (buffer, MPO)")
 
-        # 5. task reward and success.
-        view = self._task_view()
-        rewards = self.task.reward(view)
-        if self.extra_reward is not None:
-            rewards = rewards + self.extra_reward(self)
-        success = self.task.success(view) & ~broken
-        self.success_any |= success
-        rewards = torch.where(broken, torch.zeros_like(rewards), rewards)
-        self.episode_return += rewards
-
-        # 6. episode bookkeeping and resets of finished or broken envs.
-        self.episode_length_buf += 1
-        time_out = self.episode_length_buf >= self.max_episode_length
-        dones = time_out | broken
+        # 5. task reward and success, 6. episode bookkeeping and resets of finished or broken envs.
+        extra = self.extra_reward(self) if self.extra_reward is not None else None
+        rewards, dones, success_any, log = self._stage("reward_and_reset")(bad_physics, overflow, broken, extra)
+        self._reset_physics()  # the reset worlds' solver warm start and body poses (Newton)
         self.extras = {
-            "time_outs": time_out | broken,
-            "success": self.success_any.clone(),
+            "time_outs": dones,  # time-out or broken: the value of the last state bootstraps
+            "success": success_any,
             "episode_done": dones,
             "object_id": self.object_id,
-            "log": {
-                # Success of the episodes finished since reset_log_window() (the runner calls it per
-                # iteration); a per-step ratio would be diluted by the steps where no episode ends.
-                "success_rate": self._log_success(dones),
-                "nonfinite_resets": self.num_nonfinite_resets.float(),
-                "overflow_resets": self.num_overflow_resets.float(),
-                "solver_limit_steps": self.num_solver_limit_steps.float(),
-            },
+            "log": log,
         }
-        self.num_nonfinite_resets += bad_physics.sum()
-        self.num_overflow_resets += overflow.sum()
-        self._reset_envs(dones)
         self._mark("reward+resets")
 
         # 7. observations (point clouds + robot state).
         obs = self.get_observations()
         self._mark("observations")
         return obs, rewards, dones.to(torch.long), self.extras
+
+    # Torch stages of the step (pure torch on device tensors: torch.compile fuses each into a few kernels).
+    def _stage(self, name: str):
+        """The torch stage ``_<name>``: compiled (``EnvCfg.compile_stages``) or the plain method."""
+        fn = self._stages.get(name)
+        if fn is None:
+            fn = getattr(self, "_" + name)
+            if self._compile_stages:
+                fn = _CompiledStage(fn, name)
+            self._stages[name] = fn
+        return fn
+
+    def set_compile_stages(self, on: bool):
+        """Switch the compiled torch stages on or off (the next step recaptures its graph)."""
+        self._compile_stages = bool(on)
+        self._stages.clear()
+        self.invalidate_step_graph()
+
+    @property
+    def compiled_stages(self) -> list:
+        """Names of the torch stages that currently run compiled."""
+        return [k for k, v in self._stages.items() if isinstance(v, _CompiledStage) and v.compiled is not None]
+
+    def _check_physics(self):
+        """(bad_physics, overflow, broken) bool [E]; broken envs' state is made finite in place."""
+        bad_physics = ~(torch.isfinite(self._q).all(1) & torch.isfinite(self._qd).all(1)) | (
+            self._qd.abs().amax(1) > self.cfg.max_joint_speed
+        )
+        overflow_bits = self._or_bits(self._overflows)  # int32 [E], OR over the substeps
+        overflow = (overflow_bits & self._capacity_bits) != 0  # capacity exceeded: contacts/constraints lost
+        self.num_solver_limit_steps += ((overflow_bits & self._iteration_bits) != 0).sum()
+        broken = bad_physics | overflow
+        self._sanitize(broken)
+        return bad_physics, overflow, broken
+
+    def _reward_and_reset(self, bad_physics, overflow, broken, extra):
+        """Reward [E], dones bool [E], success of the finished episodes bool [E] and the log dict;
+        resets the torch-side state of the done envs (``_reset_state``)."""
+        view = self._task_view()
+        rewards = self.task.reward(view)
+        if extra is not None:
+            rewards = rewards + extra
+        success = self.task.success(view) & ~broken
+        self.success_any |= success
+        rewards = torch.where(broken, torch.zeros_like(rewards), rewards)
+        self.episode_return += rewards
+        self.episode_length_buf += 1
+        time_out = self.episode_length_buf >= self.max_episode_length
+        dones = time_out | broken
+        success_any = self.success_any.clone()
+        log = {
+            # Success of the episodes finished since reset_log_window() (the runner calls it per
+            # iteration); a per-step ratio would be diluted by the steps where no episode ends.
+            "success_rate": self._log_success(dones),
+            "nonfinite_resets": self.num_nonfinite_resets.float(),
+            "overflow_resets": self.num_overflow_resets.float(),
+            "solver_limit_steps": self.num_solver_limit_steps.float(),
+        }
+        self.num_nonfinite_resets += bad_physics.sum()
+        self.num_overflow_resets += overflow.sum()
+        self._reset_state(dones)
+        return rewards, dones, success_any, log
 
     def _apply_actions(self, actions: torch.Tensor):
         """Actions [E, A] in [-1, 1] -> accumulated PD joint targets (clamped to the joint limits)
@@ -324,18 +380,27 @@ class AffordEnv(VecEnv):
         key = self._graph_key()
         if self._step_graph is None or self._step_graph_key != key:
             return self._capture_step(actions, key)
-        self._step_graph_io["actions"].copy_(actions)
-        self._step_graph.replay()
-        return self._detach_outputs(self._step_graph_io["out"])
+        io = self._step_graph_io
+        io["actions"].copy_(actions)
+        j = io["next"]
+        self._step_graph[j].replay()
+        io["next"] = (j + 1) % len(self._step_graph)
+        return self._detach_outputs(io["outs"][j], keep_points=len(self._step_graph) > 1)
 
-    def _detach_outputs(self, out):
-        """Copies of a step's outputs (the graph overwrites its own outputs at the next replay, and rsl-rl
-        keeps the observations of step t until after step t+1)."""
+    def _detach_outputs(self, out, keep_points: bool = False):
+        """Copies of a step's outputs (a graph overwrites its own outputs at its next replay, and
+        rsl-rl keeps the observations of step t until after step t+1). ``keep_points``: the cloud
+        is returned as is (double-buffered graphs: its buffer is next written two steps later)."""
         obs, rewards, dones, extras = out
         ex = {k: (v.clone() if torch.is_tensor(v) and k != "object_id" else v) for k, v in extras.items() if k != "log"}
         ex["log"] = {k: v.clone() for k, v in extras["log"].items()}
         self.extras = ex
-        return obs.clone(), rewards.clone(), dones.clone(), ex
+        if keep_points:
+            obs = TensorDict({k: (v if k == "points" else v.clone()) for k, v in obs.items()},
+                             batch_size=obs.batch_size, device=obs.device)
+        else:
+            obs = obs.clone()
+        return obs, rewards.clone(), dones.clone(), ex
 
     def _snapshot(self) -> list:
         return [self.state_dict()] + [o.state_dict() for o in self.graph_state_objects]
@@ -350,9 +415,9 @@ class AffordEnv(VecEnv):
 
         From one snapshot of the state (env + ``graph_state_objects``): an eager step gives the
         reference outputs (and loads every module on the device); the state is restored; the step
-        is captured (torch drives the capture, Warp and Newton launch into it through an external
-        Warp capture, so MuJoCo Warp's conditional solver loops become graph nodes) and replayed
-        once. Outputs within ``step_graph_atol`` of the eager ones (and equal dones) enable the graph;
+        is captured once per output buffer (``step_graph_buffers``; torch drives the capture, Warp
+        and Newton launch into it through an external Warp capture, so MuJoCo Warp's conditional
+        solver loops become graph nodes) and each graph is replayed once from the snapshot. Outputs within ``step_graph_atol`` of the eager ones (and equal dones) enable the graph;
         otherwise, or if the capture fails, a warning is printed and the env steps eagerly (same
         results, only slower).
         """
@@ -367,22 +432,28 @@ class AffordEnv(VecEnv):
         snap = self._snapshot()
         ref = self._detach_outputs(self._step_impl(a_static))
         self._restore(snap)
-        graph = torch.cuda.CUDAGraph()
+        n = int(self.cfg.step_graph_buffers)
+        if n not in (1, 2):
+            raise ValueError(f"step_graph_buffers must be 1 or 2, got {n}")
+        graphs, outs, wp_graphs = [], [], []
         stream = torch.cuda.Stream(device=dev)
         stream.wait_stream(torch.cuda.current_stream(dev))
         self._capturing = True
         try:
-            with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
-                wps = U.wp_stream(dev)  # the capture stream's Warp wrapper, the one the kernels launch on
-                wp.capture_begin(stream=wps, external=True)
-                try:
-                    with wp.ScopedStream(wps, sync_enter=False, sync_exit=False):
-                        out = self._step_impl(a_static)
-                finally:
-                    # Warp's record of the capture owns the memory Warp allocated inside it: keep it
-                    # alive as long as the torch graph that replays those addresses.
-                    wp_graph = wp.capture_end(stream=wps)
-        except Exception as exc:  # nothing executed during the capture: the state is still the snapshot
+            for _ in range(n):  # nothing executes during a capture: the state stays the snapshot
+                graph = torch.cuda.CUDAGraph()
+                with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
+                    wps = U.wp_stream(dev)  # the capture stream's Warp wrapper, the one the kernels launch on
+                    wp.capture_begin(stream=wps, external=True)
+                    try:
+                        with wp.ScopedStream(wps, sync_enter=False, sync_exit=False):
+                            outs.append(self._step_impl(a_static))
+                    finally:
+                        # Warp's record of the capture owns the memory Warp allocated inside it: keep it
+                        # alive as long as the torch graph that replays those addresses.
+                        wp_graphs.append(wp.capture_end(stream=wps))
+                graphs.append(graph)
+        except Exception as exc:
             self._capturing = False
             warnings.warn(f"CUDA graph capture of the env step failed ({exc!r}); stepping eagerly "
                           "(same results, slower; pass step_graph=False to silence)", stacklevel=3)
@@ -390,19 +461,26 @@ class AffordEnv(VecEnv):
             self._restore(snap)
             return self._step_impl(actions)
         self._capturing = False
-        graph.replay()
-        res = self._detach_outputs(out)
-        diff = max(float((res[0][k] - ref[0][k]).abs().max()) for k in ref[0].keys())
-        diff = max(diff, float((res[1] - ref[1]).abs().max()))
-        same_dones = bool(torch.equal(res[2], ref[2]))
-        if not (diff <= self.cfg.step_graph_atol and same_dones):
-            warnings.warn(f"The captured env step differs from the eager one (max |diff| {diff:.3g}, dones equal: "
-                          f"{same_dones}); stepping eagerly (pass step_graph=False to silence)", stacklevel=3)
-            self.cfg.step_graph = False
-            self._restore(snap)
-            return self._step_impl(actions)
-        self._step_graph, self._step_graph_key = graph, key
-        self._step_graph_io = {"actions": a_static, "out": out, "warp_graph": wp_graph, "stream": stream}
+        # Verify every graph against the eager step from the same state; the last one's replay is this step.
+        diff = 0.0
+        for j, graph in enumerate(graphs):
+            if j:
+                self._restore(snap)
+            graph.replay()
+            res = self._detach_outputs(outs[j], keep_points=n > 1)
+            d = max(float((res[0][k] - ref[0][k]).abs().max()) for k in ref[0].keys())
+            d = max(d, float((res[1] - ref[1]).abs().max()))
+            same_dones = bool(torch.equal(res[2], ref[2]))
+            diff = max(diff, d)
+            if not (d <= self.cfg.step_graph_atol and same_dones):
+                warnings.warn(f"The captured env step differs from the eager one (max |diff| {d:.3g}, dones equal: "
+                              f"{same_dones}); stepping eagerly (pass step_graph=False to silence)", stacklevel=3)
+                self.cfg.step_graph = False
+                self._restore(snap)
+                return self._step_impl(actions)
+        self._step_graph, self._step_graph_key = graphs, key
+        self._step_graph_io = {"actions": a_static, "outs": outs, "warp_graphs": wp_graphs, "stream": stream,
+                               "next": 0}  # graph n - 1 made this step: graph 0 makes the next
         self.num_step_graph_captures += 1
         self.step_graph_verify_diff = diff
         """Largest |graph - eager| output difference seen at the last capture."""
@@ -557,6 +635,12 @@ class AffordEnv(VecEnv):
     # ------------------------------------------------------------------------------------------
     def _reset_envs(self, mask: torch.Tensor):
         """Reset the envs in ``mask`` (bool [E]) to their start state, on device."""
+        self._reset_state(mask)
+        self._reset_physics()
+
+    def _reset_state(self, mask: torch.Tensor):
+        """Torch half of a reset: joint state, targets and episode buffers of the envs in ``mask``,
+        and the world / articulation masks that ``_reset_physics`` hands to Newton."""
         E = self.num_envs
         m = mask[:, None]
         noise = (self._reset_uniform * 2 - 1) * self.cfg.reset_noise  # drawn by _draw_reset_noise
@@ -578,13 +662,16 @@ class AffordEnv(VecEnv):
         self.episode_length_buf.masked_fill_(mask, 0)
         self.success_any &= ~mask
         self.episode_return.masked_fill_(mask, 0.0)
-        # Clear MuJoCo's warm start etc. of those worlds, and refresh body poses by FK.
         self._world_mask[:E] = mask
-        self.solver.reset(self.state, world_mask=self._world_mask_wp, flags=0)
-        art_mask = wp.from_torch(mask.repeat_interleave(self._arts_per_world).contiguous())
+        self._art_mask.copy_(mask.repeat_interleave(self._arts_per_world))
+
+    def _reset_physics(self):
+        """Newton half of a reset: clear MuJoCo's warm start etc. of the masked worlds and refresh
+        their body poses by forward kinematics."""
         import newton
 
-        newton.eval_fk(self.model, self.state.joint_q, self.state.joint_qd, self.state, mask=art_mask)
+        self.solver.reset(self.state, world_mask=self._world_mask_wp, flags=0)
+        newton.eval_fk(self.model, self.state.joint_q, self.state.joint_qd, self.state, mask=self._art_mask_wp)
 
     def reset(self):
         """Reset every env; returns the observations."""
@@ -595,7 +682,15 @@ class AffordEnv(VecEnv):
     # ------------------------------------------------------------------------------------------
     def get_observations(self) -> TensorDict:
         """TensorDict: ``policy`` float32 [E, S] robot state; ``points`` float32 [E, P, 6] clouds."""
-        E = self.num_envs
+        points = self.clouds.compute(self)
+        for hook in self.points_hooks:  # may refresh the affordance channel and mpo_robot (in place)
+            hook(self, points)
+        policy = self._stage("policy_obs")()
+        return TensorDict({"policy": policy, "points": points}, batch_size=[self.num_envs], device=self.device)
+
+    def _policy_obs(self) -> torch.Tensor:
+        """float32 [E, S]: joints (normalised to [-1, 1]), scaled joint speeds, hand tip (robot
+        frame), hand orientation, previous action [, MPO (robot frame)] [, object joint] [, extra]."""
         q = self.robot_q
         q_norm = 2.0 * (q - self.dof_lower) / (self.dof_upper - self.dof_lower) - 1.0
         qd = self._qd[:, : self.num_actions] * self.cfg.qd_obs_scale
@@ -608,11 +703,7 @@ class AffordEnv(VecEnv):
             parts += [self.part_q[:, None], self.part_qd[:, None]]
         if self.extra_obs is not None:
             parts.append(self.extra_obs)
-        points = self.clouds.compute(self)
-        for hook in self.points_hooks:  # may refresh the affordance channel and mpo_robot (in place)
-            hook(self, points)
-        policy = torch.cat(parts, dim=1)
-        return TensorDict({"policy": policy, "points": points}, batch_size=[E], device=self.device)
+        return torch.cat(parts, dim=1)
 
     # Checkpoints --------------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -662,6 +753,49 @@ class AffordEnv(VecEnv):
         data = self.solver.mjw_data
         for k, v in d["mjw"].items():
             wp.to_torch(getattr(data, k)).copy_(v)
+
+
+def _want_compile(flag: bool | None, device: torch.device) -> bool:
+    """``EnvCfg.compile_stages`` resolved: None -> CUDA with Triton installed."""
+    if flag is not None:
+        return bool(flag)
+    if device.type != "cuda":
+        return False
+    try:
+        import triton  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class _CompiledStage:
+    """A torch stage of the step through ``torch.compile`` (no graph breaks, static shapes).
+
+    The first call compiles (outside any CUDA graph capture: the env's first step runs eagerly);
+    if that fails (no C++ compiler or Triton), a warning says so and the plain method runs from
+    then on (same math)."""
+
+    def __init__(self, fn, name: str):
+        self.fn, self.name = fn, name
+        self.compiled = None
+        self.failed = False
+
+    def __call__(self, *args):
+        if self.failed:
+            return self.fn(*args)
+        if self.compiled is None:
+            self.compiled = torch.compile(self.fn, dynamic=False, fullgraph=True)
+        try:  # compile errors (first call, or a recompile: another env, a changed flag) come before any execution
+            return self.compiled(*args)
+        except Exception as exc:
+            import warnings
+
+            warnings.warn(f"torch.compile of the env stage {self.name!r} failed ({type(exc).__name__}: "
+                          f"{str(exc)[:200]}); running it eagerly from now on (same math; pass "
+                          "compile_stages=False to silence)")
+            self.failed = True
+            self.compiled = None
+            return self.fn(*args)
 
 
 def _overflow_masks() -> tuple[int, int]:
