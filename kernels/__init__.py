@@ -7,6 +7,7 @@ runs on CPU Warp and CUDA.
 - :mod:`.dgt`: dynamic ground truth (paper eq. 1), brute force.
 - :mod:`.fps`: farthest point sampling (one block per cloud, ragged clouds).
 - :mod:`.ball_query`: radius grouping for PointNet++ (first nsample points within a radius).
+- :mod:`.three_nn`: the 3 nearest coarse points of every fine point (PointNet++ feature propagation).
 - :mod:`.contact_buffer`: per-object contact buffer with uniform random eviction.
 - :mod:`.pointcloud`: pre-sampled clouds moved with their parts, finger points, ray-cast clouds.
 - :mod:`.contacts`: robot-object contacts from ``newton.Contacts`` (+ the authors' proxy).
@@ -41,6 +42,7 @@ from .pointcloud import (
     transform_points,
     transform_points_by_part,
 )
+from .three_nn import three_nn
 
 __all__ = [
     "ROLE_BASE",
@@ -67,6 +69,7 @@ __all__ = [
     "raycast_depth_labels",
     "raycast_point_cloud",
     "sample_cloud",
+    "three_nn",
     "transform_points",
     "transform_points_by_part",
 ]

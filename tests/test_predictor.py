@@ -313,3 +313,28 @@ def test_affordance_concentration():
     assert conc.shape == (2,)
     assert conc[0].item() == pytest.approx(0.8)
     assert conc[1].item() == 0.0
+
+
+def test_warp_three_nn_gives_the_torch_interpolation():
+    """The Warp three-NN kernel (default) gives the CP output and gradients of a torch topk over
+    exact squared distances, and the output of the default torch path (which expands
+    |a|^2 + |b|^2 - 2ab: where a coarse point is a fine point its d2 is ~1e-7 instead of 0)."""
+    from warp_afford.affordance.predictor import three_nn_torch
+    from warp_afford.kernels import three_nn
+
+    def exact_topk(q, r, k):
+        return torch.topk(((q[:, :, None] - r[:, None]) ** 2).sum(-1), k, dim=-1, largest=False)
+
+    torch.manual_seed(0)
+    model = ContactPredictor(config=ContactPredictorConfig.small())
+    assert model.three_nn_fn is three_nn
+    exact, default = copy.deepcopy(model), copy.deepcopy(model)
+    exact.three_nn_fn, default.three_nn_fn = exact_topk, three_nn_torch
+    pts = torch.rand(2, 256, 3)
+    out, want = model(pts), exact(pts)
+    torch.testing.assert_close(out, want, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(out, default(pts), rtol=1e-4, atol=1e-5)
+    out.sum().backward()
+    want.sum().backward()
+    for p, q in zip(model.parameters(), exact.parameters()):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-5, atol=1e-6)

@@ -272,6 +272,22 @@ def bench_fps(dev, cfgs, iters, warmup, rows):
                              equal_to_torch=same))
 
 
+def bench_three_nn(dev, cfgs, iters, warmup, rows):
+    """The CP's feature-propagation neighbours: Warp three_nn vs the torch distance matrix + topk."""
+    from warp_afford.affordance.predictor import three_nn_torch
+
+    g = torch.Generator(device="cpu").manual_seed(3)
+    for B, N, S in cfgs:
+        fine = torch.rand((B, N, 3), generator=g).to(dev)
+        coarse = torch.rand((B, S, 3), generator=g).to(dev)
+        t_ref = time_call(lambda: three_nn_torch(fine, coarse, 3), dev, iters, warmup)
+        fn = lambda: K.three_nn(fine, coarse, 3)  # noqa: E731
+        ms = time_call(fn, dev, iters, warmup)
+        same = bool(torch.equal(fn()[1].long(), three_nn_torch(fine, coarse, 3)[1]))
+        rows.append(dict(case="three_nn", size=f"B={B} N={N} S={S}", ms=ms, kernel_ms=kernel_time(fn, dev),
+                         torch_topk_ms=t_ref, speedup_vs_torch=t_ref / ms, same_neighbours=same))
+
+
 def bench_buffer(dev, cfgs, iters, warmup, rows):
     g = torch.Generator(device="cpu").manual_seed(2)
     for Kn, L, M in cfgs:
@@ -421,12 +437,12 @@ def main():
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--out", default=None, help="JSON output path")
     ap.add_argument("--check", action="store_true", help="also compare every kernel on --device with CPU Warp")
-    ap.add_argument("--only", default=None, help="comma list of benchmark groups: dgt,fps,buffer,raycast,transforms,cloud")
+    ap.add_argument("--only", default=None, help="comma list of benchmark groups: dgt,fps,three_nn,buffer,raycast,transforms,cloud")
     args = ap.parse_args()
     dev = torch.device(args.device)
     wp.init()
     checks = run_checks(dev) if args.check else []
-    only = set(args.only.split(",")) if args.only else {"dgt", "fps", "buffer", "raycast", "transforms", "cloud"}
+    only = set(args.only.split(",")) if args.only else {"dgt", "fps", "three_nn", "buffer", "raycast", "transforms", "cloud"}
     iters = args.iters or (3 if args.small else 50)
     rows: list[dict] = []
     w = args.warmup
@@ -443,6 +459,7 @@ def main():
     if args.small:
         guarded("dgt", bench_dgt, dev, [(4, 256, 32), (8, 256, 64)], iters, w, rows)
         guarded("fps", bench_fps, dev, [(2, 512, 64)], iters, w, rows)
+        guarded("three_nn", bench_three_nn, dev, [(2, 256, 64)], iters, w, rows)
         guarded("buffer", bench_buffer, dev, [(4, 32, 64)], iters, w, rows)
         guarded("raycast", bench_raycast, dev, E=2, Kn=2, H=16, W=16, subdiv=2, cap=256, Npts=64, iters=iters,
                 warmup=w, rows=rows)
@@ -452,6 +469,9 @@ def main():
         guarded("dgt", bench_dgt, dev, [(44, 8192, 512), (1024, 8192, 512), (44, 8192, 4096), (44, 8192, 16384)],
                 iters, w, rows)
         guarded("fps", bench_fps, dev, [(352, 8192, 2048), (352, 16384, 2048)], max(2, iters // 10), 1, rows)
+        # the CP's four FP levels for a 22-object minibatch (2048-point clouds: 1024/256/64/16 centroids)
+        guarded("three_nn", bench_three_nn, dev, [(22, 2048, 1024), (22, 1024, 256), (22, 256, 64), (44, 2048, 1024)],
+                iters, w, rows)
         guarded("buffer", bench_buffer, dev, [(44, 512, 352 * 8), (1024, 2048, 8192 * 8)], iters, w, rows)
         guarded("raycast", bench_raycast, dev, E=4096, Kn=44, H=128, W=128, subdiv=5, cap=16384, Npts=2048,
                 iters=iters, warmup=w, rows=rows)

@@ -36,10 +36,12 @@ __all__ = [
     "FPSFn",
     "FeaturePropagation",
     "SetAbstraction",
+    "KNNFn",
     "ball_query_torch",
     "farthest_point_sample_torch",
     "index_points",
     "square_distance",
+    "three_nn_torch",
 ]
 
 FPSFn = Callable[[torch.Tensor, int], torch.Tensor]
@@ -227,6 +229,17 @@ class SetAbstraction(nn.Module):
         return new_xyz, x.amax(dim=-1).transpose(1, 2).contiguous()
 
 
+def three_nn_torch(query: torch.Tensor, ref: torch.Tensor, k: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(d2 [B, N, k], idx [B, N, k])``: the ``k`` nearest ``ref [B, S, 3]`` points of every
+    ``query [B, N, 3]`` point, ascending (a ``[B, N, S]`` distance matrix and ``topk``)."""
+    d2 = square_distance(query, ref)
+    return torch.topk(d2, k, dim=-1, largest=False)
+
+
+KNNFn = Callable[[torch.Tensor, torch.Tensor, int], "tuple[torch.Tensor, torch.Tensor]"]
+"""``three_nn(query [B, N, 3], ref [B, S, 3], k) -> (d2 [B, N, k], idx [B, N, k])``, ascending."""
+
+
 class FeaturePropagation(nn.Module):
     """PointNet++ feature propagation: inverse-distance 3-NN interpolation + skip link + shared MLP."""
 
@@ -241,6 +254,7 @@ class FeaturePropagation(nn.Module):
         xyz_coarse: torch.Tensor,
         feat_fine: torch.Tensor | None,
         feat_coarse: torch.Tensor,
+        knn_fn: KNNFn = three_nn_torch,
     ) -> torch.Tensor:
         """Interpolate ``feat_coarse [B, S, C2]`` onto ``xyz_fine [B, N, 3]`` -> ``[B, N, C']``."""
         batch, n, _ = xyz_fine.shape
@@ -248,8 +262,7 @@ class FeaturePropagation(nn.Module):
         if s == 1:
             interp = feat_coarse.expand(batch, n, feat_coarse.shape[-1])
         else:
-            d2 = square_distance(xyz_fine, xyz_coarse)  # [B, N, S]
-            d2, idx = torch.topk(d2, min(3, s), dim=-1, largest=False)
+            d2, idx = knn_fn(xyz_fine.detach(), xyz_coarse.detach(), min(3, s))  # [B, N, k] each
             w = 1.0 / (d2 + 1e-8)
             w = w / w.sum(-1, keepdim=True)
             interp = (index_points(feat_coarse, idx) * w.unsqueeze(-1)).sum(dim=2)
@@ -306,8 +319,12 @@ class ContactPredictor(nn.Module):
         fps_fn: farthest point sampling ``(xyz [B,N,3], S) -> [B,S]``; default: the Warp kernel if
             ``use_warp_kernels`` and importable, else :func:`farthest_point_sample_torch`.
         ball_query_fn: ``(radius, nsample, xyz [B,N,3], centres [B,S,3]) -> [B,S,nsample]``; default
+            the Warp kernel ``warp_afford.kernels.ball_query`` if ``use_warp_kernels``, else
             :func:`ball_query_torch`.
-        use_warp_kernels: try ``warp_afford.kernels.farthest_point_sample`` (lazily) before the torch FPS.
+        three_nn_fn: ``(query [B,N,3], ref [B,S,3], k) -> (d2, idx [B,N,k])`` of the feature
+            propagation; default the Warp kernel ``warp_afford.kernels.three_nn`` if
+            ``use_warp_kernels``, else :func:`three_nn_torch`.
+        use_warp_kernels: use the project's Warp kernels (FPS lazily, ball query, three-NN).
 
     Shapes: ``forward(xyz [B,N,3], features [B,N,C] | None) -> scores [B,N]`` in (0, 1);
     ``logits(...)`` returns the pre-sigmoid values; ``point_features(...)`` the 128-d per-point feature.
@@ -320,6 +337,7 @@ class ContactPredictor(nn.Module):
         fps_fn: FPSFn | None = None,
         ball_query_fn: BallQueryFn | None = None,
         use_warp_kernels: bool = True,
+        three_nn_fn: KNNFn | None = None,
     ) -> None:
         super().__init__()
         self.config = config if config is not None else ContactPredictorConfig()
@@ -334,6 +352,14 @@ class ContactPredictor(nn.Module):
                 except Exception:  # noqa: BLE001
                     ball_query_fn = ball_query_torch
         self.ball_query_fn: BallQueryFn = ball_query_fn
+        if three_nn_fn is None:
+            three_nn_fn = three_nn_torch
+            if use_warp_kernels:
+                try:
+                    from warp_afford.kernels import three_nn as three_nn_fn  # no [B,N,S] distance matrix
+                except Exception:  # noqa: BLE001
+                    three_nn_fn = three_nn_torch
+        self.three_nn_fn: KNNFn = three_nn_fn
 
         self.sa = nn.ModuleList()
         level_feats = [self.in_features]
@@ -389,7 +415,7 @@ class ContactPredictor(nn.Module):
         levels = len(self.sa)
         for i, fp in enumerate(self.fp):
             fine = levels - 1 - i
-            x = fp(xyzs[fine], xyzs[fine + 1], feats[fine], x)
+            x = fp(xyzs[fine], xyzs[fine + 1], feats[fine], x, self.three_nn_fn)
         return x
 
     def logits(self, xyz: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
