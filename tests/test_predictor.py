@@ -338,3 +338,20 @@ def test_warp_three_nn_gives_the_torch_interpolation():
     want.sum().backward()
     for p, q in zip(model.parameters(), exact.parameters()):
         torch.testing.assert_close(p.grad, q.grad, rtol=1e-5, atol=1e-6)
+
+
+def test_trainer_precision_option():
+    """precision="bf16" autocasts the CP on CUDA only: on the CPU it trains exactly as float32; a bad
+    value names itself; the checkpoint records it."""
+    with pytest.raises(ValueError, match="precision must be 'fp32' or 'bf16', got 'fp16'"):
+        ContactPredictorTrainer(ContactPredictor.small(), precision="fp16")
+    pts, dgt = torch.rand(2, 128, 3), torch.rand(2, 128)
+    scores = []
+    for precision in ("fp32", "bf16"):
+        torch.manual_seed(0)
+        tr = ContactPredictorTrainer(ContactPredictor.small(), lr=1e-3, rounds=1, objects_per_batch=2,
+                                     precision=precision, seed=0)
+        tr.update(pts, dgt, torch.tensor([0.5, 0.5]))
+        scores.append(tr.predict(pts))
+        assert tr.state_dict()["config"]["precision"] == precision
+    assert torch.equal(scores[0], scores[1])

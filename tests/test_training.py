@@ -296,3 +296,28 @@ def test_runner_cfg_per_device():
     assert comp == "fused" and cfg["actor"]["pointnet_cfg"]["fused"] and cfg["critic"]["pointnet_cfg"]["fused"]
     with pytest.raises(SystemExit, match="--fused-policy needs a CUDA device"):
         run.runner_cfg(p.parse_args(["--fused-policy"]), 4, cpu=True)
+
+
+def test_curves_joins_resumed_event_files(tmp_path, capsys):
+    """train/curves.py: two event files of one run (a resume) make one curve; a missing log dir is named."""
+    import sys
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "train"))
+    import curves
+
+    run = tmp_path / "pull_drawer_ours_s0"
+    for part, steps in enumerate((range(0, 3), range(3, 5))):
+        w = SummaryWriter(str(run), filename_suffix=f".{part}")
+        for s in steps:
+            w.add_scalar("Episode/success_rate", 0.1 * s, s)
+        w.close()
+    out = tmp_path / "c.csv"
+    data = curves.main([str(run), "--out", str(out), "--tag", "Episode/success_rate", "--window", "2"])
+    assert sorted(data["pull_drawer_ours_s0"]["Episode/success_rate"]) == [0, 1, 2, 3, 4]
+    rows = out.read_text().splitlines()
+    assert rows[0] == "iteration,pull_drawer_ours_s0:Episode/success_rate" and rows[5] == "4,0.4"
+    assert "0.050 0.250 0.400" in capsys.readouterr().out
+    with pytest.raises(FileNotFoundError, match="no TensorBoard event files"):
+        curves.read_run(str(tmp_path / "nope"), ("Episode/success_rate",))

@@ -57,7 +57,8 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
                    cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=cloud_mode,
                    contact_source="none")
     info = dict(info, eval_cloud_mode=cloud_mode)
-    acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)))
+    acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)),
+                         cp_precision=info.get("cp_precision", "fp32"))
     loop = AffordanceLoop(env, acfg)
     aff = ck.get("affordance") or {}
     if loop.predictor is not None and "predictor" in aff:

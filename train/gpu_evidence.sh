@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU evidence in stages that each fit one 10-minute device call (see docs/results/README.md).
 #   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 1k/4k/16k envs, with the affordance loop, ray cast at 4k, cloud kernel
-#   bash train/gpu_evidence.sh bench2  OUT_DIR            # policy encoder, Contact Predictor update, kernels, env at 1k envs
+#   bash train/gpu_evidence.sh bench2  OUT_DIR            # policy encoder, Contact Predictor update (fp32 vs bf16), kernels, env at 1k envs
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
 #   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags)
@@ -9,7 +9,9 @@
 #        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
 #         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
-# Figures land in OUT_DIR as JSON lines / logs; the card is recorded in every bench row.
+# Figures land in OUT_DIR as JSON lines / logs; the card is recorded in every bench row. PACK=1 leaves
+# one OUT_DIR.tgz instead (the device returns only a few files per call). `train` also copies every
+# run's TensorBoard logs to OUT_DIR/runs/ and writes OUT_DIR/curves_TASK.csv (train/curves.py).
 set -u
 stage=$1; out=$2; shift 2
 mkdir -p "$out"
@@ -32,7 +34,7 @@ case "$stage" in
   bench2)
     timeout 120 python train/bench_policy.py --out "$out/bench_policy.json" > "$out/bench_policy.log" 2>&1 \
       || echo "policy failed: $?" >> "$out/failures.txt"
-    timeout 120 python train/bench_cp.py --profile --out "$out/bench_cp.json" > "$out/bench_cp.log" 2>&1 \
+    timeout 200 python train/bench_cp.py --profile --variants fp32,bf16 --out "$out/bench_cp.json" > "$out/bench_cp.log" 2>&1 \
       || echo "cp failed: $?" >> "$out/failures.txt"
     timeout 90 python train/bench_kernels.py --out "$out/bench_kernels.json" > "$out/bench_kernels.log" 2>&1 \
       || echo "kernels failed: $?" >> "$out/failures.txt"
@@ -73,9 +75,15 @@ case "$stage" in
         --checkpoint-every "$ckpt" --log-dir "$dir" "${resume[@]}" >> "$out/train_${task}_${v}_s${s}.log" 2>&1 &
     done; done
     wait
+    dirs=()
     for s in $seeds; do for v in ours rl; do
-      cp "$runs/${task}_${v}_s${s}/perf.json" "$out/perf_${task}_${v}_s${s}.json" 2>/dev/null
+      name="${task}_${v}_s${s}"; dirs+=("$runs/$name")
+      cp "$runs/$name/perf.json" "$out/perf_$name.json" 2>/dev/null
+      # the TensorBoard logs (every resumed part) and run info: learning curves without the checkpoints
+      mkdir -p "$out/runs/$name" && cp "$runs/$name"/events.out.tfevents.* "$runs/$name/run_info.json" "$out/runs/$name/" 2>/dev/null
     done; done
+    python train/curves.py "${dirs[@]}" --out "$out/curves_${task}.csv" > "$out/curves_${task}.log" 2>&1 \
+      || echo "curves failed: $?" >> "$out/failures.txt"
     # EVAL=1: evaluate right away (pre-sampled clouds as trained, 16 episodes per env), one table
     # per variant with mean +- std over the seeds.
     if [ "${EVAL:-0}" = 1 ]; then
@@ -96,3 +104,9 @@ case "$stage" in
     ;;
   *) echo "unknown stage $stage (bench | bench2 | fused | memory | smoke | train | eval)"; exit 2 ;;
 esac
+# PACK=1: one archive OUT_DIR.tgz instead of the folder (the device returns a limited number of files
+# per call: session 7 lost four of six training logs to that limit).
+if [ "${PACK:-0}" = 1 ]; then
+  parent=$(dirname "$out"); base=$(basename "$out")
+  tar czf "$parent/$base.tgz" -C "$parent" "$base" && rm -rf "$out" && echo "packed $parent/$base.tgz"
+fi

@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact-source", default="physics", choices=["physics", "proxy"])
     p.add_argument("--num-points", type=int, default=None, help="object points per env (default 2048; CPU 256)")
     p.add_argument("--small-cp", action="store_true", help="narrow Contact Predictor (default on CPU)")
+    p.add_argument("--cp-precision", choices=("fp32", "bf16"), default="fp32",
+                   help="Contact Predictor forward passes in float32 or under bf16 autocast (CUDA only)")
     p.add_argument("--precision", default=None, choices=["fp32", "tf32", "bf16"],
                    help="policy PointNet arithmetic on CUDA (default bf16: per-point MLP under bf16 autocast, "
                         "TF32 matmuls elsewhere); the CPU always runs fp32")
@@ -171,7 +173,7 @@ def build(args):
     if cpu:
         overrides["cloud__num_surface"] = 4 * num_points
     env = make_env(args.task, num_envs, device=device, seed=args.seed + 7919 * rank, objects=objs, **overrides)
-    acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu)
+    acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu, cp_precision=args.cp_precision)
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     loop = AffordanceLoop(env, acfg, seed=args.seed)
@@ -179,6 +181,7 @@ def build(args):
     train_cfg, precision, policy_kernel = runner_cfg(args, num_envs, cpu)
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
+                cp_precision=acfg.cp_precision,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"])
     return env, loop, train_cfg, info

@@ -43,6 +43,8 @@ class AffordanceCfg:
     objects_per_batch: int = 22
     cp_small: bool = False
     """Use the narrow CP (CPU tests)."""
+    cp_precision: str = "fp32"
+    """CP forward passes in "fp32" or "bf16" (autocast, CUDA only); see ``train/bench_cp.py --variants``."""
     mpr_near: float = 0.1
     mpo_delta: float = 0.1
     success_ema: float = 0.9
@@ -112,7 +114,8 @@ class AffordanceLoop:
             rounds = c.cp_rounds if c.cp_rounds is not None else (2 if drawers else 6)
             self.trainer = ContactPredictorTrainer(self.predictor, lr=lr, rounds=rounds,
                                                    objects_per_batch=c.objects_per_batch,
-                                                   success_gate=c.success_gate, seed=seed)
+                                                   success_gate=c.success_gate, seed=seed,
+                                                   precision=c.cp_precision)
             self._refresh_scores()
         self.last_stats: dict = {}
         self._ep_success = torch.zeros(K, device=dev)

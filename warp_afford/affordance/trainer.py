@@ -29,6 +29,7 @@ touches the batch-norm buffers, never the parameters.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any
 
@@ -99,6 +100,8 @@ class ContactPredictorTrainer:
         max_grad_norm: optional gradient clipping (reference: none).
         recalibrate_bn: recompute batch-norm running statistics after every update (see module doc).
         seed: seed of the trainer's own CPU generator (minibatch order, augmentation scales).
+        precision: ``"fp32"`` (default) or ``"bf16"``: the CP's forward passes under bf16 autocast
+            on CUDA (batch norm, the loss and the weights stay float32); on the CPU always float32.
     """
 
     def __init__(
@@ -115,7 +118,11 @@ class ContactPredictorTrainer:
         max_grad_norm: float | None = None,
         recalibrate_bn: bool = True,
         seed: int = 0,
+        precision: str = "fp32",
     ) -> None:
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        self.precision = precision
         if loss not in _LOSSES:
             raise ValueError(f"loss must be one of {_LOSSES}, got '{loss}'")
         if rounds < 1 or objects_per_batch < 1:
@@ -142,6 +149,11 @@ class ContactPredictorTrainer:
     @property
     def device(self) -> torch.device:
         return next(self.predictor.parameters()).device
+
+    def _autocast(self):
+        """bf16 autocast for the CP's forward passes (``precision="bf16"`` on CUDA), else a no-op."""
+        on = self.precision == "bf16" and self.device.type == "cuda"
+        return torch.autocast("cuda", dtype=torch.bfloat16, enabled=on) if on else contextlib.nullcontext()
 
     # ------------------------------------------------------------------ augmentation
     def augment(self, points: torch.Tensor) -> torch.Tensor:
@@ -235,8 +247,9 @@ class ContactPredictorTrainer:
                 b = batch.to(device)
                 pts = self.augment(pts_all[b])
                 feats = None if feat_all is None else feat_all[b]
-                logits = self.predictor.logits(pts, feats)
-                loss = weighted_dgt_loss(logits, dgt_all[b], weights_all[b], self.loss)
+                with self._autocast():
+                    logits = self.predictor.logits(pts, feats)
+                loss = weighted_dgt_loss(logits.float(), dgt_all[b], weights_all[b], self.loss)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if distributed:
@@ -271,7 +284,8 @@ class ContactPredictorTrainer:
                 sl = slice(start, start + self.objects_per_batch)
                 pts = points[sl].detach().to(device=device, dtype=torch.float32)
                 feats = None if features is None else features[sl].detach().to(device=device, dtype=torch.float32)
-                self.predictor.logits(pts, feats)
+                with self._autocast():
+                    self.predictor.logits(pts, feats)
         finally:
             for m, mom in zip(bns, momenta):
                 m.momentum = mom
@@ -291,7 +305,8 @@ class ContactPredictorTrainer:
                 sl = slice(start, start + self.predict_batch_size)
                 pts = points[sl].to(device=device, dtype=torch.float32)
                 feats = None if features is None else features[sl].to(device=device, dtype=torch.float32)
-                out.append(self.predictor(pts, feats))
+                with self._autocast():
+                    out.append(self.predictor(pts, feats).float())
             scores = torch.cat(out, dim=0) if out else points.new_zeros(points.shape[:2])
         finally:
             self.predictor.train(was_training)
@@ -315,6 +330,7 @@ class ContactPredictorTrainer:
                 success_gate=self.success_gate,
                 loss=self.loss,
                 recalibrate_bn=self.recalibrate_bn,
+                precision=self.precision,
             ),
         }
 

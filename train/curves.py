@@ -1,0 +1,73 @@
+"""Learning curves of training runs as one CSV (and a per-window summary), from their TensorBoard logs.
+
+    python train/curves.py RUN_DIR [RUN_DIR ...] --out curves.csv [--tag Episode/success_rate] [--window 50]
+
+Each RUN_DIR is a ``train/run.py --log-dir`` (every ``events.out.tfevents.*`` in it is read, so a
+run continued with ``--resume`` over several processes is one curve). The CSV has one row per
+iteration and one column per run and tag; the printed summary gives each run's mean over windows
+of ``--window`` iterations (what the results tables quote).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import glob
+import os
+
+DEFAULT_TAGS = ("Episode/success_rate", "Train/mean_reward", "Affordance/mean_success")
+
+
+def read_run(run_dir: str, tags) -> dict[str, dict[int, float]]:
+    """``{tag: {iteration: value}}`` of one run directory (later files win on repeated steps)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    files = sorted(glob.glob(os.path.join(run_dir, "**", "events.out.tfevents.*"), recursive=True))
+    if not files:
+        raise FileNotFoundError(f"no TensorBoard event files under {run_dir!r} (is it a train/run.py --log-dir?)")
+    out: dict[str, dict[int, float]] = {t: {} for t in tags}
+    for f in files:
+        ea = EventAccumulator(f, size_guidance={"scalars": 0})
+        ea.Reload()
+        have = set(ea.Tags().get("scalars", []))
+        for t in tags:
+            if t in have:
+                out[t].update({e.step: float(e.value) for e in ea.Scalars(t)})
+    return out
+
+
+def window_means(values: dict[int, float], window: int) -> list[float]:
+    steps = sorted(values)
+    return [sum(values[s] for s in steps[i:i + window]) / len(steps[i:i + window]) for i in range(0, len(steps), window)]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", help="run directories")
+    p.add_argument("--out", required=True, help="CSV path")
+    p.add_argument("--tag", action="append", default=None, help=f"scalar tags (default: {', '.join(DEFAULT_TAGS)})")
+    p.add_argument("--window", type=int, default=50, help="iterations per summary window")
+    args = p.parse_args(argv)
+    if args.window < 1:
+        raise SystemExit(f"--window must be >= 1, got {args.window}")
+    tags = tuple(args.tag or DEFAULT_TAGS)
+    names = [os.path.basename(os.path.normpath(r)) for r in args.runs]
+    data = {n: read_run(r, tags) for n, r in zip(names, args.runs)}
+    cols = [(n, t) for n in names for t in tags if data[n][t]]
+    last = max((max(v) for n in names for v in data[n].values() if v), default=-1)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["iteration"] + [f"{n}:{t}" for n, t in cols])
+        for i in range(last + 1):
+            w.writerow([i] + [f"{data[n][t][i]:.6g}" if i in data[n][t] else "" for n, t in cols])
+    t0 = tags[0]
+    for n in names:
+        v = data[n][t0]
+        print(f"{n}: {len(v)} iterations; {t0} per {args.window}: " + " ".join(f"{m:.3f}" for m in window_means(v, args.window)))
+    print(f"wrote {args.out}")
+    return data
+
+
+if __name__ == "__main__":
+    main()
