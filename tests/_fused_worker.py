@@ -114,6 +114,20 @@ def main() -> None:
     if enc.fused or not any("disagree" in str(w.message) for w in caught) or not torch.isfinite(a).all():
         sys.exit("encoder: a disagreeing fused path was not turned off with a warning")
     print("encoder: a bad fused path is caught")
+    # fused_inference: the fused kernels without a gradient (acting), the eager path with one (the update)
+    enc = PointNetEncoder(6, point_dims=(64, 64), max_channels=32, global_dims=(32,), output_dim=16,
+                          fused_inference=True)
+    calls = []
+    impl = enc._pooled_fused_impl
+    enc._pooled_fused_impl = lambda p: calls.append(p.shape[0]) or impl(p)
+    with torch.inference_mode():
+        a = enc(pts)
+    n_inference = len(calls)
+    b = enc(pts)  # grad mode: eager
+    if n_inference == 0 or len(calls) != n_inference or not b.requires_grad or (a - b).abs().max() > 1e-5:
+        sys.exit(f"encoder: fused_inference used the fused path {calls} (inference {n_inference}); "
+                 f"|diff| {(a - b.detach()).abs().max().item()}")
+    print("encoder: fused_inference == eager, fused only without grad")
     print("ALL OK")
 
 

@@ -296,6 +296,11 @@ def test_runner_cfg_per_device():
     assert comp == "fused" and cfg["actor"]["pointnet_cfg"]["fused"] and cfg["critic"]["pointnet_cfg"]["fused"]
     with pytest.raises(SystemExit, match="--fused-policy needs a CUDA device"):
         run.runner_cfg(p.parse_args(["--fused-policy"]), 4, cpu=True)
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-act"]), 4092, cpu=False)
+    assert comp == "compile+fused-act" and cfg["actor"]["pointnet_cfg"]["fused_inference"]
+    assert not cfg["actor"]["pointnet_cfg"]["fused"] and cfg["critic"]["pointnet_cfg"]["fused_inference"]
+    with pytest.raises(SystemExit, match="--fused-act needs a CUDA device"):
+        run.runner_cfg(p.parse_args(["--fused-act"]), 4, cpu=True)
 
 
 def test_curves_joins_resumed_event_files(tmp_path, capsys):

@@ -64,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the policy PointNet's per-point MLP + pooling as fused Triton kernels "
                         "(warp_afford/models/fused_pointnet.py: no per-point activations in memory; CUDA only; "
                         "default off; train/bench_fused.py measures it against torch)")
+    p.add_argument("--fused-act", action="store_true",
+                   help="the fused Triton kernels only where no gradient is recorded (acting, the returns' values), "
+                        "the compiled / eager encoder in the PPO update (CUDA only; default off: bf16 rounds "
+                        "differently in the two, see PointNetEncoder.fused_inference)")
     p.add_argument("--minibatch-envs", type=int, default=8192,
                    help="samples per PPO minibatch at most: raises num_mini_batches above the reference's 8 when "
                         "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
@@ -92,7 +96,8 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     """rsl-rl runner cfg for the device: (train_cfg, precision, policy_kernel).
 
     ``policy_kernel`` is how the policy PointNet's per-point MLP + pooling runs: ``"fused"`` (the
-    Triton kernels, ``--fused-policy``), ``"compile"`` (``torch.compile``) or ``"eager"``.
+    Triton kernels, ``--fused-policy``), ``"compile"`` (``torch.compile``) or ``"eager"``, with
+    ``"+fused-act"`` when the fused kernels act and the other path trains (``--fused-act``).
 
     CPU: float32, eager encoder, 2 minibatches. CUDA: bf16 per-point MLP + TF32 (``--precision``),
     ``torch.compile``d encoder (``--[no-]compile-policy``), and at least enough minibatches that
@@ -118,12 +123,16 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg["algorithm"]["num_mini_batches"] = nmb
     compile_policy = (not cpu) if args.compile_policy is None else bool(args.compile_policy)
     fused = bool(args.fused_policy)
-    if cpu and fused:
-        raise SystemExit("--fused-policy needs a CUDA device (the fused PointNet kernels are Triton GPU kernels)")
+    fused_act = bool(getattr(args, "fused_act", False)) and not fused
+    if cpu and (fused or fused_act):
+        flag = "--fused-policy" if fused else "--fused-act"
+        raise SystemExit(f"{flag} needs a CUDA device (the fused PointNet kernels are Triton GPU kernels)")
     for part in ("actor", "critic"):
         train_cfg[part]["pointnet_cfg"]["compile"] = compile_policy
         train_cfg[part]["pointnet_cfg"]["fused"] = fused
-    return train_cfg, precision, "fused" if fused else ("compile" if compile_policy else "eager")
+        train_cfg[part]["pointnet_cfg"]["fused_inference"] = fused_act
+    kernel = "fused" if fused else ("compile" if compile_policy else "eager")
+    return train_cfg, precision, kernel + ("+fused-act" if fused_act else "")
 
 
 def build(args):

@@ -80,6 +80,12 @@ class PointNetEncoder(nn.Module):
             :mod:`warp_afford.models.fused_pointnet` (no per-point activations in memory; needs ReLU,
             two per-point layers and CUDA). Where they cannot run (no Triton, CPU input, another
             layout) a warning says why once and ``compile`` / eager is used instead.
+        fused_inference: use the fused kernels only where no gradient is recorded (acting, values
+            for the returns: rsl-rl runs them under ``torch.inference_mode``), and ``compile`` /
+            eager for the PPO update. The fused forward is 1.5-2x faster than the compiled one
+            (H100, ``train/bench_fused.py``). Both round bf16 differently (relative output error vs
+            float32 3.4e-3 fused, 5.0e-3 compiled), so the update sees slightly different features
+            from the ones the actions were drawn with.
 
     Attributes:
         reuse_last: set by models that share this encoder (actor and critic): a call with the very
@@ -102,10 +108,12 @@ class PointNetEncoder(nn.Module):
         precision: str = "fp32",
         compile: bool = False,
         fused: bool = False,
+        fused_inference: bool = False,
     ) -> None:
         super().__init__()
         self.compile = bool(compile)
         self.fused = bool(fused)
+        self.fused_inference = bool(fused_inference)
         self._fused_warned = False
         self._fused_checked = False
         self._compiled = None
@@ -150,7 +158,7 @@ class PointNetEncoder(nn.Module):
         return self.global_mlp(self._pooled(points))
 
     def _pooled(self, points: torch.Tensor) -> torch.Tensor:
-        if self.fused:
+        if self.fused or (self.fused_inference and not torch.is_grad_enabled()):
             why = self._fused_blocker(points)
             if not why:
                 return self._pooled_fused(points)
@@ -212,7 +220,7 @@ class PointNetEncoder(nn.Module):
                 warnings.warn(f"fused PointNet kernels disagree with the eager encoder (relative error {err:.3g} > "
                               f"{self.fused_rtol}); running the {'compiled' if self.compile else 'eager'} encoder "
                               "instead (please report this with your GPU and Triton version)")
-                self.fused = False
+                self.fused = self.fused_inference = False
                 return self._pooled(points)
         return self._pooled_fused_impl(points)
 
