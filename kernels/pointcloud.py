@@ -247,39 +247,46 @@ def _policy_cloud_kernel(
     n_obj: int,
     out: wp.array3d(dtype=wp.float32),  # [E, N + 2F, 6]
 ):
-    # Thread (e, i) writes all 6 channels of point i of env e's cloud: i < N an object point
-    # (xyz, part flag, affordance, 0), else finger point i - N (xyz, 0, 0, 1).
-    e, i = wp.tid()
-    xyz = wp.vec3()
-    flag = float(0.0)
-    aff = float(0.0)
-    finger = float(0.0)
-    if i < n_obj:
-        if object_xyz:
-            xyz = object_xyz[e, i]
-            flag = object_flag[e, i]
+    # Thread (e, i, h) writes half of point i of env e's cloud: h = 0 its xyz, h = 1 its features
+    # (i < N an object point: part flag, affordance, 0; else finger point i - N: 0, 0, 1). Two
+    # threads per point: neighbouring threads write neighbouring 12-byte halves (one thread writing
+    # all 24 bytes of a point made every store instruction of a warp touch 6x the sectors it filled).
+    e, i, h = wp.tid()
+    if h == 0:
+        xyz = wp.vec3()
+        if i < n_obj:
+            if object_xyz:
+                xyz = object_xyz[e, i]
+            else:
+                k = object_ids[e]
+                pslot = point_part[k, i]
+                X = _to_frame(part_poses[e, wp.clamp(pslot, 0, part_poses.shape[1] - 1)], frame, e)
+                xyz = wp.transform_point(X, points[k, i])
         else:
-            k = object_ids[e]
-            pslot = point_part[k, i]
-            X = _to_frame(part_poses[e, wp.clamp(pslot, 0, part_poses.shape[1] - 1)], frame, e)
-            xyz = wp.transform_point(X, points[k, i])
-            if pslot != 0:
-                flag = 1.0
-        if affordance:
-            aff = affordance[e, i]
+            F = finger_local.shape[1]
+            j = i - n_obj
+            f = j // F
+            X = _to_frame(finger_pose[e, f], frame, e)
+            xyz = wp.transform_point(X, finger_local[f, j - f * F])
+        out[e, i, 0] = xyz[0]
+        out[e, i, 1] = xyz[1]
+        out[e, i, 2] = xyz[2]
     else:
-        F = finger_local.shape[1]
-        j = i - n_obj
-        f = j // F
-        X = _to_frame(finger_pose[e, f], frame, e)
-        xyz = wp.transform_point(X, finger_local[f, j - f * F])
-        finger = 1.0
-    out[e, i, 0] = xyz[0]
-    out[e, i, 1] = xyz[1]
-    out[e, i, 2] = xyz[2]
-    out[e, i, 3] = flag
-    out[e, i, 4] = aff
-    out[e, i, 5] = finger
+        flag = float(0.0)
+        aff = float(0.0)
+        finger = float(0.0)
+        if i < n_obj:
+            if object_xyz:
+                flag = object_flag[e, i]
+            elif point_part[object_ids[e], i] != 0:
+                flag = 1.0
+            if affordance:
+                aff = affordance[e, i]
+        else:
+            finger = 1.0
+        out[e, i, 3] = flag
+        out[e, i, 4] = aff
+        out[e, i, 5] = finger
 
 
 def policy_cloud(
@@ -346,7 +353,7 @@ def policy_cloud(
     if E and N + 2 * F:
         U.launch(
             _policy_cloud_kernel,
-            (E, N + 2 * F),
+            (E, N + 2 * F, 2),
             [
                 *obj_args,
                 None if pts is None else U.to_wp(pts, wp.vec3),
