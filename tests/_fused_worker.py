@@ -107,7 +107,7 @@ def main() -> None:
     import warnings
 
     enc = PointNetEncoder(6, point_dims=(64, 64), max_channels=32, global_dims=(32,), output_dim=16, fused=True)
-    enc._pooled_fused_impl = lambda p: torch.full((p.shape[0], 64), float("nan"))
+    enc._pooled_fused_impl = lambda p, widest=64: torch.full((p.shape[0], 64), float("nan"))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         a = enc(pts)
@@ -119,7 +119,7 @@ def main() -> None:
                           fused_inference=True)
     calls = []
     impl = enc._pooled_fused_impl
-    enc._pooled_fused_impl = lambda p: calls.append(p.shape[0]) or impl(p)
+    enc._pooled_fused_impl = lambda p, widest=64: calls.append(widest) or impl(p, widest)
     with torch.inference_mode():
         a = enc(pts)
     n_inference = len(calls)
@@ -128,6 +128,19 @@ def main() -> None:
         sys.exit(f"encoder: fused_inference used the fused path {calls} (inference {n_inference}); "
                  f"|diff| {(a - b.detach()).abs().max().item()}")
     print("encoder: fused_inference == eager, fused only without grad")
+    # the reference layout acts with 128-channel blocks (forward only) and still equals eager
+    enc = PointNetEncoder(6, fused_inference=True)  # [9, 256, 256], 128 max + 128 mean
+    calls = []
+    impl = enc._pooled_fused_impl
+    enc._pooled_fused_impl = lambda p, widest=64: calls.append(widest) or impl(p, widest)
+    pts = torch.randn(2, 40, 6)
+    with torch.no_grad():
+        a = enc(pts)
+        enc.fused_inference = False
+        b = enc(pts)
+    if set(calls) != {128} or (a - b).abs().max() > 1e-4:
+        sys.exit(f"encoder: forward-only blocks {calls}, |fused - eager| {(a - b).abs().max().item()}")
+    print("encoder: forward-only 128-channel blocks == eager")
     print("ALL OK")
 
 

@@ -44,6 +44,7 @@ def test_fused_encoder_with_an_unsupported_layout_warns_and_falls_back():
     from warp_afford.models.pointnet import PointNetEncoder
 
     assert fused_block_n(256, 256, 128) == 64 and fused_block_n(64, 64, 16) == 16 and fused_block_n(64, 64, 32) == 32
+    assert fused_block_n(256, 256, 128, widest=128) == 128 and fused_block_n(256, 256, 64, widest=128) == 64
     with pytest.raises(ValueError, match="max_channels=8"):
         fused_block_n(64, 64, 8)
     with pytest.raises(ValueError, match="D1=48"):

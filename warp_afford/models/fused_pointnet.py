@@ -57,13 +57,17 @@ def fused_available(device: torch.device | str) -> tuple[bool, str]:
     return False, f"the fused PointNet runs on CUDA (or on the CPU under TRITON_INTERPRET=1), not on {device}"
 
 
-def fused_block_n(d1: int, d2: int, max_channels: int) -> int:
-    """The widest channel block (64, 32 or 16) that the layout ``[C, d1, d2]`` with ``max_channels``
-    max-pooled channels allows; ValueError naming the bad size when none does."""
+def fused_block_n(d1: int, d2: int, max_channels: int, widest: int = 64) -> int:
+    """The widest channel block (``widest``: 128 or 64, then 32, 16) that the layout ``[C, d1, d2]``
+    with ``max_channels`` max-pooled channels allows; ValueError naming the bad size when none does.
+    64 is the training default; forward-only calls take 128 (H100, session 7: 5.0 vs 6.5 ms forward
+    at 4092 x 2112 points, but 34.1 vs 32.2 ms forward + backward)."""
     for name, v in (("D1", d1), ("D2", d2)):
         if v & (v - 1) or v < 16:
             raise ValueError(f"{name}={v}: the fused kernels need powers of two >= 16")
-    for bn in (64, 32, 16):
+    for bn in (128, 64, 32, 16):
+        if bn > widest:
+            continue
         if max_channels % bn == 0 and (d2 - max_channels) % bn == 0:
             return bn
     raise ValueError(f"max_channels={max_channels} and D2 - max_channels={d2 - max_channels} must be multiples of 16")

@@ -207,12 +207,14 @@ class PointNetEncoder(nn.Module):
     fused_rtol = 3e-2  # bf16 operands: the eager bf16 path and the fused one round differently
 
     def _pooled_fused(self, points: torch.Tensor) -> torch.Tensor:
+        # Forward only (no gradient recorded, e.g. acting): the wider channel block is faster.
+        widest = 64 if torch.is_grad_enabled() else 128
         if not self._fused_checked:
             self._fused_checked = True
             with torch.no_grad():
                 sample = points[:64]
                 want = self._pooled_eager(sample).float()
-                got = self._pooled_fused_impl(sample)
+                got = self._pooled_fused_impl(sample, widest)
                 err = ((got - want).abs().max() / want.abs().max().clamp_min(1e-6)).item()
             if not err <= self.fused_rtol:  # also catches NaN
                 import warnings
@@ -222,16 +224,16 @@ class PointNetEncoder(nn.Module):
                               "instead (please report this with your GPU and Triton version)")
                 self.fused = self.fused_inference = False
                 return self._pooled(points)
-        return self._pooled_fused_impl(points)
+        return self._pooled_fused_impl(points, widest)
 
-    def _pooled_fused_impl(self, points: torch.Tensor) -> torch.Tensor:
+    def _pooled_fused_impl(self, points: torch.Tensor, widest: int = 64) -> torch.Tensor:
         from warp_afford.models.fused_pointnet import fused_block_n, fused_point_mlp_pool
 
         if self.subtract_mean_coords:
             points = _centre_xyz(points)
         l1, l2 = self.point_mlp[0], self.point_mlp[2]
         dot = torch.bfloat16 if (self.precision == "bf16" and points.is_cuda) else torch.float32
-        block_n = fused_block_n(l1.out_features, l2.out_features, self.max_channels)
+        block_n = fused_block_n(l1.out_features, l2.out_features, self.max_channels, widest=widest)
         return fused_point_mlp_pool(points.float(), l1.weight, l1.bias, l2.weight, l2.bias, self.max_channels,
                                     dot_dtype=dot, block_n=block_n)
 
