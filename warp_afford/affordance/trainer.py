@@ -152,8 +152,9 @@ class ContactPredictorTrainer:
 
     def _autocast(self):
         """bf16 autocast for the CP's forward passes (``precision="bf16"`` on CUDA), else a no-op."""
-        on = self.precision == "bf16" and self.device.type == "cuda"
-        return torch.autocast("cuda", dtype=torch.bfloat16, enabled=on) if on else contextlib.nullcontext()
+        if self.precision == "bf16" and self.device.type == "cuda":
+            return torch.autocast("cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     # ------------------------------------------------------------------ augmentation
     def augment(self, points: torch.Tensor) -> torch.Tensor:
@@ -306,7 +307,8 @@ class ContactPredictorTrainer:
                 pts = points[sl].to(device=device, dtype=torch.float32)
                 feats = None if features is None else features[sl].to(device=device, dtype=torch.float32)
                 with self._autocast():
-                    out.append(self.predictor(pts, feats).float())
+                    logits = self.predictor.logits(pts, feats)
+                out.append(torch.sigmoid(logits.float()))  # float32 scores (the MPO selects within 0.1 of the max)
             scores = torch.cat(out, dim=0) if out else points.new_zeros(points.shape[:2])
         finally:
             self.predictor.train(was_training)
