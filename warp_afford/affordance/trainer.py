@@ -240,7 +240,7 @@ class ContactPredictorTrainer:
 
         was_training = self.predictor.training
         self.predictor.train()
-        losses: list[float] = []
+        losses: list[torch.Tensor] = []  # on device: one host read at the end, not one per step
         k = keep.numel()
         for _ in range(self.rounds):
             perm = torch.randperm(k, generator=self.generator)
@@ -258,13 +258,13 @@ class ContactPredictorTrainer:
                 if self.max_grad_norm is not None:
                     nn.utils.clip_grad_norm_(self.predictor.parameters(), self.max_grad_norm)
                 self.optimizer.step()
-                losses.append(float(loss.detach()))
+                losses.append(loss.detach())
         if self.recalibrate_bn:
             self.recalibrate_batchnorm(points, features)
         self.predictor.train(was_training)
         self.num_updates += 1
         self.num_steps += len(losses)
-        result.update(loss=sum(losses) / len(losses), updated=True, steps=len(losses), objects=k)
+        result.update(loss=float(torch.stack(losses).mean()), updated=True, steps=len(losses), objects=k)
         return result
 
     @torch.no_grad()
