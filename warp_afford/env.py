@@ -64,7 +64,8 @@ class EnvCfg:
     observation) through ``torch.compile``, which fuses their ~170 small elementwise ops into a few
     kernels; the Warp and Newton calls between them are unchanged. None (default): on for CUDA
     devices where Triton is installed, off on the CPU. Same math: a failed compile warns and runs
-    the stage eagerly."""
+    the stage eagerly. The first env of a process compiles them (seconds to tens of seconds;
+    inductor caches the kernels on disk for later runs)."""
     cloud: object = None
     """Point-cloud options (``warp_afford.clouds.CloudCfg``); None gives the defaults."""
     contact_source: str = "physics"
