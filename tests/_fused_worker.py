@@ -67,6 +67,9 @@ def main() -> None:
     # float16 operands (float32 accumulation): close, not exact
     check("fp16 dots", torch.randn(2, 50, 9), params(9, 64, 64, 6), 32, 2e-2, block_m=16, block_n=16,
           dot_dtype=torch.float16)
+    # the "gemm" backward (dense torch GEMMs) after the fused forward
+    check("gemm backward", torch.randn(5, 70, 9), params(9, 32, 64, 11, bias2_shift=[3]), 32, 1e-5, block_m=16,
+          block_n=16, backward="gemm")
     # a strided (non-contiguous) input and an empty batch
     xs = torch.randn(3, 30, 12)[..., :9]
     check("strided input", xs, params(9, 32, 32, 8), 16, 1e-5, block_m=16, block_n=16)

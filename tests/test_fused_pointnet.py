@@ -56,3 +56,29 @@ def test_fused_encoder_with_an_unsupported_layout_warns_and_falls_back():
         a = enc(pts)
     enc.fused = False
     assert torch.equal(a, enc(pts))
+
+
+@pytest.mark.parametrize("bsz, p, d1, d2, k, chunk", [(5, 70, 32, 64, 32, 2), (3, 1, 32, 32, 16, 1), (2, 40, 32, 32, 0, 4),
+                                                      (2, 40, 32, 32, 32, 1), (0, 10, 32, 32, 16, 4)])
+def test_gemm_backward_equals_autograd_of_the_reference(bsz, p, d1, d2, k, chunk):
+    """The "gemm" backward (plain torch: dense GEMMs per chunk of clouds, argmax for the max half)
+    against autograd through the float32 reference, incl. dead max channels, one point per cloud,
+    all-mean / all-max layouts and an empty batch."""
+    from warp_afford.models.fused_pointnet import gemm_backward, reference_point_mlp_pool
+
+    g = torch.Generator().manual_seed(bsz * 100 + p)
+    x = torch.randn(bsz, p, 9, generator=g)
+    ps = [torch.randn(d1, 9, generator=g) * 0.5, torch.randn(d1, generator=g) * 0.1,
+          torch.randn(d2, d1, generator=g) * 0.3, torch.randn(d2, generator=g) * 0.1]
+    if k:
+        ps[3][0] = -1e4  # a max channel that is <= 0 everywhere: pooled 0, no gradient
+    ps = [t.requires_grad_() for t in ps]
+    out = reference_point_mlp_pool(x, *ps, k)
+    g_out = torch.randn(out.shape, generator=g)
+    (out * g_out).sum().backward()
+    h2 = torch.relu(torch.relu(x @ ps[0].t() + ps[1]) @ ps[2].t() + ps[3])
+    idx = h2.argmax(1).int() if bsz else torch.zeros(0, d2, dtype=torch.int32)
+    got = gemm_backward(x, *[t.detach() for t in ps], out.detach(), idx, g_out, k, torch.float32, chunk_clouds=chunk)
+    for a, t in zip(got, ps):
+        want = t.grad if t.grad is not None else torch.zeros_like(t)
+        torch.testing.assert_close(a, want, rtol=1e-5, atol=1e-6)

@@ -299,6 +299,8 @@ def test_runner_cfg_per_device():
     cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-act"]), 4092, cpu=False)
     assert comp == "compile+fused-act" and cfg["actor"]["pointnet_cfg"]["fused_inference"]
     assert not cfg["actor"]["pointnet_cfg"]["fused"] and cfg["critic"]["pointnet_cfg"]["fused_inference"]
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-policy", "--fused-backward", "gemm"]), 4092, cpu=False)
+    assert comp == "fused-gemm-bwd" and cfg["actor"]["pointnet_cfg"]["fused_backward"] == "gemm"
     with pytest.raises(SystemExit, match="--fused-act needs a CUDA device"):
         run.runner_cfg(p.parse_args(["--fused-act"]), 4, cpu=True)
 

@@ -127,6 +127,10 @@ def main(argv=None):
     compiled = torch.compile(torch_bf16, dynamic=False) if cuda else torch_bf16
     # the compiled baseline second: it is the one to beat, and a run cut short still has it
     candidates = [("torch_bf16", torch_bf16), ("torch_bf16_compile", compiled)]
+    # the fused forward with the dense-GEMM backward (cuBLAS, chunks of 1024 clouds) right after the
+    # baselines: the candidate for the PPO update (session 7: the fused backward kernel is the slow half)
+    candidates.append(("fused_bm32_bn64_w44_gemm_bwd",
+                       lambda xx: fused_point_mlp_pool(xx, *ps, K, block_m=32, block_n=64, backward="gemm")))
     for bm, bn, wf, wb in configs:
         candidates.append((f"fused_bm{bm}_bn{bn}_w{wf}{wb}",
                            lambda xx, c=(bm, bn, wf, wb): fused_point_mlp_pool(

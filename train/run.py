@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the policy PointNet's per-point MLP + pooling as fused Triton kernels "
                         "(warp_afford/models/fused_pointnet.py: no per-point activations in memory; CUDA only; "
                         "default off; train/bench_fused.py measures it against torch)")
+    p.add_argument("--fused-backward", choices=("fused", "gemm"), default="fused",
+                   help="backward of --fused-policy: the Triton kernel, or dense cuBLAS GEMMs per chunk of clouds "
+                        "(warp_afford.models.fused_pointnet.gemm_backward; train/bench_fused.py times both)")
     p.add_argument("--fused-act", action="store_true",
                    help="the fused Triton kernels only where no gradient is recorded (acting, the returns' values), "
                         "the compiled / eager encoder in the PPO update (CUDA only; default off: bf16 rounds "
@@ -131,7 +134,9 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg[part]["pointnet_cfg"]["compile"] = compile_policy
         train_cfg[part]["pointnet_cfg"]["fused"] = fused
         train_cfg[part]["pointnet_cfg"]["fused_inference"] = fused_act
-    kernel = "fused" if fused else ("compile" if compile_policy else "eager")
+        train_cfg[part]["pointnet_cfg"]["fused_backward"] = getattr(args, "fused_backward", "fused")
+    kernel = ("fused-gemm-bwd" if getattr(args, "fused_backward", "fused") == "gemm" else "fused") if fused else (
+        "compile" if compile_policy else "eager")
     return train_cfg, precision, kernel + ("+fused-act" if fused_act else "")
 
 
