@@ -2,6 +2,7 @@
 # GPU evidence in stages that each fit one 10-minute device call (see docs/results/README.md).
 #   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 1k/4k/16k envs, with the affordance loop, ray cast at 4k, cloud kernel
 #   bash train/gpu_evidence.sh bench2  OUT_DIR            # policy encoder, Contact Predictor update (fp32 vs bf16), kernels, env at 1k envs
+#   bash train/gpu_evidence.sh ab      OUT_DIR            # session-7 A/Bs: env compiled stages, step-graph test, CP bf16, three-NN
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
 #   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags)
@@ -45,6 +46,20 @@ case "$stage" in
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
     timeout 200 python train/bench_fused.py --iters 5 --out "$out/bench_fused.json" > "$out/bench_fused.log" 2>&1 \
       || echo "fused failed: $?" >> "$out/failures.txt"
+    ;;
+  ab)
+    # The A/B checks of the session-7 CPU changes in one call (~8 min on a fresh machine): env step
+    # with compiled stages + double-buffered graph vs uncompiled (same run), the CUDA-only step-graph
+    # test, CP update fp32 vs bf16, the three-NN and cloud kernels.
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
+    timeout 330 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 60 --kernels \
+      --out "$out/bench_env.jsonl" > "$out/bench_env_4096.log" 2>&1 || echo "bench_env 4096 failed: $?" >> "$out/failures.txt"
+    timeout 100 python -m pytest -q -p no:cacheprovider tests/test_env.py -k step_graph_outputs > "$out/pytest_step_graph.log" 2>&1 \
+      || echo "step-graph test failed: $?" >> "$out/failures.txt"
+    timeout 100 python train/bench_cp.py --variants fp32,bf16 --out "$out/bench_cp.json" > "$out/bench_cp.log" 2>&1 \
+      || echo "cp failed: $?" >> "$out/failures.txt"
+    timeout 60 python train/bench_kernels.py --only three_nn,cloud --out "$out/bench_kernels.json" > "$out/bench_kernels.log" 2>&1 \
+      || echo "kernels failed: $?" >> "$out/failures.txt"
     ;;
   memory)
     timeout 200 python train/bench_env.py --task open_door --distinct 1024 --num-envs 4096 --steps 20 \
@@ -102,7 +117,7 @@ case "$stage" in
     done
     wait
     ;;
-  *) echo "unknown stage $stage (bench | bench2 | fused | memory | smoke | train | eval)"; exit 2 ;;
+  *) echo "unknown stage $stage (bench | bench2 | ab | fused | memory | smoke | train | eval)"; exit 2 ;;
 esac
 # PACK=1: one archive OUT_DIR.tgz instead of the folder (the device returns a limited number of files
 # per call: session 7 lost four of six training logs to that limit).
