@@ -237,17 +237,18 @@ def gemm_backward(x, w1, b1, w2, b2, out, idx, g, max_channels: int, dot_dtype: 
         xb = x[s : s + chunk_clouds].to(dt)  # [b, P, C]
         b = xb.shape[0]
         x2 = xb.reshape(b * p, c)
-        h1 = torch.relu(torch.addmm(b1d, x2, w1d.t()))  # [bP, D1]
-        dh1 = torch.zeros_like(h1)
+        h1 = _addmm_relu(b1d, x2, w1d.t())  # [bP, D1]
         if d2 > k:  # mean half: dense
             z2 = torch.addmm(b2_mean, h1, w2_mean.t()).view(b, p, d2 - k)
             dz2 = torch.where(z2 > 0, g_mean[s : s + b, None, :].to(dt), torch.zeros((), device=dev, dtype=dt))
             dz2 = dz2.view(b * p, d2 - k)
             del z2
             dw2[k:] += (dz2.t() @ h1).float()
-            db2[k:] += dz2.float().sum(0)
+            db2[k:] += dz2.sum(0, dtype=torch.float32)
             dh1 = torch.mm(dz2, w2_mean)  # [bP, D1]
             del dz2
+        else:
+            dh1 = torch.zeros_like(h1)
         if k:  # max half: sparse, one point per cloud and channel
             sel = idx[s : s + b, :k].long()  # [b, K]
             h1v, dh1v = h1.view(b, p, d1), dh1.view(b, p, d1)
@@ -259,8 +260,15 @@ def gemm_backward(x, w1, b1, w2, b2, out, idx, g, max_channels: int, dot_dtype: 
         dz1 = dh1.masked_fill_(h1 <= 0, 0)  # [bP, D1], in place: the ReLU of the first layer
         del h1
         dw1 += (dz1.t() @ x2).float()
-        db1 += dz1.float().sum(0)
+        db1 += dz1.sum(0, dtype=torch.float32)
     return dw1, db1, dw2, db2
+
+
+def _addmm_relu(bias: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``relu(bias + a @ b)``; on CUDA with the ReLU in cuBLASLt's epilogue (one pass over the output)."""
+    if a.is_cuda and hasattr(torch, "_addmm_activation"):
+        return torch._addmm_activation(bias, a, b)
+    return torch.relu(torch.addmm(bias, a, b))
 
 
 def _check(x, w1, b1, w2, b2, max_channels, block_n):
