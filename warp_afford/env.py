@@ -418,7 +418,8 @@ class AffordEnv(VecEnv):
         reference outputs (and loads every module on the device); the state is restored; the step
         is captured once per output buffer (``step_graph_buffers``; torch drives the capture, Warp
         and Newton launch into it through an external Warp capture, so MuJoCo Warp's conditional
-        solver loops become graph nodes) and each graph is replayed once from the snapshot. Outputs within ``step_graph_atol`` of the eager ones (and equal dones) enable the graph;
+        solver loops become graph nodes) and each graph is replayed once from the snapshot.
+        Outputs within ``step_graph_atol`` of the eager ones (and equal dones) enable the graphs;
         otherwise, or if the capture fails, a warning is printed and the env steps eagerly (same
         results, only slower).
         """

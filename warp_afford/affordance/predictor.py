@@ -275,6 +275,18 @@ class FeaturePropagation(nn.Module):
 # --------------------------------------------------------------------------------------------------
 
 
+def _warp_kernel_or(name: str, fallback, use_warp: bool):
+    """``warp_afford.kernels.<name>`` when ``use_warp`` and importable, else ``fallback``."""
+    if use_warp:
+        try:
+            import warp_afford.kernels as kernels
+
+            return getattr(kernels, name)
+        except Exception:  # noqa: BLE001 - no Warp: the torch version
+            pass
+    return fallback
+
+
 def _load_warp_fps() -> FPSFn | None:
     try:
         from warp_afford.kernels import farthest_point_sample  # type: ignore[attr-defined]
@@ -344,22 +356,9 @@ class ContactPredictor(nn.Module):
         self.in_features = int(in_features)
         cfg = self.config
         self.fps_fn: FPSFn = fps_fn if fps_fn is not None else _FPSDispatch(use_warp_kernels)
-        if ball_query_fn is None:
-            ball_query_fn = ball_query_torch
-            if use_warp_kernels:
-                try:
-                    from warp_afford.kernels import ball_query as ball_query_fn  # same semantics, no [B,S,N] tensor
-                except Exception:  # noqa: BLE001
-                    ball_query_fn = ball_query_torch
-        self.ball_query_fn: BallQueryFn = ball_query_fn
-        if three_nn_fn is None:
-            three_nn_fn = three_nn_torch
-            if use_warp_kernels:
-                try:
-                    from warp_afford.kernels import three_nn as three_nn_fn  # no [B,N,S] distance matrix
-                except Exception:  # noqa: BLE001
-                    three_nn_fn = three_nn_torch
-        self.three_nn_fn: KNNFn = three_nn_fn
+        # Warp kernels with the same semantics as the torch versions (no [B, S, N] / [B, N, S] tensors).
+        self.ball_query_fn: BallQueryFn = ball_query_fn or _warp_kernel_or("ball_query", ball_query_torch, use_warp_kernels)
+        self.three_nn_fn: KNNFn = three_nn_fn or _warp_kernel_or("three_nn", three_nn_torch, use_warp_kernels)
 
         self.sa = nn.ModuleList()
         level_feats = [self.in_features]

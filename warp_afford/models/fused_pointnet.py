@@ -65,9 +65,7 @@ def fused_block_n(d1: int, d2: int, max_channels: int, widest: int = 64) -> int:
     for name, v in (("D1", d1), ("D2", d2)):
         if v & (v - 1) or v < 16:
             raise ValueError(f"{name}={v}: the fused kernels need powers of two >= 16")
-    for bn in (128, 64, 32, 16):
-        if bn > widest:
-            continue
+    for bn in (b for b in (128, 64, 32, 16) if b <= widest):
         if max_channels % bn == 0 and (d2 - max_channels) % bn == 0:
             return bn
     raise ValueError(f"max_channels={max_channels} and D2 - max_channels={d2 - max_channels} must be multiples of 16")
