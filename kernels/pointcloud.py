@@ -232,6 +232,14 @@ def finger_points(finger_local, finger_pose_world, frame_pose_world=None) -> tor
     return out
 
 
+POLICY_CLOUD_THREADS_PER_POINT = 3
+"""Threads per point of :func:`policy_cloud` (1, 2, 3 or 6; each writes ``6 // tpp`` neighbouring
+floats of its point). One thread writing all 24 bytes of a point makes every store instruction of a
+warp touch 6x the 32-byte sectors it fills; six threads of one float each store 128 contiguous bytes
+per instruction but transform each point three times. ``train/bench_kernels.py --only cloud`` times
+every choice on the card."""
+
+
 @wp.kernel
 def _policy_cloud_kernel(
     object_xyz: wp.array2d(dtype=wp.vec3),  # [E, N] object points already in the output frame, or None
@@ -245,15 +253,19 @@ def _policy_cloud_kernel(
     affordance: wp.array2d(dtype=wp.float32),  # [E, N] or None (zeros)
     frame: wp.array(dtype=wp.transform),  # [E] output frame -> world, or None
     n_obj: int,
-    out: wp.array3d(dtype=wp.float32),  # [E, N + 2F, 6]
+    tpp: int,  # threads per point: 1, 2, 3 or 6
+    out: wp.array2d(dtype=wp.float32),  # [E, (N + 2F) * 6]: the [E, N + 2F, 6] cloud, flat per env
 ):
-    # Thread (e, i, h) writes half of point i of env e's cloud: h = 0 its xyz, h = 1 its features
-    # (i < N an object point: part flag, affordance, 0; else finger point i - N: 0, 0, 1). Two
-    # threads per point: neighbouring threads write neighbouring 12-byte halves (one thread writing
-    # all 24 bytes of a point made every store instruction of a warp touch 6x the sectors it filled).
-    e, i, h = wp.tid()
-    if h == 0:
-        xyz = wp.vec3()
+    # Thread (e, t) writes channels c0 .. c0 + 6 / tpp - 1 of point i = t // tpp of env e (c0 =
+    # (t % tpp) * 6 / tpp), so neighbouring threads write neighbouring floats. Channels: 0-2 xyz;
+    # i < N an object point: 3 part flag, 4 affordance, 5 zero; else finger point i - N: 3, 4 zero,
+    # 5 one. A thread that writes any of xyz transforms the point.
+    e, t = wp.tid()
+    i = t // tpp
+    cpt = 6 // tpp
+    c0 = (t - tpp * i) * cpt
+    xyz = wp.vec3()
+    if c0 < 3:
         if i < n_obj:
             if object_xyz:
                 xyz = object_xyz[e, i]
@@ -268,30 +280,27 @@ def _policy_cloud_kernel(
             f = j // F
             X = _to_frame(finger_pose[e, f], frame, e)
             xyz = wp.transform_point(X, finger_local[f, j - f * F])
-        out[e, i, 0] = xyz[0]
-        out[e, i, 1] = xyz[1]
-        out[e, i, 2] = xyz[2]
-    else:
-        flag = float(0.0)
-        aff = float(0.0)
-        finger = float(0.0)
-        if i < n_obj:
-            if object_xyz:
-                flag = object_flag[e, i]
-            elif point_part[object_ids[e], i] != 0:
-                flag = 1.0
-            if affordance:
-                aff = affordance[e, i]
-        else:
-            finger = 1.0
-        out[e, i, 3] = flag
-        out[e, i, 4] = aff
-        out[e, i, 5] = finger
+    for c in range(c0, c0 + cpt):
+        v = float(0.0)
+        if c < 3:
+            v = xyz[c]
+        elif i < n_obj:
+            if c == 3:
+                if object_xyz:
+                    v = object_flag[e, i]
+                elif point_part[object_ids[e], i] != 0:
+                    v = 1.0
+            elif c == 4:
+                if affordance:
+                    v = affordance[e, i]
+        elif c == 5:
+            v = 1.0
+        out[e, i * 6 + c] = v
 
 
 def policy_cloud(
     finger_local, finger_pose_world, *, points=None, point_part=None, object_ids=None, part_poses_world=None,
-    object_xyz=None, object_part_flag=None, affordance=None, frame_pose_world=None, out=None,
+    object_xyz=None, object_part_flag=None, affordance=None, frame_pose_world=None, out=None, threads_per_point=None,
 ) -> torch.Tensor:
     """The policy's point cloud of every env, all 6 channels written in one launch.
 
@@ -312,10 +321,15 @@ def policy_cloud(
         frame_pose_world: optional [E, 7] output frame (default world; applied to canonical and
             finger points only: ``object_xyz`` is taken as given).
         out: optional contiguous float32 [E, N + 2F, 6] to write into.
+        threads_per_point: 1, 2, 3 or 6 (default :data:`POLICY_CLOUD_THREADS_PER_POINT`): the same
+            values, only the thread layout (speed) differs.
 
     Returns:
         float32 [E, N + 2F, 6].
     """
+    tpp = POLICY_CLOUD_THREADS_PER_POINT if threads_per_point is None else threads_per_point
+    if tpp not in (1, 2, 3, 6):
+        raise ValueError(f"threads_per_point must be 1, 2, 3 or 6 (a divisor of the 6 channels), got {tpp!r}")
     loc, fpose, frame, frame_wp = _finger_args(finger_local, finger_pose_world, frame_pose_world)
     E, F = fpose.shape[0], loc.shape[1]
     if object_xyz is not None:
@@ -353,7 +367,7 @@ def policy_cloud(
     if E and N + 2 * F:
         U.launch(
             _policy_cloud_kernel,
-            (E, N + 2 * F, 2),
+            (E, (N + 2 * F) * int(tpp)),
             [
                 *obj_args,
                 None if pts is None else U.to_wp(pts, wp.vec3),
@@ -365,7 +379,8 @@ def policy_cloud(
                 None if aff is None else U.to_wp(aff),
                 frame_wp,
                 int(N),
-                U.to_wp(out),
+                int(tpp),
+                U.to_wp(out.view(E, -1)),
             ],
             dev,
         )

@@ -133,7 +133,8 @@ def policy_cloud_numpy(loc2, fposes, frame, aff, pts=None, part=None, ids=None, 
     return out
 
 
-def test_policy_cloud_presampled_against_numpy():
+@pytest.mark.parametrize("tpp", [1, 2, 3, 6])
+def test_policy_cloud_presampled_against_numpy(tpp):
     rng = np.random.default_rng(3)
     K, N, E, F, P = 3, 40, 5, 4, 2
     pts = rng.normal(size=(K, N, 3)).astype(np.float32)
@@ -146,7 +147,8 @@ def test_policy_cloud_presampled_against_numpy():
     frame = random_poses(rng, E)
     aff = rng.random((E, N)).astype(np.float32)
     got = policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
-                       part_poses_world=T(poses), affordance=T(aff), frame_pose_world=T(frame)).numpy()
+                       part_poses_world=T(poses), affordance=T(aff), frame_pose_world=T(frame),
+                       threads_per_point=tpp).numpy()
     want = policy_cloud_numpy(loc2, fposes, frame, aff, pts=pts, part=part, ids=ids, poses=poses)
     np.testing.assert_allclose(got, want, atol=1e-5)
     # env 1 shows object 0: slot 0 -> base flag 0, slot 1 -> part flag 1, slot 5 -> clamped to the part
@@ -157,17 +159,21 @@ def test_policy_cloud_presampled_against_numpy():
     fing = finger_points(T(loc2), T(fposes), frame_pose_world=T(frame)).numpy()
     np.testing.assert_allclose(got[:, N:, :3], fing, atol=1e-6)
     no_aff = policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
-                          part_poses_world=T(poses)).numpy()
+                          part_poses_world=T(poses), threads_per_point=tpp).numpy()
     assert (no_aff[..., 4] == 0).all()
     np.testing.assert_allclose(no_aff, policy_cloud_numpy(loc2, fposes, None, None, pts=pts, part=part, ids=ids,
                                                           poses=poses), atol=1e-5)
     out = torch.full((E, N + 2 * F, 6), 7.0)
     assert policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
-                        part_poses_world=T(poses), out=out) is out
+                        part_poses_world=T(poses), out=out, threads_per_point=tpp) is out
     assert not (out == 7.0).any()  # every channel of every point written
+    with pytest.raises(ValueError, match="threads_per_point must be 1, 2, 3 or 6.*got 4"):
+        policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
+                     part_poses_world=T(poses), threads_per_point=4)
 
 
-def test_policy_cloud_given_xyz_one_point_and_empty():
+@pytest.mark.parametrize("tpp", [1, 6])
+def test_policy_cloud_given_xyz_one_point_and_empty(tpp):
     rng = np.random.default_rng(4)
     E, F = 2, 3
     loc2 = rng.normal(size=(2, F, 3)).astype(np.float32) * 0.01
@@ -177,7 +183,7 @@ def test_policy_cloud_given_xyz_one_point_and_empty():
     flag = np.array([[1.0], [0.0]], np.float32)
     aff = np.array([[0.25], [1.0]], np.float32)
     got = policy_cloud(T(loc2), T(fposes), object_xyz=T(xyz), object_part_flag=T(flag) > 0.5, affordance=T(aff),
-                       frame_pose_world=T(frame)).numpy()
+                       frame_pose_world=T(frame), threads_per_point=tpp).numpy()
     np.testing.assert_allclose(got, policy_cloud_numpy(loc2, fposes, frame, aff, xyz=xyz, flag=flag), atol=1e-5)
     np.testing.assert_array_equal(got[:, 0, :3], xyz[:, 0])  # given xyz is taken as is (no frame change)
     # no envs: an empty result, no launch

@@ -271,19 +271,28 @@ def test_fresh_runs_start_envs_out_of_phase(tmp_path):
     assert int(lens.max()) < env.max_episode_length
 
 
-def test_runner_cfg_per_device():
+def test_runner_cfg_per_device(monkeypatch):
     # The CUDA branch is plain config arithmetic: checked here without a GPU (a regression: the
     # minibatch cap was once applied only together with --compile-policy).
     import run
 
     p = run.build_parser()
+    monkeypatch.setattr(run, "triton_available", lambda: True)
     cfg, precision, comp = run.runner_cfg(p.parse_args([]), 4092, cpu=False)
-    assert (precision, comp) == ("bf16", "compile")  # CUDA defaults: bf16 autocast, compiled encoder
+    # CUDA defaults: bf16 autocast, compiled encoder for the update, fused kernels for acting
+    assert (precision, comp) == ("bf16", "compile+fused-act")
+    assert cfg["actor"]["pointnet_cfg"]["fused_inference"] and not cfg["actor"]["pointnet_cfg"]["fused"]
+    _, _, comp = run.runner_cfg(p.parse_args(["--no-fused-act"]), 4092, cpu=False)
+    assert comp == "compile"
+    monkeypatch.setattr(run, "triton_available", lambda: False)
+    cfg, precision, comp = run.runner_cfg(p.parse_args([]), 4092, cpu=False)
+    assert comp == "compile"  # no Triton: the compiled encoder acts too
     assert cfg["algorithm"]["num_mini_batches"] == 8  # 4092 x 16 samples, at most 8192 per minibatch
     assert cfg["actor"]["pointnet_cfg"] == cfg["critic"]["pointnet_cfg"]
     assert cfg["actor"]["pointnet_cfg"]["precision"] == "bf16" and cfg["actor"]["pointnet_cfg"]["compile"]
     cfg, _, comp = run.runner_cfg(p.parse_args(["--minibatch-envs", "4096", "--no-compile-policy"]), 4092, cpu=False)
     assert cfg["algorithm"]["num_mini_batches"] == 16 and comp == "eager"
+    monkeypatch.setattr(run, "triton_available", lambda: True)
     assert cfg["actor"]["pointnet_cfg"]["compile"] is False
     cfg, precision, comp = run.runner_cfg(p.parse_args(["--precision", "tf32"]), 352, cpu=False)
     assert precision == "tf32" and cfg["actor"]["pointnet_cfg"]["precision"] == "fp32"

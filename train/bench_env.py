@@ -10,7 +10,8 @@ Measures, in one process and one scene:
   CUDA the env step runs as one CUDA graph (``step_graph``: whether its verified capture is in use)
   with its torch stages compiled (``compiled_stages``); ``uncompiled_ratio`` is the same graph with
   the torch stages op by op (the A/B of ``EnvCfg.compile_stages``), and ``eager_ratio`` the step
-  without the graph,
+  without the graph; physics, graph and eager steps are timed in ``--rounds`` alternating rounds
+  (3 on CUDA) and the ratios are of the medians (``round_ms_per_step`` lists every round),
 - scene build time (Newton model + SolverMuJoCo, and the whole make_env),
 - GPU memory in use on the device after the build (``torch.cuda.mem_get_info``: includes Warp's pool),
 - a per-stage profile of the eager env step (CUDA events: actions, physics, checks+contacts, hooks,
@@ -18,7 +19,7 @@ Measures, in one process and one scene:
 ``--loop ours`` attaches the training's affordance loop (contact-buffer insert, affordance map,
 MPO: the "hooks" stage of the profile) so that contact extraction plus buffer insertion per step
 is measured as training runs it.
-``--kernels`` adds the 25 most expensive GPU kernels of 10 eager env steps and of 10 bare physics
+``--kernels`` adds the 25 most expensive GPU kernels of 10 graph env steps, 10 eager env steps and 10 bare physics
 steps (torch.profiler; Warp's and MuJoCo Warp's kernels are listed with torch's), to say which
 kernels make up the env's overhead.
 ``--distinct N`` uses N procedural objects (``generate_set``) instead of the shipped set, e.g.
@@ -30,14 +31,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 
-def kernel_table(fn, steps: int, cuda: bool, rows: int = 25) -> str:
-    """torch.profiler's table of the ``rows`` most expensive kernels (device time) of ``fn(steps)``."""
+def kernel_table(fn, steps: int, cuda: bool, rows: int = 25) -> tuple[str, float | None]:
+    """torch.profiler's table of the ``rows`` most expensive kernels (device time) of ``fn(steps)``,
+    and the summed self device time of all kernels per step [ms] (None on the CPU)."""
     import torch
     from torch.profiler import ProfilerActivity, profile
 
@@ -48,9 +51,11 @@ def kernel_table(fn, steps: int, cuda: bool, rows: int = 25) -> str:
         fn(steps)
         if cuda:
             torch.cuda.synchronize()
-    table = prof.key_averages().table(sort_by="cuda_time_total" if cuda else "cpu_time_total", row_limit=rows)
+    avg = prof.key_averages()
+    table = avg.table(sort_by="cuda_time_total" if cuda else "cpu_time_total", row_limit=rows)
     print(table, flush=True)
-    return table
+    total = sum(getattr(e, "self_device_time_total", 0.0) for e in avg) / 1e3 / steps if cuda else None
+    return table, total
 
 
 def main(argv=None):
@@ -65,6 +70,9 @@ def main(argv=None):
     p.add_argument("--loop", default=None, metavar="VARIANT",
                    help="attach the training's affordance loop of this variant (e.g. ours): the step then also "
                         "inserts contacts into the buffers and refreshes the affordance map and MPO, as in training")
+    p.add_argument("--rounds", type=int, default=None,
+                   help="timing rounds of physics / graph env / eager env, alternating; the medians give the ratios "
+                        "(default 3 on CUDA, 1 on the CPU): one short run is at the mercy of clocks and order")
     p.add_argument("--kernels", action="store_true",
                    help="list the most expensive GPU kernels of eager env steps vs bare physics steps (torch.profiler)")
     p.add_argument("--out", default=None)
@@ -134,25 +142,49 @@ def main(argv=None):
             torch.cuda.synchronize()
         return time.perf_counter() - t
 
-    t_phys = timed(run_physics, args.steps)
-    t_env = timed(run_env, args.steps)  # on CUDA: the whole step as one verified CUDA graph
+    # Alternating rounds (physics, env graph, env eager, ...): the order and the clock ramp of one
+    # pass otherwise bias whichever runs first; the ratios are of the per-kind medians.
+    rounds = args.rounds or (3 if cuda else 1)
+    if rounds < 1:
+        raise SystemExit(f"--rounds must be >= 1, got {rounds}")
+    t_phys_r, t_env_r, t_eager_r = [], [], []
+    for _ in range(rounds):
+        t_phys_r.append(timed(run_physics, args.steps))
+        env.cfg.step_graph = True
+        t_env_r.append(timed(run_env, args.steps))  # on CUDA: the whole step as one verified CUDA graph
+        if cuda:
+            env.cfg.step_graph = False  # the same step, launched stage by stage (op by op where not compiled)
+            t_eager_r.append(timed(run_env, args.steps))
+            env.cfg.step_graph = True
+    t_phys, t_env = statistics.median(t_phys_r), statistics.median(t_env_r)
+    t_eager = statistics.median(t_eager_r) if t_eager_r else None
     graph_active = env._step_graph is not None and bool(env.cfg.step_graph)
     compiled = env.compiled_stages
-    t_plain = t_eager = None
-    if cuda:
-        if compiled:  # A/B in the same run: the same graph with the torch stages not compiled
-            env.set_compile_stages(False)
-            t_plain = timed(run_env, args.steps)
-            env.set_compile_stages(True)
-        env.cfg.step_graph = False  # the same step, launched stage by stage (op by op where not compiled)
-        t_eager = timed(run_env, args.steps)
+    t_plain = t_single = None
+    if cuda and compiled:  # A/B in the same run: the same graph with the torch stages not compiled
+        env.set_compile_stages(False)
+        t_plain = timed(run_env, args.steps)
+        env.set_compile_stages(True)
+    if cuda and graph_active and env.cfg.step_graph_buffers == 2:  # A/B: one graph (the cloud copied per step)
+        env.cfg.step_graph_buffers = 1
+        env.invalidate_step_graph()
+        t_single = timed(run_env, args.steps)
+        env.cfg.step_graph_buffers = 2
+        env.invalidate_step_graph()
+    kernels = kernel_ms = None
+    if args.kernels:  # kernels of 10 graph steps (the graph's nodes are profiled too), eager steps, physics steps
+        env.cfg.step_graph = True
+        tables = {"env_graph": kernel_table(run_env, 10, cuda)}
+        env.cfg.step_graph = False
+        tables["env_eager"] = kernel_table(run_env, 10, cuda)
+        tables["physics"] = kernel_table(run_physics, 10, cuda)
+        kernels = {k: v[0] for k, v in tables.items()}
+        kernel_ms = {k: v[1] for k, v in tables.items()}
+    env.cfg.step_graph = False
     env.enable_profile()
     run_env(min(args.steps, 50))
     profile = env.profile_report()
     env.enable_profile(False)
-    kernels = None
-    if args.kernels:
-        kernels = {name: kernel_table(fn, 10, cuda) for name, fn in (("env_eager", run_env), ("physics", run_physics))}
     res = dict(
         task=args.task, loop=args.loop, device=device, card=torch.cuda.get_device_name() if cuda else "cpu",
         num_envs=E, objects=k, replicas=n, cloud_mode=args.cloud_mode, steps=args.steps,
@@ -162,9 +194,13 @@ def main(argv=None):
         compiled_stages=compiled,
         uncompiled_env_sps=None if t_plain is None else E * args.steps / t_plain,
         uncompiled_ratio=None if t_plain is None else t_plain / t_phys,
+        single_buffer_env_sps=None if t_single is None else E * args.steps / t_single,
         eager_env_sps=None if t_eager is None else E * args.steps / t_eager,
         eager_ratio=None if t_eager is None else t_eager / t_phys,
-        profile_ms_per_step=profile, kernels_per_10_steps=kernels,
+        rounds=rounds, round_ms_per_step=dict(
+            physics=[1e3 * t / args.steps for t in t_phys_r], env=[1e3 * t / args.steps for t in t_env_r],
+            eager=[1e3 * t / args.steps for t in t_eager_r]),
+        profile_ms_per_step=profile, kernel_ms_per_step=kernel_ms, kernels_per_10_steps=kernels,
         nonfinite_resets=int(env.num_nonfinite_resets), overflow_resets=int(env.num_overflow_resets),
         warp=wp.__version__, torch=torch.__version__,
     )

@@ -283,9 +283,13 @@ def bench_three_nn(dev, cfgs, iters, warmup, rows):
         t_ref = time_call(lambda: three_nn_torch(fine, coarse, 3), dev, iters, warmup)
         fn = lambda: K.three_nn(fine, coarse, 3)  # noqa: E731
         ms = time_call(fn, dev, iters, warmup)
-        same = bool(torch.equal(fn()[1].long(), three_nn_torch(fine, coarse, 3)[1]))
+        (d_w, i_w), (d_t, i_t) = fn(), three_nn_torch(fine, coarse, 3)
+        # The torch reference expands |a - b|^2 (cancellation: near-ties may swap); Warp sums exact
+        # squared differences. Agreement of the neighbour sets, and the squared-distance gap.
+        same = (i_w.long().sort(-1).values == i_t.sort(-1).values).all(-1).float().mean().item()
         rows.append(dict(case="three_nn", size=f"B={B} N={N} S={S}", ms=ms, kernel_ms=kernel_time(fn, dev),
-                         torch_topk_ms=t_ref, speedup_vs_torch=t_ref / ms, same_neighbours=same))
+                         torch_topk_ms=t_ref, speedup_vs_torch=t_ref / ms, same_neighbour_sets=round(same, 5),
+                         d2_max_abs_diff=(d_w - d_t).abs().max().item()))
 
 
 def bench_buffer(dev, cfgs, iters, warmup, rows):
@@ -405,9 +409,9 @@ def bench_policy_cloud(dev, E, Kn, N, F, iters, warmup, rows):
     out = torch.empty((E, N + 2 * F, 6), device=dev)
     xyz = torch.empty((E, N, 3), device=dev)
 
-    def fused():
+    def fused(tpp=None):
         K.policy_cloud(loc, fposes, points=pts, point_part=part, object_ids=ids, part_poses_world=part_poses,
-                       affordance=aff, frame_pose_world=frame, out=out)
+                       affordance=aff, frame_pose_world=frame, out=out, threads_per_point=tpp)
 
     def composite():
         out[:, :N, :3] = K.transform_points_by_part(pts, part, ids, part_poses, out=xyz, frame_pose_world=frame)
@@ -420,13 +424,19 @@ def bench_policy_cloud(dev, E, Kn, N, F, iters, warmup, rows):
 
     composite()
     ref = out.clone()
-    fused()
-    err = float((out - ref).abs().max())
     ms_c = time_call(composite, dev, iters, warmup)
-    ms_f = time_call(fused, dev, iters, warmup)
-    gb = out.numel() * 4 / 1e9
-    rows.append(dict(case="policy_cloud", size=f"E={E} N={N} F={F}", ms=ms_f, kernel_ms=kernel_time(fused, dev),
-                     composite_ms=ms_c, speedup_vs_composite=ms_c / ms_f, out_gb=gb, max_abs_err=err))
+    gb = (out.numel() + aff.numel()) * 4 / 1e9  # the cloud written + the affordance read
+    # every thread layout (same values; POLICY_CLOUD_THREADS_PER_POINT is the env's choice)
+    for tpp in (1, 2, 3, 6):
+        out.fill_(float("nan"))
+        fused(tpp)
+        err = float((out - ref).abs().max())
+        ms_f = time_call(lambda: fused(tpp), dev, iters, warmup)  # noqa: B023
+        k_ms = kernel_time(lambda: fused(tpp), dev)  # noqa: B023
+        rows.append(dict(case=f"policy_cloud_tpp{tpp}", size=f"E={E} N={N} F={F}", ms=ms_f, kernel_ms=k_ms,
+                         composite_ms=ms_c, speedup_vs_composite=ms_c / ms_f, gb=gb,
+                         gb_per_s=None if k_ms is None else gb / (k_ms / 1e3),
+                         default=tpp == K.pointcloud.POLICY_CLOUD_THREADS_PER_POINT, max_abs_err=err))
 
 
 def main():

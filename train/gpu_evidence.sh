@@ -3,6 +3,7 @@
 #   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 1k/4k/16k envs, with the affordance loop, ray cast at 4k, cloud kernel
 #   bash train/gpu_evidence.sh bench2  OUT_DIR            # policy encoder, Contact Predictor update (fp32 vs bf16), kernels, env at 1k envs
 #   bash train/gpu_evidence.sh ab      OUT_DIR            # session-7 A/Bs: env compiled stages, step-graph test, CP bf16, three-NN
+#   bash train/gpu_evidence.sh ratio   OUT_DIR            # env vs physics at 4k (+kernels), 1k, 16k in alternating rounds; cloud-kernel thread layouts
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
 #   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags)
@@ -60,6 +61,19 @@ case "$stage" in
       || echo "cp failed: $?" >> "$out/failures.txt"
     timeout 60 python train/bench_kernels.py --only three_nn,cloud --out "$out/bench_kernels.json" > "$out/bench_kernels.log" 2>&1 \
       || echo "kernels failed: $?" >> "$out/failures.txt"
+    ;;
+  ratio)
+    # The env-step ratio at the three sizes of the goal, each from 3 alternating rounds of physics /
+    # graph / eager steps (medians), with the A/Bs of compiled stages and one vs two graph buffers;
+    # first the cloud kernel's thread layouts (POLICY_CLOUD_THREADS_PER_POINT picks one).
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
+    timeout 90 python train/bench_kernels.py --only cloud --out "$out/bench_cloud.json" > "$out/bench_cloud.log" 2>&1 \
+      || echo "cloud failed: $?" >> "$out/failures.txt"
+    for n in 4096 1024 16384; do
+      timeout $([ $n = 4096 ] && echo 300 || echo 150) python train/bench_env.py --task pull_drawer --num-envs $n \
+        --steps 100 --rounds 3 $([ $n = 4096 ] && echo --kernels) --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 \
+        || echo "bench_env $n failed: $?" >> "$out/failures.txt"
+    done
     ;;
   memory)
     timeout 200 python train/bench_env.py --task open_door --distinct 1024 --num-envs 4096 --steps 20 \

@@ -67,10 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fused-backward", choices=("fused", "gemm"), default="fused",
                    help="backward of --fused-policy: the Triton kernel, or dense cuBLAS GEMMs per chunk of clouds "
                         "(warp_afford.models.fused_pointnet.gemm_backward; train/bench_fused.py times both)")
-    p.add_argument("--fused-act", action="store_true",
+    p.add_argument("--fused-act", action=argparse.BooleanOptionalAction, default=None,
                    help="the fused Triton kernels only where no gradient is recorded (acting, the returns' values), "
-                        "the compiled / eager encoder in the PPO update (CUDA only; default off: bf16 rounds "
-                        "differently in the two, see PointNetEncoder.fused_inference)")
+                        "the compiled / eager encoder in the PPO update (CUDA only; default on where Triton is "
+                        "installed and --fused-policy is off: acting 146 -> 104 ms per iteration at 4092 envs on an "
+                        "H200; bf16 rounds slightly differently in the two, see PointNetEncoder.fused_inference; "
+                        "--no-fused-act opts out)")
     p.add_argument("--minibatch-envs", type=int, default=8192,
                    help="samples per PPO minibatch at most: raises num_mini_batches above the reference's 8 when "
                         "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
@@ -93,6 +95,13 @@ def distributed_rank(args) -> tuple[int, int, int]:
         raise SystemExit("--distributed needs torchrun (e.g. torchrun --nproc_per_node=2 train/run.py ...): "
                          "WORLD_SIZE is not set above 1")
     return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
+
+
+def triton_available() -> bool:
+    """Whether Triton imports (CUDA builds of torch ship it): the fused PointNet kernels need it."""
+    from warp_afford.models import fused_pointnet
+
+    return fused_pointnet.triton is not None
 
 
 def runner_cfg(args, num_envs: int, cpu: bool):
@@ -126,7 +135,10 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg["algorithm"]["num_mini_batches"] = nmb
     compile_policy = (not cpu) if args.compile_policy is None else bool(args.compile_policy)
     fused = bool(args.fused_policy)
-    fused_act = bool(getattr(args, "fused_act", False)) and not fused
+    fused_act = getattr(args, "fused_act", None)
+    if fused_act is None:  # default: on for CUDA where Triton is there
+        fused_act = not cpu and not fused and triton_available()
+    fused_act = bool(fused_act) and not fused
     if cpu and (fused or fused_act):
         flag = "--fused-policy" if fused else "--fused-act"
         raise SystemExit(f"{flag} needs a CUDA device (the fused PointNet kernels are Triton GPU kernels)")
