@@ -73,6 +73,8 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=None,
                    help="timing rounds of physics / graph env / eager env, alternating; the medians give the ratios "
                         "(default 3 on CUDA, 1 on the CPU): one short run is at the mercy of clocks and order")
+    p.add_argument("--cloud-threads", type=int, default=None, choices=(1, 2, 3, 6),
+                   help="threads per point of the cloud kernel (default kernels.pointcloud.POLICY_CLOUD_THREADS_PER_POINT)")
     p.add_argument("--kernels", action="store_true",
                    help="list the most expensive GPU kernels of eager env steps vs bare physics steps (torch.profiler)")
     p.add_argument("--out", default=None)
@@ -81,8 +83,12 @@ def main(argv=None):
     import torch
     import warp as wp
 
+    import warp_afford.kernels.pointcloud as pointcloud
     from warp_afford import make_env, resolve_device
     from warp_afford.tasks import get_task
+
+    if args.cloud_threads is not None:
+        pointcloud.POLICY_CLOUD_THREADS_PER_POINT = args.cloud_threads
 
     device = resolve_device(args.device)
     cuda = device.startswith("cuda")
@@ -202,6 +208,7 @@ def main(argv=None):
             eager=[1e3 * t / args.steps for t in t_eager_r]),
         profile_ms_per_step=profile, kernel_ms_per_step=kernel_ms, kernels_per_10_steps=kernels,
         nonfinite_resets=int(env.num_nonfinite_resets), overflow_resets=int(env.num_overflow_resets),
+        cloud_threads_per_point=pointcloud.POLICY_CLOUD_THREADS_PER_POINT,
         warp=wp.__version__, torch=torch.__version__,
     )
     print(json.dumps(res, indent=1))
