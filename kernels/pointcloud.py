@@ -232,12 +232,70 @@ def finger_points(finger_local, finger_pose_world, frame_pose_world=None) -> tor
     return out
 
 
-POLICY_CLOUD_THREADS_PER_POINT = 3
-"""Threads per point of :func:`policy_cloud` (1, 2, 3 or 6; each writes ``6 // tpp`` neighbouring
-floats of its point). One thread writing all 24 bytes of a point makes every store instruction of a
-warp touch 6x the 32-byte sectors it fills; six threads of one float each store 128 contiguous bytes
-per instruction but transform each point three times. ``train/bench_kernels.py --only cloud`` times
-every choice on the card."""
+POLICY_CLOUD_THREADS_PER_POINT = 2
+"""Threads per point of :func:`policy_cloud` (1, 2, 3 or 6). The values are the same for every
+choice; only the speed differs: neighbouring threads write neighbouring channels of a point, so
+more threads per point mean fuller store sectors but more threads. ``train/bench_kernels.py --only
+cloud`` times every choice on the card (H100, session 8: 2 fastest of 1/2/3/6 before the per-env
+transforms were composed once per env)."""
+
+
+@wp.kernel
+def _cloud_frames_kernel(
+    part_poses: wp.array2d(dtype=wp.transform),  # [E, P] part -> world, or None (given xyz)
+    finger_pose: wp.array2d(dtype=wp.transform),  # [E, 2] finger body -> world
+    frame: wp.array(dtype=wp.transform),  # [E] output frame -> world, or None
+    out: wp.array2d(dtype=wp.transform),  # [E, P + 2]: part slots, then the two fingers -> output frame
+):
+    # Thread (e, j): transform j of env e (j < P a part slot, else finger j - P), composed once
+    # per env instead of once per point.
+    e, j = wp.tid()
+    P = out.shape[1] - 2
+    X = wp.transform_identity()
+    if j < P:
+        X = part_poses[e, j]
+    else:
+        X = finger_pose[e, j - P]
+    out[e, j] = _to_frame(X, frame, e)
+
+
+@wp.func
+def _cloud_xyz(
+    object_xyz: wp.array2d(dtype=wp.vec3), points: wp.array2d(dtype=wp.vec3), point_part: wp.array2d(dtype=wp.int32),
+    object_ids: wp.array(dtype=wp.int32), finger_local: wp.array2d(dtype=wp.vec3),
+    frames: wp.array2d(dtype=wp.transform), n_obj: int, e: int, i: int,
+) -> wp.vec3:
+    P = frames.shape[1] - 2
+    if i < n_obj:
+        if object_xyz:
+            return object_xyz[e, i]
+        k = object_ids[e]
+        return wp.transform_point(frames[e, wp.clamp(point_part[k, i], 0, P - 1)], points[k, i])
+    F = finger_local.shape[1]
+    j = i - n_obj
+    f = j // F
+    return wp.transform_point(frames[e, P + f], finger_local[f, j - f * F])
+
+
+@wp.func
+def _cloud_flag(
+    object_flag: wp.array2d(dtype=wp.float32), object_xyz: wp.array2d(dtype=wp.vec3),
+    point_part: wp.array2d(dtype=wp.int32), object_ids: wp.array(dtype=wp.int32), n_obj: int, e: int, i: int,
+) -> float:
+    if i >= n_obj:
+        return 0.0
+    if object_xyz:
+        return object_flag[e, i]
+    if point_part[object_ids[e], i] != 0:
+        return 1.0
+    return 0.0
+
+
+@wp.func
+def _cloud_aff(affordance: wp.array2d(dtype=wp.float32), n_obj: int, e: int, i: int) -> float:
+    if i < n_obj and affordance:
+        return affordance[e, i]
+    return 0.0
 
 
 @wp.kernel
@@ -247,55 +305,63 @@ def _policy_cloud_kernel(
     points: wp.array2d(dtype=wp.vec3),  # [K, N] canonical points, each in its part's frame (if object_xyz is None)
     point_part: wp.array2d(dtype=wp.int32),  # [K, N] part slot of each canonical point
     object_ids: wp.array(dtype=wp.int32),  # [E]
-    part_poses: wp.array2d(dtype=wp.transform),  # [E, P] part -> world
+    frames: wp.array2d(dtype=wp.transform),  # [E, P + 2] part slots and fingers -> output frame
     finger_local: wp.array2d(dtype=wp.vec3),  # [2, F] points in each finger's body frame
-    finger_pose: wp.array2d(dtype=wp.transform),  # [E, 2] finger body -> world
     affordance: wp.array2d(dtype=wp.float32),  # [E, N] or None (zeros)
-    frame: wp.array(dtype=wp.transform),  # [E] output frame -> world, or None
     n_obj: int,
-    tpp: int,  # threads per point: 1, 2, 3 or 6
-    out: wp.array2d(dtype=wp.float32),  # [E, (N + 2F) * 6]: the [E, N + 2F, 6] cloud, flat per env
+    tpp: int,  # threads per point: 1, 2, 3 or 6 (the launch's last dimension)
+    out: wp.array3d(dtype=wp.float32),  # [E, N + 2F, 6]
 ):
-    # Thread (e, t) writes channels c0 .. c0 + 6 / tpp - 1 of point i = t // tpp of env e (c0 =
-    # (t % tpp) * 6 / tpp), so neighbouring threads write neighbouring floats. Channels: 0-2 xyz;
-    # i < N an object point: 3 part flag, 4 affordance, 5 zero; else finger point i - N: 3, 4 zero,
-    # 5 one. A thread that writes any of xyz transforms the point.
-    e, t = wp.tid()
-    i = t // tpp
-    cpt = 6 // tpp
-    c0 = (t - tpp * i) * cpt
-    xyz = wp.vec3()
-    if c0 < 3:
-        if i < n_obj:
-            if object_xyz:
-                xyz = object_xyz[e, i]
-            else:
-                k = object_ids[e]
-                pslot = point_part[k, i]
-                X = _to_frame(part_poses[e, wp.clamp(pslot, 0, part_poses.shape[1] - 1)], frame, e)
-                xyz = wp.transform_point(X, points[k, i])
+    # Thread (e, i, h), h < tpp (the launch's last dimension): part h of point i of env e's cloud,
+    # channels 0-2 xyz; i < N an object point: 3 part flag, 4 affordance, 5 zero; else finger point
+    # i - N: 3, 4 zero, 5 one. tpp 1: all six; 2: xyz | flag, aff, finger; 3: x, y | z, flag |
+    # aff, finger; 6: one channel each. Channel indices are static (no per-thread loop).
+    e, i, h = wp.tid()
+    if tpp == 1:
+        xyz = _cloud_xyz(object_xyz, points, point_part, object_ids, finger_local, frames, n_obj, e, i)
+        out[e, i, 0] = xyz[0]
+        out[e, i, 1] = xyz[1]
+        out[e, i, 2] = xyz[2]
+        out[e, i, 3] = _cloud_flag(object_flag, object_xyz, point_part, object_ids, n_obj, e, i)
+        out[e, i, 4] = _cloud_aff(affordance, n_obj, e, i)
+        out[e, i, 5] = wp.where(i < n_obj, 0.0, 1.0)
+    elif tpp == 2:
+        if h == 0:
+            xyz = _cloud_xyz(object_xyz, points, point_part, object_ids, finger_local, frames, n_obj, e, i)
+            out[e, i, 0] = xyz[0]
+            out[e, i, 1] = xyz[1]
+            out[e, i, 2] = xyz[2]
         else:
-            F = finger_local.shape[1]
-            j = i - n_obj
-            f = j // F
-            X = _to_frame(finger_pose[e, f], frame, e)
-            xyz = wp.transform_point(X, finger_local[f, j - f * F])
-    for c in range(c0, c0 + cpt):
-        v = float(0.0)
-        if c < 3:
-            v = xyz[c]
-        elif i < n_obj:
-            if c == 3:
-                if object_xyz:
-                    v = object_flag[e, i]
-                elif point_part[object_ids[e], i] != 0:
-                    v = 1.0
-            elif c == 4:
-                if affordance:
-                    v = affordance[e, i]
-        elif c == 5:
-            v = 1.0
-        out[e, i * 6 + c] = v
+            out[e, i, 3] = _cloud_flag(object_flag, object_xyz, point_part, object_ids, n_obj, e, i)
+            out[e, i, 4] = _cloud_aff(affordance, n_obj, e, i)
+            out[e, i, 5] = wp.where(i < n_obj, 0.0, 1.0)
+    elif tpp == 3:
+        if h < 2:
+            xyz = _cloud_xyz(object_xyz, points, point_part, object_ids, finger_local, frames, n_obj, e, i)
+            if h == 0:
+                out[e, i, 0] = xyz[0]
+                out[e, i, 1] = xyz[1]
+            else:
+                out[e, i, 2] = xyz[2]
+                out[e, i, 3] = _cloud_flag(object_flag, object_xyz, point_part, object_ids, n_obj, e, i)
+        else:
+            out[e, i, 4] = _cloud_aff(affordance, n_obj, e, i)
+            out[e, i, 5] = wp.where(i < n_obj, 0.0, 1.0)
+    else:
+        if h < 3:
+            xyz = _cloud_xyz(object_xyz, points, point_part, object_ids, finger_local, frames, n_obj, e, i)
+            if h == 0:
+                out[e, i, 0] = xyz[0]
+            elif h == 1:
+                out[e, i, 1] = xyz[1]
+            else:
+                out[e, i, 2] = xyz[2]
+        elif h == 3:
+            out[e, i, 3] = _cloud_flag(object_flag, object_xyz, point_part, object_ids, n_obj, e, i)
+        elif h == 4:
+            out[e, i, 4] = _cloud_aff(affordance, n_obj, e, i)
+        else:
+            out[e, i, 5] = wp.where(i < n_obj, 0.0, 1.0)
 
 
 def policy_cloud(
@@ -353,6 +419,9 @@ def policy_cloud(
         part = U.int32(point_part, "point_part", (K, N))
         ids = U.int32(object_ids, "object_ids", (E,))
         poses = U.pose7(part_poses_world, "part_poses_world", (E, None))
+        if poses.shape[1] == 0:
+            raise ValueError("part_poses_world must hold at least one part pose per env, got shape "
+                             f"{tuple(poses.shape)}")
         oxyz = oflag = None
         obj_args = [None, None]
     aff = None
@@ -365,22 +434,29 @@ def policy_cloud(
     dev = U.same_device(loc, fpose, frame, pts, part, ids, poses, oxyz, aff)
     out = _out_arg(out, (E, N + 2 * F, 6), dev)
     if E and N + 2 * F:
+        P = 0 if poses is None else poses.shape[1]
+        frames = torch.empty((E, P + 2, 7), dtype=torch.float32, device=dev)  # composed once per env
+        U.launch(
+            _cloud_frames_kernel,
+            (E, P + 2),
+            [None if poses is None else U.to_wp(poses, wp.transform), U.to_wp(fpose, wp.transform), frame_wp,
+             U.to_wp(frames, wp.transform)],
+            dev,
+        )
         U.launch(
             _policy_cloud_kernel,
-            (E, (N + 2 * F) * int(tpp)),
+            (E, N + 2 * F, int(tpp)),
             [
                 *obj_args,
                 None if pts is None else U.to_wp(pts, wp.vec3),
                 None if part is None else U.to_wp(part),
                 None if ids is None else U.to_wp(ids),
-                None if poses is None else U.to_wp(poses, wp.transform),
+                U.to_wp(frames, wp.transform),
                 U.to_wp(loc, wp.vec3),
-                U.to_wp(fpose, wp.transform),
                 None if aff is None else U.to_wp(aff),
-                frame_wp,
                 int(N),
                 int(tpp),
-                U.to_wp(out.view(E, -1)),
+                U.to_wp(out),
             ],
             dev,
         )

@@ -445,6 +445,12 @@ def test_compiled_torch_stages_match_the_eager_step():
     torch.testing.assert_close(envs[1].targets, envs[0].targets)
     assert sorted(envs[1].compiled_stages) == ["apply_actions", "check_physics", "policy_obs", "reward_and_reset"]
     assert envs[0].compiled_stages == []
+    # a subset by name (the bench's leave-one-out A/B); an unknown name is named in the error
+    envs[1].set_compile_stages(("check_physics",))
+    envs[1].step(torch.zeros(2, 11))
+    assert envs[1].compiled_stages == ["check_physics"]
+    with pytest.raises(ValueError, match=r"unknown compile stage\(s\) \['rewards'\]"):
+        envs[1].set_compile_stages(("rewards",))
 
 
 def test_double_buffered_outputs_keep_only_the_cloud(door_env):

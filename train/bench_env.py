@@ -52,7 +52,8 @@ def kernel_table(fn, steps: int, cuda: bool, rows: int = 25) -> tuple[str, float
         if cuda:
             torch.cuda.synchronize()
     avg = prof.key_averages()
-    table = avg.table(sort_by="cuda_time_total" if cuda else "cpu_time_total", row_limit=rows)
+    table = avg.table(sort_by="cuda_time_total" if cuda else "cpu_time_total", row_limit=rows,
+                      max_name_column_width=140)
     print(table, flush=True)
     total = sum(getattr(e, "self_device_time_total", 0.0) for e in avg) / 1e3 / steps if cuda else None
     return table, total
@@ -75,6 +76,9 @@ def main(argv=None):
                         "(default 3 on CUDA, 1 on the CPU): one short run is at the mercy of clocks and order")
     p.add_argument("--cloud-threads", type=int, default=None, choices=(1, 2, 3, 6),
                    help="threads per point of the cloud kernel (default kernels.pointcloud.POLICY_CLOUD_THREADS_PER_POINT)")
+    p.add_argument("--stage-ab", action="store_true",
+                   help="CUDA: also time the graph step with each compiled torch stage left out in turn "
+                        "(leave_one_out_ratio: which stage's compiled kernels help or hurt)")
     p.add_argument("--kernels", action="store_true",
                    help="list the most expensive GPU kernels of eager env steps vs bare physics steps (torch.profiler)")
     p.add_argument("--out", default=None)
@@ -171,6 +175,13 @@ def main(argv=None):
         env.set_compile_stages(False)
         t_plain = timed(run_env, args.steps)
         env.set_compile_stages(True)
+    leave_one_out = None
+    if cuda and compiled and args.stage_ab:
+        leave_one_out = {}
+        for name in env.STAGES:
+            env.set_compile_stages(tuple(x for x in env.STAGES if x != name))
+            leave_one_out[name] = timed(run_env, args.steps) / t_phys
+        env.set_compile_stages(True)
     if cuda and graph_active and env.cfg.step_graph_buffers == 2:  # A/B: one graph (the cloud copied per step)
         env.cfg.step_graph_buffers = 1
         env.invalidate_step_graph()
@@ -200,6 +211,7 @@ def main(argv=None):
         compiled_stages=compiled,
         uncompiled_env_sps=None if t_plain is None else E * args.steps / t_plain,
         uncompiled_ratio=None if t_plain is None else t_plain / t_phys,
+        leave_one_out_ratio=leave_one_out,
         single_buffer_env_sps=None if t_single is None else E * args.steps / t_single,
         eager_env_sps=None if t_eager is None else E * args.steps / t_eager,
         eager_ratio=None if t_eager is None else t_eager / t_phys,

@@ -59,13 +59,14 @@ class EnvCfg:
     alternate buffers, so the observation cloud of step t stays valid through step t + 1 (what
     rsl-rl needs: it stores step t's observations after step t + 1) without a copy of the
     [E, P, 6] cloud after every replay; 1 keeps one graph and copies the cloud (half the graph memory)."""
-    compile_stages: bool | None = None
+    compile_stages: bool | None | tuple = None
     """Run the step's torch stages (actions, physics checks, reward + bookkeeping + resets, policy
     observation) through ``torch.compile``, which fuses their ~170 small elementwise ops into a few
     kernels; the Warp and Newton calls between them are unchanged. None (default): on for CUDA
     devices where Triton is installed, off on the CPU. Same math: a failed compile warns and runs
     the stage eagerly. The first env of a process compiles them (seconds to tens of seconds;
-    inductor caches the kernels on disk for later runs)."""
+    inductor caches the kernels on disk for later runs). A tuple of stage names (of
+    ``AffordEnv.STAGES``) compiles only those."""
     cloud: object = None
     """Point-cloud options (``warp_afford.clouds.CloudCfg``); None gives the defaults."""
     contact_source: str = "physics"
@@ -79,6 +80,9 @@ class EnvCfg:
 
 class AffordEnv(VecEnv):
     """Franka + articulated object environments (RLAfford tasks) stepped by MuJoCo Warp."""
+
+    STAGES = ("apply_actions", "check_physics", "reward_and_reset", "policy_obs")
+    """The torch stages of the step (``_stage(name)`` runs ``_<name>``; ``EnvCfg.compile_stages``)."""
 
     def __init__(self, task: Task, objects: list, num_envs: int, device: str, seed: int = 0, cfg: EnvCfg | None = None):
         self.cfg = cfg or EnvCfg()
@@ -185,7 +189,9 @@ class AffordEnv(VecEnv):
         self._art_mask_wp = wp.from_torch(self._art_mask)
         """bool [E * articulations per world]: the articulations whose world is reset this step."""
         self._stages: dict = {}
-        self._compile_stages = _want_compile(self.cfg.compile_stages, self.device)
+        cs = self.cfg.compile_stages
+        self._compile_stages = _stage_set(cs if isinstance(cs, (tuple, list, set, frozenset)) else
+                                          _want_compile(cs, self.device))
         self._graph = None
         self._capturing = False
         self._step_graph = None
@@ -287,14 +293,15 @@ class AffordEnv(VecEnv):
         fn = self._stages.get(name)
         if fn is None:
             fn = getattr(self, "_" + name)
-            if self._compile_stages:
+            if name in self._compile_stages:
                 fn = _CompiledStage(fn, name)
             self._stages[name] = fn
         return fn
 
-    def set_compile_stages(self, on: bool):
-        """Switch the compiled torch stages on or off (the next step recaptures its graph)."""
-        self._compile_stages = bool(on)
+    def set_compile_stages(self, on):
+        """Switch the compiled torch stages on or off, or compile only the named ones (a tuple of
+        ``STAGES`` names); the next step recaptures its graph."""
+        self._compile_stages = _stage_set(on)
         self._stages.clear()
         self.invalidate_step_graph()
 
@@ -755,6 +762,18 @@ class AffordEnv(VecEnv):
         data = self.solver.mjw_data
         for k, v in d["mjw"].items():
             wp.to_torch(getattr(data, k)).copy_(v)
+
+
+def _stage_set(on) -> frozenset:
+    """The names of the stages to compile: all of ``AffordEnv.STAGES`` (True), none (False), or the
+    given names (checked)."""
+    if isinstance(on, bool):
+        return frozenset(AffordEnv.STAGES) if on else frozenset()
+    names = frozenset(on)
+    bad = sorted(names - set(AffordEnv.STAGES))
+    if bad:
+        raise ValueError(f"unknown compile stage(s) {bad}; the stages are {list(AffordEnv.STAGES)}")
+    return names
 
 
 def _want_compile(flag: bool | None, device: torch.device) -> bool:
