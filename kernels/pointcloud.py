@@ -232,12 +232,12 @@ def finger_points(finger_local, finger_pose_world, frame_pose_world=None) -> tor
     return out
 
 
-POLICY_CLOUD_THREADS_PER_POINT = 2
+POLICY_CLOUD_THREADS_PER_POINT = 1
 """Threads per point of :func:`policy_cloud` (1, 2, 3 or 6). The values are the same for every
-choice; only the speed differs: neighbouring threads write neighbouring channels of a point, so
-more threads per point mean fuller store sectors but more threads. ``train/bench_kernels.py --only
-cloud`` times every choice on the card (H100, session 8: 2 fastest of 1/2/3/6 before the per-env
-transforms were composed once per env)."""
+choice; only the speed differs (neighbouring threads write neighbouring channels of a point).
+``train/bench_kernels.py --only cloud`` times every choice on the card. H200, 16368 envs x 2112
+points (0.96 GB written and read): 1 thread 0.74 ms, 2: 0.96, 3: 1.51, 6: 3.37; the kernel before
+the per-env transforms were composed once per env took 1.23 ms (two threads per point)."""
 
 
 @wp.kernel

@@ -158,7 +158,8 @@ def main(argv=None):
     if rounds < 1:
         raise SystemExit(f"--rounds must be >= 1, got {rounds}")
     t_phys_r, t_env_r, t_eager_r = [], [], []
-    for _ in range(rounds):
+    print(f"[bench_env] built {E} envs in {t_build:.1f} s", flush=True)
+    for r in range(rounds):
         t_phys_r.append(timed(run_physics, args.steps))
         env.cfg.step_graph = True
         t_env_r.append(timed(run_env, args.steps))  # on CUDA: the whole step as one verified CUDA graph
@@ -166,6 +167,10 @@ def main(argv=None):
             env.cfg.step_graph = False  # the same step, launched stage by stage (op by op where not compiled)
             t_eager_r.append(timed(run_env, args.steps))
             env.cfg.step_graph = True
+        # progress (a run cut short by a time limit still says what it measured)
+        print(f"[bench_env] round {r}: ms/step physics {1e3 * t_phys_r[-1] / args.steps:.3f}, env graph "
+              f"{1e3 * t_env_r[-1] / args.steps:.3f}" + (f", env eager {1e3 * t_eager_r[-1] / args.steps:.3f}"
+                                                         if t_eager_r else ""), flush=True)
     t_phys, t_env = statistics.median(t_phys_r), statistics.median(t_env_r)
     t_eager = statistics.median(t_eager_r) if t_eager_r else None
     graph_active = env._step_graph is not None and bool(env.cfg.step_graph)
@@ -181,6 +186,7 @@ def main(argv=None):
         for name in env.STAGES:
             env.set_compile_stages(tuple(x for x in env.STAGES if x != name))
             leave_one_out[name] = timed(run_env, args.steps) / t_phys
+            print(f"[bench_env] {name} not compiled: ratio {leave_one_out[name]:.3f}", flush=True)
         env.set_compile_stages(True)
     if cuda and graph_active and env.cfg.step_graph_buffers == 2:  # A/B: one graph (the cloud copied per step)
         env.cfg.step_graph_buffers = 1

@@ -73,7 +73,7 @@ case "$stage" in
     tpp=$(python -c "import json,sys; r=[x for x in json.load(open(sys.argv[1]))['results'] if x['case'].startswith('policy_cloud_tpp')]; print(min(r, key=lambda x: x['kernel_ms'] or x['ms'])['case'][-1])" "$out/bench_cloud.json" 2>/dev/null || echo 3)
     echo "cloud threads per point: $tpp" > "$out/cloud_tpp.txt"
     for n in 4096 1024 16384; do
-      timeout $([ $n = 4096 ] && echo 300 || echo 150) python train/bench_env.py --task pull_drawer --num-envs $n \
+      timeout $([ $n = 4096 ] && echo 420 || echo 150) python train/bench_env.py --task pull_drawer --num-envs $n \
         --steps 100 --rounds 3 --cloud-threads $tpp $([ $n = 4096 ] && echo --kernels --stage-ab) --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 \
         || echo "bench_env $n failed: $?" >> "$out/failures.txt"
     done
