@@ -260,7 +260,7 @@ class AffordEnv(VecEnv):
 
         # 3. detect non-finite or exploded physics and capacity overflow, on device (broken envs
         #    are made finite here and reset below).
-        bad_physics, overflow, broken = self._stage("check_physics")()
+        bad_physics, overflow, broken, solver_limit = self._stage("check_physics")()
 
         # 4. robot-part contacts in the part frame (-> the learning code's contact buffer).
         self.contacts_part = self._extract_contacts(broken)
@@ -271,7 +271,9 @@ class AffordEnv(VecEnv):
 
         # 5. task reward and success, 6. episode bookkeeping and resets of finished or broken envs.
         extra = self.extra_reward(self) if self.extra_reward is not None else None
-        rewards, dones, success_any, log = self._stage("reward_and_reset")(bad_physics, overflow, broken, extra)
+        rewards, dones, success_any, finished_success = self._stage("reward_and_reset")(bad_physics, overflow, broken,
+                                                                                        extra)
+        log = self._count_steps(bad_physics, overflow, solver_limit, dones, finished_success)
         self._reset_physics()  # the reset worlds' solver warm start and body poses (Newton)
         self.extras = {
             "time_outs": dones,  # time-out or broken: the value of the last state bootstraps
@@ -311,20 +313,22 @@ class AffordEnv(VecEnv):
         return [k for k, v in self._stages.items() if isinstance(v, _CompiledStage) and v.compiled is not None]
 
     def _check_physics(self):
-        """(bad_physics, overflow, broken) bool [E]; broken envs' state is made finite in place."""
+        """(bad_physics, overflow, broken, solver_limit) bool [E]; broken envs' state is made finite
+        in place. (Per-env only: the counters over envs are summed in ``_count_steps``.)"""
         bad_physics = ~(torch.isfinite(self._q).all(1) & torch.isfinite(self._qd).all(1)) | (
             self._qd.abs().amax(1) > self.cfg.max_joint_speed
         )
         overflow_bits = self._or_bits(self._overflows)  # int32 [E], OR over the substeps
         overflow = (overflow_bits & self._capacity_bits) != 0  # capacity exceeded: contacts/constraints lost
-        self.num_solver_limit_steps += ((overflow_bits & self._iteration_bits) != 0).sum()
+        solver_limit = (overflow_bits & self._iteration_bits) != 0
         broken = bad_physics | overflow
         self._sanitize(broken)
-        return bad_physics, overflow, broken
+        return bad_physics, overflow, broken, solver_limit
 
     def _reward_and_reset(self, bad_physics, overflow, broken, extra):
-        """Reward [E], dones bool [E], success of the finished episodes bool [E] and the log dict;
-        resets the torch-side state of the done envs (``_reset_state``)."""
+        """Reward [E], dones bool [E], success_any bool [E] (before the resets) and the success of
+        the episodes that finished this step bool [E]; resets the torch-side state of the done envs
+        (``_reset_state``)."""
         view = self._task_view()
         rewards = self.task.reward(view)
         if extra is not None:
@@ -337,18 +341,29 @@ class AffordEnv(VecEnv):
         time_out = self.episode_length_buf >= self.max_episode_length
         dones = time_out | broken
         success_any = self.success_any.clone()
+        finished_success = success_any & dones
+        self._reset_state(dones)
+        return rewards, dones, success_any, finished_success
+
+    def _count_steps(self, bad_physics, overflow, solver_limit, dones, finished_success) -> dict:
+        """The counters summed over envs, and the log dict. Plain torch, outside the compiled
+        stages, which keeps those per-env elementwise work: one Triton reduction in the compiled
+        reward stage took 481 us per step at 4092 envs (H100, session 8), where ATen's sums take
+        microseconds."""
+        self.num_solver_limit_steps += solver_limit.sum()
+        # Success of the episodes finished since reset_log_window() (the runner calls it per
+        # iteration); a per-step ratio would be diluted by the steps where no episode ends.
+        self._succ_window += finished_success.sum()
+        self._done_window += dones.sum()
         log = {
-            # Success of the episodes finished since reset_log_window() (the runner calls it per
-            # iteration); a per-step ratio would be diluted by the steps where no episode ends.
-            "success_rate": self._log_success(dones),
+            "success_rate": self._succ_window / self._done_window.clamp(min=1.0),
             "nonfinite_resets": self.num_nonfinite_resets.float(),
             "overflow_resets": self.num_overflow_resets.float(),
             "solver_limit_steps": self.num_solver_limit_steps.float(),
         }
         self.num_nonfinite_resets += bad_physics.sum()
         self.num_overflow_resets += overflow.sum()
-        self._reset_state(dones)
-        return rewards, dones, success_any, log
+        return log
 
     def _apply_actions(self, actions: torch.Tensor):
         """Actions [E, A] in [-1, 1] -> accumulated PD joint targets (clamped to the joint limits)
@@ -523,11 +538,6 @@ class AffordEnv(VecEnv):
         for a in arrays[1:]:
             out |= a
         return out
-
-    def _log_success(self, dones: torch.Tensor) -> torch.Tensor:
-        self._succ_window += (self.success_any & dones).float().sum()
-        self._done_window += dones.float().sum()
-        return self._succ_window / self._done_window.clamp(min=1.0)
 
     def reset_log_window(self):
         self._succ_window.zero_()
