@@ -3,7 +3,7 @@
 #   bash train/gpu_evidence.sh bench   OUT_DIR            # env vs physics at 1k/4k/16k envs, with the affordance loop, ray cast at 4k, cloud kernel
 #   bash train/gpu_evidence.sh bench2  OUT_DIR            # policy encoder, Contact Predictor update (fp32 vs bf16), kernels, env at 1k envs
 #   bash train/gpu_evidence.sh ab      OUT_DIR            # session-7 A/Bs: env compiled stages, step-graph test, CP bf16, three-NN
-#   bash train/gpu_evidence.sh ratio   OUT_DIR            # env vs physics at 4k (+kernels), 1k, 16k in alternating rounds; cloud-kernel thread layouts
+#   bash train/gpu_evidence.sh ratio   OUT_DIR            # env vs physics at 4k (+kernels, stage A/B), 1k, 16k, 4k with the loop, in alternating rounds; cloud layouts
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
 #   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags)
@@ -77,6 +77,9 @@ case "$stage" in
         --steps 100 --rounds 3 --cloud-threads $tpp $([ $n = 4096 ] && echo --kernels --stage-ab) --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 \
         || echo "bench_env $n failed: $?" >> "$out/failures.txt"
     done
+    # graph vs eager with the training's affordance loop attached (contact buffer, MPO hooks)
+    timeout 200 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 100 --rounds 3 --loop ours \
+      --cloud-threads $tpp --out "$out/bench_env.jsonl" > "$out/bench_loop.log" 2>&1 || echo "loop failed: $?" >> "$out/failures.txt"
     ;;
   memory)
     timeout 200 python train/bench_env.py --task open_door --distinct 1024 --num-envs 4096 --steps 20 \
