@@ -11,7 +11,9 @@ Measures, in one process and one scene:
   with its torch stages compiled (``compiled_stages``); ``uncompiled_ratio`` is the same graph with
   the torch stages op by op (the A/B of ``EnvCfg.compile_stages``), and ``eager_ratio`` the step
   without the graph; physics, graph and eager steps are timed in ``--rounds`` alternating rounds
-  (3 on CUDA) and the ratios are of the medians (``round_ms_per_step`` lists every round),
+  (3 on CUDA) and the ratios are of the medians (``round_ms_per_step`` lists every round);
+  ``physics_torch_graph_sps`` is the bare physics captured the way the whole-step graph captures
+  it (torch graph + external Warp capture), to tell whether that route slows the physics,
 - scene build time (Newton model + SolverMuJoCo, and the whole make_env),
 - GPU memory in use on the device after the build (``torch.cuda.mem_get_info``: includes Warp's pool),
 - a per-stage profile of the eager env step (CUDA events: actions, physics, checks+contacts, hooks,
@@ -57,6 +59,48 @@ def kernel_table(fn, steps: int, cuda: bool, rows: int = 25) -> tuple[str, float
     print(table, flush=True)
     total = sum(getattr(e, "self_device_time_total", 0.0) for e in avg) / 1e3 / steps if cuda else None
     return table, total
+
+
+def torch_graph_physics(env, E: int):
+    """The bare physics step (actions stage + substeps) captured the way the env's whole-step graph
+    captures it: torch drives the CUDA graph, Warp / Newton launch into it through an external Warp
+    capture. Returns ``run(steps)``; timing it against the Warp-captured physics graph tells whether
+    that route itself makes the physics slower (CUDA only)."""
+    import torch
+    import warp as wp
+
+    from warp_afford.kernels import _util as U
+
+    dev = env.device
+    with torch.inference_mode(False):
+        a_static = torch.zeros((E, env.num_actions), dtype=torch.float32, device=dev)
+    snap = env._snapshot()
+    stream = torch.cuda.Stream(device=dev)
+    stream.wait_stream(torch.cuda.current_stream(dev))
+    graph = torch.cuda.CUDAGraph()
+    env._capturing = True
+    try:
+        with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
+            wps = U.wp_stream(dev)
+            wp.capture_begin(stream=wps, external=True)
+            try:
+                with wp.ScopedStream(wps, sync_enter=False, sync_exit=False):
+                    env._stage("apply_actions")(a_static)
+                    env._substeps()
+            finally:
+                wp_graph = wp.capture_end(stream=wps)
+    finally:
+        env._capturing = False
+    env._restore(snap)
+    gen = torch.Generator(device=dev).manual_seed(1)
+
+    def run(steps):
+        for _ in range(steps):
+            a_static.copy_(torch.rand(E, env.num_actions, generator=gen, device=dev) * 2 - 1)
+            graph.replay()
+        run.keep = (graph, wp_graph)  # the Warp record owns the memory the graph replays
+
+    return run
 
 
 def main(argv=None):
@@ -180,6 +224,14 @@ def main(argv=None):
         env.set_compile_stages(False)
         t_plain = timed(run_env, args.steps)
         env.set_compile_stages(True)
+    t_phys_tg = phys_tg_error = None
+    if cuda:  # physics through the env graph's capture route (torch graph + external Warp capture)
+        try:
+            t_phys_tg = timed(torch_graph_physics(env, E), args.steps)
+            print(f"[bench_env] physics in a torch-driven graph: {1e3 * t_phys_tg / args.steps:.3f} ms/step", flush=True)
+        except Exception as exc:  # a diagnostic: say why and go on
+            phys_tg_error = repr(exc)[:300]
+            print(f"[bench_env] torch-graph physics failed: {phys_tg_error}", flush=True)
     leave_one_out = None
     if cuda and compiled and args.stage_ab:
         leave_one_out = {}
@@ -217,6 +269,8 @@ def main(argv=None):
         compiled_stages=compiled,
         uncompiled_env_sps=None if t_plain is None else E * args.steps / t_plain,
         uncompiled_ratio=None if t_plain is None else t_plain / t_phys,
+        physics_torch_graph_sps=None if t_phys_tg is None else E * args.steps / t_phys_tg,
+        physics_torch_graph_error=phys_tg_error,
         leave_one_out_ratio=leave_one_out,
         single_buffer_env_sps=None if t_single is None else E * args.steps / t_single,
         eager_env_sps=None if t_eager is None else E * args.steps / t_eager,
