@@ -1,0 +1,45 @@
+"""The GPU benchmark scripts run end to end on the CPU at tiny sizes (their figures mean nothing
+here; what is checked is that they run, write what the docs say, and that the kernel variants
+they time agree with each other)."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+
+
+def _run(script, *args, timeout=600):
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "train", script), *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return proc
+
+
+def test_bench_env_runs_and_reports_rounds(tmp_path):
+    out = tmp_path / "env.jsonl"
+    proc = _run("bench_env.py", "--num-envs", "4", "--objects", "2", "--steps", "2", "--rounds", "2",
+                "--cloud-threads", "3", "--out", str(out))
+    assert "[bench_env] round 1:" in proc.stdout  # progress lines, one per round
+    (row,) = [json.loads(line) for line in out.read_text().splitlines()]
+    assert row["num_envs"] == 4 and row["rounds"] == 2 and row["cloud_threads_per_point"] == 3
+    assert len(row["round_ms_per_step"]["physics"]) == len(row["round_ms_per_step"]["env"]) == 2
+    assert row["round_ms_per_step"]["eager"] == []  # eager vs graph is a CUDA A/B
+    assert math.isfinite(row["ratio"]) and row["ratio"] > 0
+    # CUDA-only diagnostics are absent on the CPU, not made up
+    assert row["physics_torch_graph_sps"] is None and row["leave_one_out_ratio"] is None
+    assert row["nonfinite_resets"] == 0
+
+
+def test_bench_kernels_cloud_layouts_agree(tmp_path):
+    out = tmp_path / "kernels.json"
+    _run("bench_kernels.py", "--small", "--only", "cloud,three_nn", "--out", str(out))
+    rows = json.loads(out.read_text())["results"]
+    cloud = {r["case"]: r for r in rows if r["case"].startswith("policy_cloud_tpp")}
+    assert sorted(cloud) == [f"policy_cloud_tpp{t}" for t in (1, 2, 3, 6)]
+    assert all(r["max_abs_err"] <= 1e-6 for r in cloud.values())  # every layout equals the composite
+    assert sum(r["default"] for r in cloud.values()) == 1
+    (nn,) = [r for r in rows if r["case"] == "three_nn"]
+    assert nn["same_neighbour_sets"] == 1.0 and nn["d2_max_abs_diff"] < 1e-5
