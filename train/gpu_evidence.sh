@@ -65,21 +65,25 @@ case "$stage" in
   ratio)
     # The env-step ratio at the three sizes of the goal, each from 3 alternating rounds of physics /
     # graph / eager steps (medians), with the A/Bs of compiled stages and one vs two graph buffers;
-    # first the cloud kernel's thread layouts (POLICY_CLOUD_THREADS_PER_POINT picks one).
+    # first the cloud kernel's thread layouts (the fastest drives the env runs). To split it over two
+    # calls, use a folder that outlives a call (/tmp/ratio on the warm machine, not $OUT): SIZES=4096
+    # LOOP=0, then SIZES="1024 16384"; the layouts are timed once per folder. Then tar it into $OUT.
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
-    timeout 90 python train/bench_kernels.py --only cloud --out "$out/bench_cloud.json" > "$out/bench_cloud.log" 2>&1 \
-      || echo "cloud failed: $?" >> "$out/failures.txt"
-    # the fastest layout at 16k envs drives the env benchmarks (same values, only the speed differs)
-    tpp=$(python -c "import json,sys; r=[x for x in json.load(open(sys.argv[1]))['results'] if x['case'].startswith('policy_cloud_tpp')]; print(min(r, key=lambda x: x['kernel_ms'] or x['ms'])['case'][-1])" "$out/bench_cloud.json" 2>/dev/null || echo 3)
+    if [ ! -s "$out/bench_cloud.json" ]; then
+      timeout 90 python train/bench_kernels.py --only cloud --out "$out/bench_cloud.json" > "$out/bench_cloud.log" 2>&1 \
+        || echo "cloud failed: $?" >> "$out/failures.txt"
+    fi
+    tpp=$(python -c "import json,sys; r=[x for x in json.load(open(sys.argv[1]))['results'] if x['case'].startswith('policy_cloud_tpp')]; print(min(r, key=lambda x: x['kernel_ms'] or x['ms'])['case'][-1])" "$out/bench_cloud.json" 2>/dev/null || echo 1)
     echo "cloud threads per point: $tpp" > "$out/cloud_tpp.txt"
-    for n in 4096 1024 16384; do
+    for n in ${SIZES:-4096 1024 16384}; do
       timeout $([ $n = 4096 ] && echo 420 || echo 150) python train/bench_env.py --task pull_drawer --num-envs $n \
         --steps 100 --rounds 3 --cloud-threads $tpp $([ $n = 4096 ] && echo --kernels --stage-ab) --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 \
         || echo "bench_env $n failed: $?" >> "$out/failures.txt"
     done
-    # graph vs eager with the training's affordance loop attached (contact buffer, MPO hooks)
-    timeout 200 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 100 --rounds 3 --loop ours \
-      --cloud-threads $tpp --out "$out/bench_env.jsonl" > "$out/bench_loop.log" 2>&1 || echo "loop failed: $?" >> "$out/failures.txt"
+    if [ "${LOOP:-1}" = 1 ]; then  # graph vs eager with the training's affordance loop (contact buffer, MPO hooks)
+      timeout 200 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 100 --rounds 3 --loop ours \
+        --cloud-threads $tpp --out "$out/bench_env.jsonl" > "$out/bench_loop.log" 2>&1 || echo "loop failed: $?" >> "$out/failures.txt"
+    fi
     ;;
   memory)
     timeout 200 python train/bench_env.py --task open_door --distinct 1024 --num-envs 4096 --steps 20 \
