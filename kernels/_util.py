@@ -125,6 +125,16 @@ def wp_stream(device: torch.device):
     return s
 
 
+def launch_tiled(kernel, dim, inputs, device: torch.device, block_dim: int) -> None:
+    """``wp.launch_tiled`` on ``device`` (torch's current stream on CUDA). Warp runs tiles with one
+    thread per block on the CPU, so the kernel must size its work by ``wp.block_dim()``."""
+    if device.type == "cuda":
+        s = wp_stream(device)
+        wp.launch_tiled(kernel, dim=dim, inputs=inputs, device=s.device, stream=s, block_dim=block_dim)
+    else:
+        wp.launch_tiled(kernel, dim=dim, inputs=inputs, device="cpu", block_dim=1)
+
+
 def launch(kernel, dim, inputs, device: torch.device, block_dim: int | None = None) -> None:
     """Launch ``kernel`` on ``device`` (on torch's current stream when it is a CUDA device)."""
     if device.type == "cuda":

@@ -298,6 +298,40 @@ def _cloud_aff(affordance: wp.array2d(dtype=wp.float32), n_obj: int, e: int, i: 
     return 0.0
 
 
+_cloud_vec6 = wp.types.vector(6, wp.float32)
+POLICY_CLOUD_TILE = 128
+"""Points per block of the tiled cloud kernel (``threads_per_point="tile"``) on CUDA."""
+
+
+@wp.kernel(module="unique")  # its own module: a tile-codegen problem cannot break the other cloud kernels
+def _policy_cloud_tiled_kernel(
+    object_xyz: wp.array2d(dtype=wp.vec3),  # as _policy_cloud_kernel
+    object_flag: wp.array2d(dtype=wp.float32),
+    points: wp.array2d(dtype=wp.vec3),
+    point_part: wp.array2d(dtype=wp.int32),
+    object_ids: wp.array(dtype=wp.int32),
+    frames: wp.array2d(dtype=wp.transform),
+    finger_local: wp.array2d(dtype=wp.vec3),
+    affordance: wp.array2d(dtype=wp.float32),
+    n_obj: int,
+    out: wp.array3d(dtype=wp.float32),  # [E, N + 2F, 6]
+):
+    # Block (e, b), thread `lane`: point i = b * block_dim + lane of env e, all 6 channels; the
+    # block's [block_dim, 6] values go through a tile transpose so that the store of out[e, i0 :
+    # i0 + block_dim, :] is one contiguous, coalesced write (rows past the env's last point are
+    # left out by the tile store's bounds).
+    e, b, lane = wp.tid()
+    i = b * wp.block_dim() + lane
+    v = _cloud_vec6()
+    if i < out.shape[1]:
+        xyz = _cloud_xyz(object_xyz, points, point_part, object_ids, finger_local, frames, n_obj, e, i)
+        v = _cloud_vec6(xyz[0], xyz[1], xyz[2],
+                        _cloud_flag(object_flag, object_xyz, point_part, object_ids, n_obj, e, i),
+                        _cloud_aff(affordance, n_obj, e, i), wp.where(i < n_obj, 0.0, 1.0))
+    t = wp.tile_transpose(wp.tile(v))  # [block_dim, 6]
+    wp.tile_store(out[e], t, offset=(b * wp.block_dim(), 0))
+
+
 @wp.kernel
 def _policy_cloud_kernel(
     object_xyz: wp.array2d(dtype=wp.vec3),  # [E, N] object points already in the output frame, or None
@@ -387,15 +421,17 @@ def policy_cloud(
         frame_pose_world: optional [E, 7] output frame (default world; applied to canonical and
             finger points only: ``object_xyz`` is taken as given).
         out: optional contiguous float32 [E, N + 2F, 6] to write into.
-        threads_per_point: 1, 2, 3 or 6 (default :data:`POLICY_CLOUD_THREADS_PER_POINT`): the same
-            values, only the thread layout (speed) differs.
+        threads_per_point: 1, 2, 3 or 6 (default :data:`POLICY_CLOUD_THREADS_PER_POINT`), or
+            ``"tile"`` (one thread per point, each block's points stored as one coalesced tile of
+            :data:`POLICY_CLOUD_TILE` points): the same values, only the thread layout (speed) differs.
 
     Returns:
         float32 [E, N + 2F, 6].
     """
     tpp = POLICY_CLOUD_THREADS_PER_POINT if threads_per_point is None else threads_per_point
-    if tpp not in (1, 2, 3, 6):
-        raise ValueError(f"threads_per_point must be 1, 2, 3 or 6 (a divisor of the 6 channels), got {tpp!r}")
+    if tpp not in (1, 2, 3, 6, "tile"):
+        raise ValueError("threads_per_point must be 1, 2, 3 or 6 (a divisor of the 6 channels) or 'tile', "
+                         f"got {tpp!r}")
     loc, fpose, frame, frame_wp = _finger_args(finger_local, finger_pose_world, frame_pose_world)
     E, F = fpose.shape[0], loc.shape[1]
     if object_xyz is not None:
@@ -443,23 +479,14 @@ def policy_cloud(
              U.to_wp(frames, wp.transform)],
             dev,
         )
-        U.launch(
-            _policy_cloud_kernel,
-            (E, N + 2 * F, int(tpp)),
-            [
-                *obj_args,
-                None if pts is None else U.to_wp(pts, wp.vec3),
-                None if part is None else U.to_wp(part),
-                None if ids is None else U.to_wp(ids),
-                U.to_wp(frames, wp.transform),
-                U.to_wp(loc, wp.vec3),
-                None if aff is None else U.to_wp(aff),
-                int(N),
-                int(tpp),
-                U.to_wp(out),
-            ],
-            dev,
-        )
+        obj = [*obj_args, None if pts is None else U.to_wp(pts, wp.vec3), None if part is None else U.to_wp(part),
+               None if ids is None else U.to_wp(ids), U.to_wp(frames, wp.transform), U.to_wp(loc, wp.vec3),
+               None if aff is None else U.to_wp(aff), int(N)]
+        if tpp == "tile":
+            B = POLICY_CLOUD_TILE if dev.type == "cuda" else 1  # Warp's CPU tiles have one thread
+            U.launch_tiled(_policy_cloud_tiled_kernel, (E, -(-(N + 2 * F) // B)), [*obj, U.to_wp(out)], dev, B)
+        else:
+            U.launch(_policy_cloud_kernel, (E, N + 2 * F, int(tpp)), [*obj, int(tpp), U.to_wp(out)], dev)
     return out
 
 

@@ -133,7 +133,7 @@ def policy_cloud_numpy(loc2, fposes, frame, aff, pts=None, part=None, ids=None, 
     return out
 
 
-@pytest.mark.parametrize("tpp", [1, 2, 3, 6])
+@pytest.mark.parametrize("tpp", [1, 2, 3, 6, "tile"])
 def test_policy_cloud_presampled_against_numpy(tpp):
     rng = np.random.default_rng(3)
     K, N, E, F, P = 3, 40, 5, 4, 2
@@ -172,7 +172,7 @@ def test_policy_cloud_presampled_against_numpy(tpp):
                      part_poses_world=T(poses), threads_per_point=4)
 
 
-@pytest.mark.parametrize("tpp", [1, 6])
+@pytest.mark.parametrize("tpp", [1, 6, "tile"])
 def test_policy_cloud_given_xyz_one_point_and_empty(tpp):
     rng = np.random.default_rng(4)
     E, F = 2, 3

@@ -118,8 +118,9 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=None,
                    help="timing rounds of physics / graph env / eager env, alternating; the medians give the ratios "
                         "(default 3 on CUDA, 1 on the CPU): one short run is at the mercy of clocks and order")
-    p.add_argument("--cloud-threads", type=int, default=None, choices=(1, 2, 3, 6),
-                   help="threads per point of the cloud kernel (default kernels.pointcloud.POLICY_CLOUD_THREADS_PER_POINT)")
+    p.add_argument("--cloud-threads", default=None, choices=("1", "2", "3", "6", "tile"),
+                   help="threads per point of the cloud kernel, or 'tile' (default "
+                        "kernels.pointcloud.POLICY_CLOUD_THREADS_PER_POINT)")
     p.add_argument("--stage-ab", action="store_true",
                    help="CUDA: also time the graph step with each compiled torch stage left out in turn "
                         "(leave_one_out_ratio: which stage's compiled kernels help or hurt)")
@@ -136,7 +137,8 @@ def main(argv=None):
     from warp_afford.tasks import get_task
 
     if args.cloud_threads is not None:
-        pointcloud.POLICY_CLOUD_THREADS_PER_POINT = args.cloud_threads
+        ct = args.cloud_threads
+        pointcloud.POLICY_CLOUD_THREADS_PER_POINT = ct if ct == "tile" else int(ct)
 
     device = resolve_device(args.device)
     cuda = device.startswith("cuda")

@@ -73,7 +73,8 @@ case "$stage" in
       timeout 90 python train/bench_kernels.py --only cloud --out "$out/bench_cloud.json" > "$out/bench_cloud.log" 2>&1 \
         || echo "cloud failed: $?" >> "$out/failures.txt"
     fi
-    tpp=$(python -c "import json,sys; r=[x for x in json.load(open(sys.argv[1]))['results'] if x['case'].startswith('policy_cloud_tpp')]; print(min(r, key=lambda x: x['kernel_ms'] or x['ms'])['case'][-1])" "$out/bench_cloud.json" 2>/dev/null || echo 1)
+    # (only a layout whose values equal the composite's may be picked)
+    tpp=$(python -c "import json,sys; r=[x for x in json.load(open(sys.argv[1]))['results'] if x['case'].startswith('policy_cloud_tpp') and x['max_abs_err'] <= 1e-5]; print(min(r, key=lambda x: x['kernel_ms'] or x['ms'])['case'].removeprefix('policy_cloud_tpp'))" "$out/bench_cloud.json" 2>/dev/null || echo 1)
     echo "cloud threads per point: $tpp" > "$out/cloud_tpp.txt"
     for n in ${SIZES:-4096 1024 16384}; do
       timeout $([ $n = 4096 ] && echo 420 || echo 150) python train/bench_env.py --task pull_drawer --num-envs $n \
