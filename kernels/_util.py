@@ -127,12 +127,13 @@ def wp_stream(device: torch.device):
 
 def launch_tiled(kernel, dim, inputs, device: torch.device, block_dim: int) -> None:
     """``wp.launch_tiled`` on ``device`` (torch's current stream on CUDA). Warp runs tiles with one
-    thread per block on the CPU, so the kernel must size its work by ``wp.block_dim()``."""
+    thread per block on the CPU (unless ``wp.config.enable_cpu_blocks``), so the kernel must size
+    its work by ``wp.block_dim()`` and the caller pass the block it sized the grid for."""
     if device.type == "cuda":
         s = wp_stream(device)
         wp.launch_tiled(kernel, dim=dim, inputs=inputs, device=s.device, stream=s, block_dim=block_dim)
     else:
-        wp.launch_tiled(kernel, dim=dim, inputs=inputs, device="cpu", block_dim=1)
+        wp.launch_tiled(kernel, dim=dim, inputs=inputs, device="cpu", block_dim=block_dim)
 
 
 def launch(kernel, dim, inputs, device: torch.device, block_dim: int | None = None) -> None:

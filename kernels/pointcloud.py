@@ -483,7 +483,8 @@ def policy_cloud(
                None if ids is None else U.to_wp(ids), U.to_wp(frames, wp.transform), U.to_wp(loc, wp.vec3),
                None if aff is None else U.to_wp(aff), int(N)]
         if tpp == "tile":
-            B = POLICY_CLOUD_TILE if dev.type == "cuda" else 1  # Warp's CPU tiles have one thread
+            # Warp's CPU tiles have one thread unless wp.config.enable_cpu_blocks (Warp >= 1.20) is on
+            B = POLICY_CLOUD_TILE if dev.type == "cuda" or getattr(wp.config, "enable_cpu_blocks", False) else 1
             U.launch_tiled(_policy_cloud_tiled_kernel, (E, -(-(N + 2 * F) // B)), [*obj, U.to_wp(out)], dev, B)
         else:
             U.launch(_policy_cloud_kernel, (E, N + 2 * F, int(tpp)), [*obj, int(tpp), U.to_wp(out)], dev)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+import warp as wp
 
 from warp_afford.assets.spec import quat_to_matrix  # float64 NumPy pose algebra
 from warp_afford.kernels import (
@@ -170,6 +171,32 @@ def test_policy_cloud_presampled_against_numpy(tpp):
     with pytest.raises(ValueError, match="threads_per_point must be 1, 2, 3 or 6.*got 4"):
         policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
                      part_poses_world=T(poses), threads_per_point=4)
+
+
+@pytest.mark.skipif(not hasattr(wp.config, "enable_cpu_blocks"), reason="CPU tile blocks need Warp >= 1.20")
+def test_policy_cloud_tile_layout_with_real_blocks():
+    """The tiled layout with 128-thread blocks as on a GPU (Warp's CPU blocks): 308 points per env
+    make two full blocks and a partial one, whose rows past the env's end must not spill into the
+    next env."""
+    rng = np.random.default_rng(5)
+    K, N, E, F, P = 3, 300, 5, 4, 2
+    pts = rng.normal(size=(K, N, 3)).astype(np.float32)
+    part = rng.integers(0, 2, (K, N)).astype(np.int32)
+    ids = np.array([2, 0, 1, 2, 0], np.int32)
+    poses = random_poses(rng, E * P).reshape(E, P, 7)
+    loc2 = rng.normal(size=(2, F, 3)).astype(np.float32) * 0.01
+    fposes = random_poses(rng, 2 * E).reshape(E, 2, 7)
+    frame = random_poses(rng, E)
+    aff = rng.random((E, N)).astype(np.float32)
+    wp.config.enable_cpu_blocks = True
+    try:
+        got = policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
+                           part_poses_world=T(poses), affordance=T(aff), frame_pose_world=T(frame),
+                           threads_per_point="tile").numpy()
+    finally:
+        wp.config.enable_cpu_blocks = False
+    want = policy_cloud_numpy(loc2, fposes, frame, aff, pts=pts, part=part, ids=ids, poses=poses)
+    np.testing.assert_allclose(got, want, atol=1e-5)
 
 
 @pytest.mark.parametrize("tpp", [1, 6, "tile"])
