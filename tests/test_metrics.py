@@ -131,3 +131,41 @@ def test_markdown_and_csv_tables(tmp_path):
     assert md_obj.splitlines()[2] == "| A | train | 4 | 50.0 |"
     csv_obj = write_csv_table(str(tmp_path / "o.csv"), per_object)
     assert csv_obj.splitlines()[:2] == ["object,split,episodes,successes,rate", "A,train,4,2,0.5"]
+
+
+def test_permutation_p_value_exact():
+    """Exact two-sided permutation test: 4 vs 4 fully separated seeds -> 2 of C(8, 4) = 70
+    relabellings are as extreme; 3 vs 3 cannot go below 2/20; equal groups -> 1; empty -> nan."""
+    from warp_afford.metrics import permutation_p_value
+
+    assert permutation_p_value([0.5, 0.6, 0.7, 0.8], [0.0, 0.1, 0.2, 0.3]) == pytest.approx(2 / 70)
+    assert permutation_p_value([0.5, 0.6, 0.7], [0.0, 0.1, 0.2]) == pytest.approx(0.1)
+    assert permutation_p_value([0.2, 0.2], [0.2, 0.2]) == 1.0
+    assert math.isnan(permutation_p_value([], [0.1]))
+    # a hand count: a = [1, 0], b = [0, 0]: |diff| 0.5 observed; each of the C(4, 2) = 6 splits puts
+    # the 1 in one group of two, so every split has |diff| 0.5 -> p = 1
+    assert permutation_p_value([1.0, 0.0], [0.0, 0.0]) == 1.0
+    # the random branch agrees with the exact one on a case both can do
+    a, b = [0.9, 0.7, 0.8, 0.95, 0.6], [0.1, 0.3, 0.2, 0.65, 0.0]
+    exact = permutation_p_value(a, b)
+    sampled = permutation_p_value(a, b, max_exact=1, samples=20000, seed=3)
+    assert exact == pytest.approx(4 / 252) and sampled == pytest.approx(exact, abs=0.01)
+
+
+def test_compare_methods_against_the_baseline(tmp_path):
+    from warp_afford.metrics import compare_methods, write_csv_table
+
+    results = {
+        "pull_drawer": {
+            "ours": [{"train_asr": 0.5, "test_asr": 0.4}, {"train_asr": 0.6, "test_asr": 0.5}, {"train_asr": 0.7}],
+            "rl": [{"train_asr": 0.0, "test_asr": 0.1}, {"train_asr": 0.1, "test_asr": 0.0}, {"train_asr": 0.2}],
+        },
+        "open_door": {"ours": [{"train_asr": 0.3}]},  # no baseline: no rows
+    }
+    rows = compare_methods(results, baseline="rl", metrics=("train_asr", "test_asr"))
+    assert [(r["task"], r["method"], r["metric"], r["seeds"]) for r in rows] == [
+        ("pull_drawer", "ours", "train_asr", "3 vs 3"), ("pull_drawer", "ours", "test_asr", "2 vs 2")]
+    assert rows[0]["difference"] == pytest.approx(0.5) and rows[0]["p_value"] == pytest.approx(0.1)
+    assert rows[1]["difference"] == pytest.approx(0.4) and rows[1]["p_value"] == pytest.approx(2 / 6)
+    text = write_csv_table(str(tmp_path / "c.csv"), rows)
+    assert text.splitlines()[0] == "task,method,baseline,metric,seeds,difference,p_value"

@@ -337,3 +337,29 @@ def test_curves_joins_resumed_event_files(tmp_path, capsys):
     assert "0.050 0.250 0.400" in capsys.readouterr().out
     with pytest.raises(FileNotFoundError, match="no TensorBoard event files"):
         curves.read_run(str(tmp_path / "nope"), ("Episode/success_rate",))
+
+
+def test_eval_writes_the_comparison_with_the_baseline(tmp_path, monkeypatch):
+    """eval.py with seeds of two variants: comparison.md / .csv hold each method against --baseline
+    (the per-checkpoint evaluation is replaced by hand-made tables; the metrics are tested in
+    test_metrics.py)."""
+    import eval as eval_cmd
+
+    from warp_afford.metrics import ObjectSuccess
+
+    wins = {"ours_s0": 8, "ours_s1": 7, "ours_s2": 6, "rl_s0": 1, "rl_s1": 0, "rl_s2": 2}
+
+    def fake(path, split, *a, **k):
+        rows = [ObjectSuccess(i, split, 8, wins[path] if i == 0 else 0) for i in range(2)]
+        return rows, {"task": "pull_drawer", "variant": path.split("_")[0], "eval_cloud_mode": "presampled"}
+
+    monkeypatch.setattr(eval_cmd, "evaluate_checkpoint", fake)
+    eval_cmd.main(["--checkpoint", *wins, "--out", str(tmp_path)])
+    md = (tmp_path / "comparison.md").read_text()
+    assert "Against rl" in md and "| pull_drawer | ours | rl | train_asr | 3 vs 3 |" in md
+    csv = (tmp_path / "comparison.csv").read_text().splitlines()
+    row = dict(zip(csv[0].split(","), csv[1].split(",")))
+    assert row["metric"] == "train_asr" and float(row["p_value"]) == pytest.approx(0.1)
+    assert float(row["difference"]) == pytest.approx((21 - 3) / 3 / 8 / 2)  # seed means of ASR over 2 objects
+    eval_cmd.main(["--checkpoint", "ours_s0", "ours_s1", "--out", str(tmp_path / "one")])
+    assert not (tmp_path / "one" / "comparison.md").exists()  # no baseline among the checkpoints

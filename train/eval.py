@@ -6,7 +6,9 @@ For each checkpoint and split, every object gets ``--replicas`` envs that run ``
 episodes each with the deterministic policy (the mean action); an episode succeeds if the task's
 criterion held at any step. ASR = mean success over objects; MP = share of objects with success
 >= 50 % (the paper's definitions). Checkpoints of the same task and variant (e.g. several seeds)
-are aggregated to mean +- std. Writes ``results.md``, ``results.csv`` and ``per_object.csv`` to
+are aggregated to mean +- std. Writes ``results.md``, ``results.csv`` and ``per_object.csv`` (and,
+with checkpoints of ``--baseline`` among them, ``comparison.md`` / ``.csv``: each other method's
+difference of seed means and its permutation p-value) to
 ``--out``. The Contact Predictor of the checkpoint predicts the maps of the evaluated objects
 (test objects were never in its contact buffers).
 
@@ -98,10 +100,14 @@ def main(argv=None):
     p.add_argument("--splits", nargs="+", default=["train", "test"])
     p.add_argument("--cloud-mode", default="raycast", choices=["raycast", "presampled", "train"],
                    help="point clouds during evaluation (default raycast: true occlusion every step)")
+    p.add_argument("--baseline", default="rl",
+                   help="method the others are compared with (difference of seed means, permutation p-value): "
+                        "comparison.md / .csv when its checkpoints are among the given ones")
     p.add_argument("--out", default="runs/eval")
     args = p.parse_args(argv)
 
-    from warp_afford.metrics import object_rows, seed_metrics, summary_rows, write_csv_table, write_markdown_table
+    from warp_afford.metrics import (compare_methods, object_rows, seed_metrics, summary_rows, write_csv_table,
+                                     write_markdown_table)
 
     results: dict = {}
     per_object = []
@@ -124,6 +130,14 @@ def main(argv=None):
     write_csv_table(os.path.join(args.out, "results.csv"), rows)
     write_csv_table(os.path.join(args.out, "per_object.csv"), per_object)
     print(md)
+    comps = compare_methods(results, baseline=args.baseline, metrics=metrics)
+    if comps:
+        write_csv_table(os.path.join(args.out, "comparison.csv"), comps)
+        # percent points for the difference; the p-value as it is
+        cmp_md = write_markdown_table(os.path.join(args.out, "comparison.md"),
+                                      [dict(r, p_value=f"{r['p_value']:.3f}") for r in comps],
+                                      title=f"Against {args.baseline} (two-sided permutation test over seeds)")
+        print(cmp_md)
     return rows
 
 

@@ -4,6 +4,9 @@
   however many episodes it had).
 * MP (master percentage): share of objects whose success rate is >= 50 %.
 * Over seeds: mean and sample standard deviation (``ddof=1``; 0 for a single seed) of a per-seed metric.
+* Between methods: the difference of the seed means and a two-sided permutation p-value
+  (:func:`permutation_p_value`: exact over all relabellings of the seeds for the few seeds RL
+  papers have; 3 vs 3 seeds cannot go below p = 0.1).
 
 Rates are fractions in [0, 1]; tables print percentages by default.
 """
@@ -12,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import math
 from collections.abc import Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -24,10 +28,12 @@ __all__ = [
     "ObjectSuccess",
     "aggregate_seeds",
     "asr",
+    "compare_methods",
     "episode_success_table",
     "format_markdown_table",
     "mp",
     "object_rows",
+    "permutation_p_value",
     "rates_by_split",
     "seed_metrics",
     "summary_rows",
@@ -174,6 +180,61 @@ def summary_rows(
             for m in metrics:
                 row[m] = agg.get(m)
             rows.append(row)
+    return rows
+
+
+def permutation_p_value(a: Sequence[float], b: Sequence[float], *, max_exact: int = 200_000,
+                        samples: int = 20_000, seed: int = 0) -> float:
+    """Two-sided permutation p-value of ``mean(a) - mean(b)``: the share of the ways to relabel the
+    pooled values into groups of ``len(a)`` and ``len(b)`` whose absolute mean difference is at
+    least the observed one. Exact (every relabelling, the observed one included) when there are at
+    most ``max_exact`` of them, else ``samples`` random relabellings plus the observed one.
+    ``nan`` if either group is empty."""
+    x = np.asarray(a, dtype=np.float64)
+    y = np.asarray(b, dtype=np.float64)
+    if x.size == 0 or y.size == 0:
+        return float("nan")
+    pooled = np.concatenate([x, y])
+    n, k = pooled.size, x.size
+    total = pooled.sum()
+    observed = abs(x.mean() - y.mean())
+    tol = 1e-12 * max(1.0, float(np.abs(pooled).max()))
+
+    def diff(sum_a):
+        return abs(sum_a / k - (total - sum_a) / (n - k))
+
+    if math.comb(n, k) <= max_exact:
+        hits = sum(diff(pooled[list(idx)].sum()) >= observed - tol for idx in itertools.combinations(range(n), k))
+        return float(hits) / math.comb(n, k)
+    rng = np.random.default_rng(seed)
+    hits = 1 + sum(diff(pooled[rng.permutation(n)[:k]].sum()) >= observed - tol for _ in range(samples))
+    return float(hits) / (samples + 1)
+
+
+def compare_methods(
+    results: Mapping[str, Mapping[str, Sequence[Mapping[str, float]]]],
+    baseline: str = "rl",
+    metrics: Sequence[str] = ("train_asr", "test_asr", "train_mp", "test_mp"),
+) -> list[dict[str, Any]]:
+    """Every method against ``baseline`` per task and metric: rows ``{"task", "method",
+    "baseline", "metric", "seeds" ("n vs m"), "difference" (of the seed means, a fraction),
+    "p_value"}`` (:func:`permutation_p_value` over the per-seed values). Tasks without the
+    baseline give no rows."""
+    rows = []
+    for task, methods in results.items():
+        if baseline not in methods:
+            continue
+        for method, seeds in methods.items():
+            if method == baseline:
+                continue
+            for m in metrics:
+                a = [float(d[m]) for d in seeds if m in d]
+                b = [float(d[m]) for d in methods[baseline] if m in d]
+                if not a or not b:
+                    continue
+                rows.append({"task": task, "method": method, "baseline": baseline, "metric": m,
+                             "seeds": f"{len(a)} vs {len(b)}", "difference": float(np.mean(a) - np.mean(b)),
+                             "p_value": permutation_p_value(a, b)})
     return rows
 
 
