@@ -60,7 +60,10 @@ def finish(rows: list, out_path: str | None, **meta) -> dict:
 
 # (points per tile, channels per program, forward warps, backward warps). Session 6 on an H200 timed
 # (64,64,4,4) (64,64,8,8) (128,64,8,8) (64,128,8,8) (32,64,4,4): smaller point tiles were faster.
-CONFIGS = [(64, 64, 4, 4), (32, 64, 4, 4), (16, 64, 4, 4), (32, 128, 4, 4), (32, 64, 2, 2), (16, 64, 2, 2),
+# Sessions 7 and 8 dropped 2-warp backwards (register spills: 0.4-0.7 s). The backward keeps a
+# [channels x 256] float32 dW2 accumulator per program (128 registers a thread at 4 warps), so
+# 8-warp backwards with the 4-warp forward are in the sweep.
+CONFIGS = [(64, 64, 4, 4), (32, 64, 4, 4), (16, 64, 4, 4), (32, 128, 4, 4), (32, 64, 4, 8), (64, 64, 4, 8),
            (32, 32, 4, 4)]
 
 
