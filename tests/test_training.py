@@ -308,6 +308,13 @@ def test_runner_cfg_per_device(monkeypatch):
     cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-act"]), 4092, cpu=False)
     assert comp == "compile+fused-act" and cfg["actor"]["pointnet_cfg"]["fused_inference"]
     assert not cfg["actor"]["pointnet_cfg"]["fused"] and cfg["critic"]["pointnet_cfg"]["fused_inference"]
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-policy", "--fused-bwd-warps", "8"]), 4092, cpu=False)
+    assert cfg["actor"]["pointnet_cfg"]["fused_bwd_warps"] == 8
+    from warp_afford.models.pointnet import PointNetEncoder
+
+    with pytest.raises(ValueError, match="fused_bwd_warps must be 4 or 8, got 3"):
+        PointNetEncoder(6, fused_bwd_warps=3)
+    assert PointNetEncoder(6, fused=True, fused_bwd_warps=8).fused_bwd_warps == 8
     cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-policy", "--fused-backward", "gemm"]), 4092, cpu=False)
     assert comp == "fused-gemm-bwd" and cfg["actor"]["pointnet_cfg"]["fused_backward"] == "gemm"
     with pytest.raises(SystemExit, match="--fused-act needs a CUDA device"):

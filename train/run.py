@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fused-backward", choices=("fused", "gemm"), default="fused",
                    help="backward of --fused-policy: the Triton kernel, or dense cuBLAS GEMMs per chunk of clouds "
                         "(warp_afford.models.fused_pointnet.gemm_backward; train/bench_fused.py times both)")
+    p.add_argument("--fused-bwd-warps", type=int, choices=(4, 8), default=4,
+                   help="warps per program of --fused-policy's Triton backward (train/bench_fused.py sweeps both)")
     p.add_argument("--fused-act", action=argparse.BooleanOptionalAction, default=None,
                    help="the fused Triton kernels only where no gradient is recorded (acting, the returns' values), "
                         "the compiled / eager encoder in the PPO update (CUDA only; default on where Triton is "
@@ -147,6 +149,7 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg[part]["pointnet_cfg"]["fused"] = fused
         train_cfg[part]["pointnet_cfg"]["fused_inference"] = fused_act
         train_cfg[part]["pointnet_cfg"]["fused_backward"] = getattr(args, "fused_backward", "fused")
+        train_cfg[part]["pointnet_cfg"]["fused_bwd_warps"] = getattr(args, "fused_bwd_warps", 4)
     kernel = ("fused-gemm-bwd" if getattr(args, "fused_backward", "fused") == "gemm" else "fused") if fused else (
         "compile" if compile_policy else "eager")
     return train_cfg, precision, kernel + ("+fused-act" if fused_act else "")

@@ -80,6 +80,8 @@ class PointNetEncoder(nn.Module):
             :mod:`warp_afford.models.fused_pointnet` (no per-point activations in memory; needs ReLU,
             two per-point layers and CUDA). Where they cannot run (no Triton, CPU input, another
             layout) a warning says why once and ``compile`` / eager is used instead.
+        fused_bwd_warps: warps per program of the fused backward kernel (4 or 8; ``train/bench_fused.py``
+            times both).
         fused_backward: the fused path's backward, ``"fused"`` (Triton kernel) or ``"gemm"``
             (dense cuBLAS GEMMs per chunk of clouds: :func:`warp_afford.models.fused_pointnet.gemm_backward`).
         fused_inference: use the fused kernels only where no gradient is recorded (acting, values
@@ -112,11 +114,15 @@ class PointNetEncoder(nn.Module):
         fused: bool = False,
         fused_inference: bool = False,
         fused_backward: str = "fused",
+        fused_bwd_warps: int = 4,
     ) -> None:
         super().__init__()
         if fused_backward not in ("fused", "gemm"):
             raise ValueError(f"fused_backward must be 'fused' or 'gemm', got {fused_backward!r}")
         self.fused_backward = fused_backward
+        if fused_bwd_warps not in (4, 8):
+            raise ValueError(f"fused_bwd_warps must be 4 or 8, got {fused_bwd_warps!r}")
+        self.fused_bwd_warps = int(fused_bwd_warps)
         self.compile = bool(compile)
         self.fused = bool(fused)
         self.fused_inference = bool(fused_inference)
@@ -241,7 +247,8 @@ class PointNetEncoder(nn.Module):
         dot = torch.bfloat16 if (self.precision == "bf16" and points.is_cuda) else torch.float32
         block_n = fused_block_n(l1.out_features, l2.out_features, self.max_channels, widest=widest)
         return fused_point_mlp_pool(points.float(), l1.weight, l1.bias, l2.weight, l2.bias, self.max_channels,
-                                    dot_dtype=dot, block_n=block_n, backward=self.fused_backward)
+                                    dot_dtype=dot, block_n=block_n, backward=self.fused_backward,
+                                    num_warps=(4, self.fused_bwd_warps))
 
     def __getstate__(self):  # copies and pickles never carry the reused output
         state = self.__dict__.copy()
