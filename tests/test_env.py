@@ -315,6 +315,8 @@ def test_malformed_or_missing_urdf(tmp_path):
 def test_unknown_env_option():
     with pytest.raises(ValueError, match="Unknown env option 'scene__ncon'"):
         small_env("open_door", [0], scene__ncon=3)
+    with pytest.raises(ValueError, match="step_graph must be True, False or 'split', got 'whole'"):
+        small_env("open_door", [0], step_graph="whole")
 
 
 def test_raycast_clouds_see_inside_only_when_the_door_opens():
@@ -467,11 +469,12 @@ def test_double_buffered_outputs_keep_only_the_cloud(door_env):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="the step graph is CUDA only")
-def test_step_graph_outputs_stay_valid_through_the_next_step():  # pragma: no cover - needs a GPU
+@pytest.mark.parametrize("mode", [True, "split"])
+def test_step_graph_outputs_stay_valid_through_the_next_step(mode):  # pragma: no cover - needs a GPU
     from warp_afford import make_env
 
     objs = [shipped("drawer")[i] for i in (0, 1)]
-    env = make_env("pull_drawer", 4, device="cuda", objects=objs)
+    env = make_env("pull_drawer", 4, device="cuda", objects=objs, step_graph=mode)
     gen = torch.Generator(device="cuda").manual_seed(0)
     outs = []
     for _ in range(4):

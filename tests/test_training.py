@@ -153,8 +153,9 @@ def test_eval_maps_and_export_commands(tmp_path):
 
 
 def test_raycast_mode_scores_each_step_with_the_cp(tmp_path):
-    r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast")
+    r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast", "--step-graph", "split")
     assert r.loop.per_step_inference
+    assert r.env.cfg.step_graph == "split"  # --step-graph reaches the env (a CUDA-only choice; no effect here)
     obs = r.env.get_observations()
     n = r.env.clouds.num_object_points
     aff = obs["points"][:, :n, 4]

@@ -9,8 +9,9 @@ Measures, in one process and one scene:
 - ``ratio`` = physics_sps / env_sps (goal <= 1.2 for the task env; the cloud mode is reported); on
   CUDA the env step runs as one CUDA graph (``step_graph``: whether its verified capture is in use)
   with its torch stages compiled (``compiled_stages``); ``uncompiled_ratio`` is the same graph with
-  the torch stages op by op (the A/B of ``EnvCfg.compile_stages``), and ``eager_ratio`` the step
-  without the graph; physics, graph and eager steps are timed in ``--rounds`` alternating rounds
+  the torch stages op by op (the A/B of ``EnvCfg.compile_stages``), ``eager_ratio`` the step
+  without the graph, and ``split_graph_ratio`` the step with only its post-physics part as a graph
+  (``EnvCfg.step_graph="split"``); physics, graph and eager steps are timed in ``--rounds`` alternating rounds
   (3 on CUDA) and the ratios are of the medians (``round_ms_per_step`` lists every round);
   ``physics_torch_graph_sps`` is the bare physics captured the way the whole-step graph captures
   it (torch graph + external Warp capture), to tell whether that route slows the physics,
@@ -203,7 +204,7 @@ def main(argv=None):
     rounds = args.rounds or (3 if cuda else 1)
     if rounds < 1:
         raise SystemExit(f"--rounds must be >= 1, got {rounds}")
-    t_phys_r, t_env_r, t_eager_r = [], [], []
+    t_phys_r, t_env_r, t_eager_r, t_split_r = [], [], [], []
     print(f"[bench_env] built {E} envs in {t_build:.1f} s", flush=True)
     for r in range(rounds):
         t_phys_r.append(timed(run_physics, args.steps))
@@ -212,13 +213,17 @@ def main(argv=None):
         if cuda:
             env.cfg.step_graph = False  # the same step, launched stage by stage (op by op where not compiled)
             t_eager_r.append(timed(run_env, args.steps))
+            env.cfg.step_graph = "split"  # actions + physics graph launched, the rest one graph (recaptured)
+            t_split_r.append(timed(run_env, args.steps))
             env.cfg.step_graph = True
         # progress (a run cut short by a time limit still says what it measured)
         print(f"[bench_env] round {r}: ms/step physics {1e3 * t_phys_r[-1] / args.steps:.3f}, env graph "
-              f"{1e3 * t_env_r[-1] / args.steps:.3f}" + (f", env eager {1e3 * t_eager_r[-1] / args.steps:.3f}"
+              f"{1e3 * t_env_r[-1] / args.steps:.3f}" + (f", env eager {1e3 * t_eager_r[-1] / args.steps:.3f}, "
+                                                         f"env split graph {1e3 * t_split_r[-1] / args.steps:.3f}"
                                                          if t_eager_r else ""), flush=True)
     t_phys, t_env = statistics.median(t_phys_r), statistics.median(t_env_r)
     t_eager = statistics.median(t_eager_r) if t_eager_r else None
+    t_split = statistics.median(t_split_r) if t_split_r else None
     graph_active = env._step_graph is not None and bool(env.cfg.step_graph)
     compiled = env.compiled_stages
     t_plain = t_single = None
@@ -277,9 +282,11 @@ def main(argv=None):
         single_buffer_env_sps=None if t_single is None else E * args.steps / t_single,
         eager_env_sps=None if t_eager is None else E * args.steps / t_eager,
         eager_ratio=None if t_eager is None else t_eager / t_phys,
+        split_graph_env_sps=None if t_split is None else E * args.steps / t_split,
+        split_graph_ratio=None if t_split is None else t_split / t_phys,
         rounds=rounds, round_ms_per_step=dict(
             physics=[1e3 * t / args.steps for t in t_phys_r], env=[1e3 * t / args.steps for t in t_env_r],
-            eager=[1e3 * t / args.steps for t in t_eager_r]),
+            eager=[1e3 * t / args.steps for t in t_eager_r], split=[1e3 * t / args.steps for t in t_split_r]),
         profile_ms_per_step=profile, kernel_ms_per_step=kernel_ms, kernels_per_10_steps=kernels,
         nonfinite_resets=int(env.num_nonfinite_resets), overflow_resets=int(env.num_overflow_resets),
         cloud_threads_per_point=pointcloud.POLICY_CLOUD_THREADS_PER_POINT,

@@ -47,11 +47,14 @@ class EnvCfg:
     """A joint speed above this [rad/s or m/s] counts as exploded physics: the env is reset."""
     use_cuda_graph: bool = True
     """Capture the physics substeps in a CUDA graph (CUDA devices only)."""
-    step_graph: bool = True
+    step_graph: bool | str = True
     """CUDA only: capture the WHOLE step (actions, physics, checks, contacts, hooks, reward, resets,
     observations) in one CUDA graph, replayed every step; the capture is verified against an eager
     step from the same state (see ``_capture_step``) and falls back to eager steps, with a warning,
-    if it fails or differs. Removes the per-step host launch overhead (hundreds of small launches)."""
+    if it fails or differs. Removes the per-step host launch overhead (hundreds of small launches).
+    ``"split"``: the actions stage and the physics (its own Warp graph, as in eager steps) are
+    launched as they are, and everything after the physics is one verified CUDA graph (three
+    launches per step; the physics graph is never nested in a torch-driven capture)."""
     step_graph_atol: float = 1.0e-3
     """Largest |graph - eager| difference of the verification step's outputs that is accepted."""
     step_graph_buffers: int = 2
@@ -86,6 +89,7 @@ class AffordEnv(VecEnv):
 
     def __init__(self, task: Task, objects: list, num_envs: int, device: str, seed: int = 0, cfg: EnvCfg | None = None):
         self.cfg = cfg or EnvCfg()
+        self._split_graph()  # checks EnvCfg.step_graph before the scene is built
         self.task = task
         self.device = torch.device(device)
         self.wp_device = wp.get_device(str(device))
@@ -241,6 +245,13 @@ class AffordEnv(VecEnv):
             return self._step_graphed(actions)
         return self._step_impl(actions)
 
+    def _split_graph(self) -> bool:
+        """Whether the step graph is the post-physics part only (``EnvCfg.step_graph == "split"``)."""
+        mode = self.cfg.step_graph
+        if mode not in (True, False, "split"):
+            raise ValueError(f"EnvCfg.step_graph must be True, False or 'split', got {mode!r}")
+        return mode == "split"
+
     def _step_impl(self, actions: torch.Tensor):
         """The step itself. Every persistent tensor is updated in place (a captured CUDA graph reads
         and writes the same addresses on every replay); nothing here reads host-side state that
@@ -257,7 +268,10 @@ class AffordEnv(VecEnv):
         else:
             self._simulate()
         self._mark("physics")
+        return self._post_physics()
 
+    def _post_physics(self):
+        """Steps 3-7 of the env step: everything after the physics (the split step graph's part)."""
         # 3. detect non-finite or exploded physics and capacity overflow, on device (broken envs
         #    are made finite here and reset below).
         bad_physics, overflow, broken, solver_limit = self._stage("check_physics")()
@@ -392,7 +406,8 @@ class AffordEnv(VecEnv):
     def _graph_key(self) -> tuple:
         """What the captured step depends on besides device memory; a change triggers a recapture."""
         xo = self.extra_obs
-        return (self.use_mpo, id(self.extra_reward), None if xo is None else (xo.data_ptr(), tuple(xo.shape)),
+        return (self._split_graph(), self.use_mpo, id(self.extra_reward),
+                None if xo is None else (xo.data_ptr(), tuple(xo.shape)),
                 tuple(id(h) for h in self.step_hooks), tuple(id(h) for h in self.points_hooks))
 
     def invalidate_step_graph(self):
@@ -404,7 +419,11 @@ class AffordEnv(VecEnv):
         if self._step_graph is None or self._step_graph_key != key:
             return self._capture_step(actions, key)
         io = self._step_graph_io
-        io["actions"].copy_(actions)
+        if io["split"]:  # actions and physics as in an eager step, then the post-physics graph
+            self._stage("apply_actions")(actions)
+            self._simulate()
+        else:
+            io["actions"].copy_(actions)
         j = io["next"]
         self._step_graph[j].replay()
         io["next"] = (j + 1) % len(self._step_graph)
@@ -440,7 +459,9 @@ class AffordEnv(VecEnv):
         reference outputs (and loads every module on the device); the state is restored; the step
         is captured once per output buffer (``step_graph_buffers``; torch drives the capture, Warp
         and Newton launch into it through an external Warp capture, so MuJoCo Warp's conditional
-        solver loops become graph nodes) and each graph is replayed once from the snapshot.
+        solver loops become graph nodes) and each graph is replayed once from the snapshot. With
+        ``step_graph="split"`` only ``_post_physics`` is captured; the actions stage and the physics
+        graph run before each replay.
         Outputs within ``step_graph_atol`` of the eager ones (and equal dones) enable the graphs;
         otherwise, or if the capture fails, a warning is printed and the env steps eagerly (same
         results, only slower).
@@ -456,6 +477,7 @@ class AffordEnv(VecEnv):
         snap = self._snapshot()
         ref = self._detach_outputs(self._step_impl(a_static))
         self._restore(snap)
+        split = self._split_graph()
         n = int(self.cfg.step_graph_buffers)
         if n not in (1, 2):
             raise ValueError(f"step_graph_buffers must be 1 or 2, got {n}")
@@ -471,7 +493,7 @@ class AffordEnv(VecEnv):
                     wp.capture_begin(stream=wps, external=True)
                     try:
                         with wp.ScopedStream(wps, sync_enter=False, sync_exit=False):
-                            outs.append(self._step_impl(a_static))
+                            outs.append(self._post_physics() if split else self._step_impl(a_static))
                     finally:
                         # Warp's record of the capture owns the memory Warp allocated inside it: keep it
                         # alive as long as the torch graph that replays those addresses.
@@ -490,6 +512,9 @@ class AffordEnv(VecEnv):
         for j, graph in enumerate(graphs):
             if j:
                 self._restore(snap)
+            if split:
+                self._stage("apply_actions")(a_static)
+                self._simulate()
             graph.replay()
             res = self._detach_outputs(outs[j], keep_points=n > 1)
             d = max(float((res[0][k] - ref[0][k]).abs().max()) for k in ref[0].keys())
@@ -504,7 +529,7 @@ class AffordEnv(VecEnv):
                 return self._step_impl(actions)
         self._step_graph, self._step_graph_key = graphs, key
         self._step_graph_io = {"actions": a_static, "outs": outs, "warp_graphs": wp_graphs, "stream": stream,
-                               "next": 0}  # graph n - 1 made this step: graph 0 makes the next
+                               "next": 0, "split": split}  # graph n - 1 made this step: graph 0 makes the next
         self.num_step_graph_captures += 1
         self.step_graph_verify_diff = diff
         """Largest |graph - eager| output difference seen at the last capture."""
