@@ -54,7 +54,9 @@ class EnvCfg:
     if it fails or differs. Removes the per-step host launch overhead (hundreds of small launches).
     ``"split"``: the actions stage and the physics (its own Warp graph, as in eager steps) are
     launched as they are, and everything after the physics is one verified CUDA graph (three
-    launches per step; the physics graph is never nested in a torch-driven capture)."""
+    launches per step; the physics graph is never nested in a torch-driven capture). Like an eager
+    step (False), it orders Newton's launches (Warp's blocking stream) and torch's through the
+    legacy default stream's implicit synchronization: step it on torch's default stream."""
     step_graph_atol: float = 1.0e-3
     """Largest |graph - eager| difference of the verification step's outputs that is accepted."""
     step_graph_buffers: int = 2
