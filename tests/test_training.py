@@ -371,3 +371,13 @@ def test_eval_writes_the_comparison_with_the_baseline(tmp_path, monkeypatch):
     assert float(row["difference"]) == pytest.approx((21 - 3) / 3 / 8 / 2)  # seed means of ASR over 2 objects
     eval_cmd.main(["--checkpoint", "ours_s0", "ours_s1", "--out", str(tmp_path / "one")])
     assert not (tmp_path / "one" / "comparison.md").exists()  # no baseline among the checkpoints
+    # the variants evaluated in separate processes, then joined from their per-object tables
+    for v in ("ours", "rl"):
+        eval_cmd.main(["--checkpoint", *(k for k in wins if k.startswith(v)), "--out", str(tmp_path / v)])
+    eval_cmd.main(["--from-tables", str(tmp_path / "ours" / "per_object.csv"), str(tmp_path / "rl" / "per_object.csv"),
+                   "--out", str(tmp_path / "joined")])
+    assert (tmp_path / "joined" / "comparison.csv").read_text() == (tmp_path / "comparison.csv").read_text()
+    assert (tmp_path / "joined" / "results.csv").read_text() == (tmp_path / "results.csv").read_text()
+    (tmp_path / "bad.csv").write_text("object,split\nx,train\n")
+    with pytest.raises(SystemExit, match="not a per_object.csv of train/eval.py"):
+        eval_cmd.main(["--from-tables", str(tmp_path / "bad.csv"), "--out", str(tmp_path / "bad")])

@@ -90,9 +90,35 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     return episode_success_table(ids, succ, split=split), info
 
 
+def read_per_object_tables(paths) -> dict:
+    """``{checkpoint: (ObjectSuccess rows, info)}`` from ``per_object.csv`` files written by this
+    command (columns object, split, episodes, successes, checkpoint, clouds, task, variant)."""
+    import csv
+
+    from warp_afford.metrics import ObjectSuccess
+
+    out: dict = {}
+    need = {"object", "split", "episodes", "successes", "checkpoint", "clouds", "task", "variant"}
+    for path in paths:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            missing = need - set(reader.fieldnames or [])
+            if missing:
+                raise SystemExit(f"{path}: not a per_object.csv of train/eval.py (missing columns {sorted(missing)})")
+            for r in reader:
+                table, info = out.setdefault(r["checkpoint"], ([], {"task": r["task"], "variant": r["variant"],
+                                                                   "eval_cloud_mode": r["clouds"]}))
+                table.append(ObjectSuccess(r["object"], r["split"], int(r["episodes"]), int(r["successes"])))
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", nargs="+", required=True)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", nargs="+")
+    src.add_argument("--from-tables", nargs="+", metavar="PER_OBJECT_CSV",
+                     help="no envs: rebuild the results and the comparison from the per_object.csv of earlier "
+                          "evaluations (e.g. ours and rl evaluated in separate processes)")
     p.add_argument("--device", default=None)
     p.add_argument("--episodes", type=int, default=16, help="episodes per env")
     p.add_argument("--replicas", type=int, default=1, help="envs per object")
@@ -112,17 +138,27 @@ def main(argv=None):
     results: dict = {}
     per_object = []
     modes: set = set()
-    for ck in args.checkpoint:
+
+    def add(ck, table, info):
+        m = seed_metrics(table)
+        print(f"{ck}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items() if not k.endswith("objects")), flush=True)
+        results.setdefault(info["task"], {}).setdefault(info["variant"], []).append(m)
+        per_object.extend(dict(r, checkpoint=ck, clouds=info["eval_cloud_mode"], task=info["task"],
+                               variant=info["variant"]) for r in object_rows(table))
+        modes.add(info["eval_cloud_mode"])
+
+    if args.from_tables:
+        for ck, (table, info) in read_per_object_tables(args.from_tables).items():
+            add(ck, table, info)
+        args.splits = [s for s in args.splits if any(f"{s}_asr" in m for v in results.values()
+                                                      for seeds in v.values() for m in seeds)]
+    for ck in args.checkpoint or []:
         table, info = [], {}
         for split in args.splits:
             rows, info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas, args.num_objects,
                                              cloud_mode=args.cloud_mode)
             table += rows
-        m = seed_metrics(table)
-        print(f"{ck}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items() if not k.endswith("objects")), flush=True)
-        results.setdefault(info["task"], {}).setdefault(info["variant"], []).append(m)
-        per_object += [dict(r, checkpoint=ck, clouds=info["eval_cloud_mode"]) for r in object_rows(table)]
-        modes.add(info["eval_cloud_mode"])
+        add(ck, table, info)
     metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
     rows = [dict(r, clouds="/".join(sorted(modes))) for r in summary_rows(results, metrics=metrics)]
     os.makedirs(args.out, exist_ok=True)

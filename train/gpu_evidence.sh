@@ -133,6 +133,9 @@ case "$stage" in
           --out "$out/eval_${task}_${v}" > "$out/eval_${task}_${v}.log" 2>&1 &
       done
       wait
+      # both variants in one table, and ours vs rl (permutation test over the seeds): comparison.md
+      python train/eval.py --from-tables "$out/eval_${task}_ours/per_object.csv" "$out/eval_${task}_rl/per_object.csv" \
+        --out "$out/eval_${task}" > "$out/eval_${task}.log" 2>&1 || echo "eval join failed: $?" >> "$out/failures.txt"
     fi
     ;;
   eval)
