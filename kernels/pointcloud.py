@@ -233,11 +233,11 @@ def finger_points(finger_local, finger_pose_world, frame_pose_world=None) -> tor
 
 
 POLICY_CLOUD_THREADS_PER_POINT = 1
-"""Threads per point of :func:`policy_cloud` (1, 2, 3 or 6). The values are the same for every
-choice; only the speed differs (neighbouring threads write neighbouring channels of a point).
-``train/bench_kernels.py --only cloud`` times every choice on the card. H200, 16368 envs x 2112
-points (0.96 GB written and read): 1 thread 0.74 ms, 2: 0.96, 3: 1.51, 6: 3.37; the kernel before
-the per-env transforms were composed once per env took 1.23 ms (two threads per point)."""
+"""Layout of :func:`policy_cloud`: 1 or 2 threads per point, or ``"tile"``. The values are the same
+for every choice; only the speed differs. ``train/bench_kernels.py --only cloud`` times each on the
+card. H200, 16368 envs x 2112 points (0.96 GB written and read): 1 thread 0.74 ms, 2: 0.96; the
+kernel before the per-env transforms were composed once per env took 1.23 ms (two threads per
+point). 3 and 6 threads per point were slower still on an H100 and an H200 and were dropped."""
 
 
 @wp.kernel
@@ -343,59 +343,22 @@ def _policy_cloud_kernel(
     finger_local: wp.array2d(dtype=wp.vec3),  # [2, F] points in each finger's body frame
     affordance: wp.array2d(dtype=wp.float32),  # [E, N] or None (zeros)
     n_obj: int,
-    tpp: int,  # threads per point: 1, 2, 3 or 6 (the launch's last dimension)
+    tpp: int,  # threads per point: 1 or 2 (the launch's last dimension)
     out: wp.array3d(dtype=wp.float32),  # [E, N + 2F, 6]
 ):
     # Thread (e, i, h), h < tpp (the launch's last dimension): part h of point i of env e's cloud,
     # channels 0-2 xyz; i < N an object point: 3 part flag, 4 affordance, 5 zero; else finger point
-    # i - N: 3, 4 zero, 5 one. tpp 1: all six; 2: xyz | flag, aff, finger; 3: x, y | z, flag |
-    # aff, finger; 6: one channel each. Channel indices are static (no per-thread loop).
+    # i - N: 3, 4 zero, 5 one. tpp 1: all six; 2: xyz | flag, aff, finger.
     e, i, h = wp.tid()
-    if tpp == 1:
+    if h == 0:
         xyz = _cloud_xyz(object_xyz, points, point_part, object_ids, finger_local, frames, n_obj, e, i)
         out[e, i, 0] = xyz[0]
         out[e, i, 1] = xyz[1]
         out[e, i, 2] = xyz[2]
+    if tpp == 1 or h == 1:
         out[e, i, 3] = _cloud_flag(object_flag, object_xyz, point_part, object_ids, n_obj, e, i)
         out[e, i, 4] = _cloud_aff(affordance, n_obj, e, i)
         out[e, i, 5] = wp.where(i < n_obj, 0.0, 1.0)
-    elif tpp == 2:
-        if h == 0:
-            xyz = _cloud_xyz(object_xyz, points, point_part, object_ids, finger_local, frames, n_obj, e, i)
-            out[e, i, 0] = xyz[0]
-            out[e, i, 1] = xyz[1]
-            out[e, i, 2] = xyz[2]
-        else:
-            out[e, i, 3] = _cloud_flag(object_flag, object_xyz, point_part, object_ids, n_obj, e, i)
-            out[e, i, 4] = _cloud_aff(affordance, n_obj, e, i)
-            out[e, i, 5] = wp.where(i < n_obj, 0.0, 1.0)
-    elif tpp == 3:
-        if h < 2:
-            xyz = _cloud_xyz(object_xyz, points, point_part, object_ids, finger_local, frames, n_obj, e, i)
-            if h == 0:
-                out[e, i, 0] = xyz[0]
-                out[e, i, 1] = xyz[1]
-            else:
-                out[e, i, 2] = xyz[2]
-                out[e, i, 3] = _cloud_flag(object_flag, object_xyz, point_part, object_ids, n_obj, e, i)
-        else:
-            out[e, i, 4] = _cloud_aff(affordance, n_obj, e, i)
-            out[e, i, 5] = wp.where(i < n_obj, 0.0, 1.0)
-    else:
-        if h < 3:
-            xyz = _cloud_xyz(object_xyz, points, point_part, object_ids, finger_local, frames, n_obj, e, i)
-            if h == 0:
-                out[e, i, 0] = xyz[0]
-            elif h == 1:
-                out[e, i, 1] = xyz[1]
-            else:
-                out[e, i, 2] = xyz[2]
-        elif h == 3:
-            out[e, i, 3] = _cloud_flag(object_flag, object_xyz, point_part, object_ids, n_obj, e, i)
-        elif h == 4:
-            out[e, i, 4] = _cloud_aff(affordance, n_obj, e, i)
-        else:
-            out[e, i, 5] = wp.where(i < n_obj, 0.0, 1.0)
 
 
 def policy_cloud(
@@ -421,7 +384,7 @@ def policy_cloud(
         frame_pose_world: optional [E, 7] output frame (default world; applied to canonical and
             finger points only: ``object_xyz`` is taken as given).
         out: optional contiguous float32 [E, N + 2F, 6] to write into.
-        threads_per_point: 1, 2, 3 or 6 (default :data:`POLICY_CLOUD_THREADS_PER_POINT`), or
+        threads_per_point: 1 or 2 (default :data:`POLICY_CLOUD_THREADS_PER_POINT`), or
             ``"tile"`` (one thread per point, each block's points stored as one coalesced tile of
             :data:`POLICY_CLOUD_TILE` points): the same values, only the thread layout (speed) differs.
 
@@ -429,9 +392,8 @@ def policy_cloud(
         float32 [E, N + 2F, 6].
     """
     tpp = POLICY_CLOUD_THREADS_PER_POINT if threads_per_point is None else threads_per_point
-    if tpp not in (1, 2, 3, 6, "tile"):
-        raise ValueError("threads_per_point must be 1, 2, 3 or 6 (a divisor of the 6 channels) or 'tile', "
-                         f"got {tpp!r}")
+    if tpp not in (1, 2, "tile"):
+        raise ValueError(f"threads_per_point must be 1, 2 or 'tile', got {tpp!r}")
     loc, fpose, frame, frame_wp = _finger_args(finger_local, finger_pose_world, frame_pose_world)
     E, F = fpose.shape[0], loc.shape[1]
     if object_xyz is not None:

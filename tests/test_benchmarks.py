@@ -38,7 +38,7 @@ def test_bench_kernels_cloud_layouts_agree(tmp_path):
     _run("bench_kernels.py", "--small", "--only", "cloud,three_nn", "--out", str(out))
     rows = json.loads(out.read_text())["results"]
     cloud = {r["case"]: r for r in rows if r["case"].startswith("policy_cloud_tpp")}
-    assert sorted(cloud) == [f"policy_cloud_tpp{t}" for t in (1, 2, 3, 6, "tile")]
+    assert sorted(cloud) == [f"policy_cloud_tpp{t}" for t in (1, 2, "tile")]
     assert all(r["max_abs_err"] <= 1e-6 for r in cloud.values())  # every layout equals the composite
     assert sum(r["default"] for r in cloud.values()) == 1
     (nn,) = [r for r in rows if r["case"] == "three_nn"]

@@ -134,19 +134,27 @@ def policy_cloud_numpy(loc2, fposes, frame, aff, pts=None, part=None, ids=None, 
     return out
 
 
-@pytest.mark.parametrize("tpp", [1, 2, 3, 6, "tile"])
-def test_policy_cloud_presampled_against_numpy(tpp):
-    rng = np.random.default_rng(3)
-    K, N, E, F, P = 3, 40, 5, 4, 2
+def _presampled_case(seed: int, N: int):
+    """Inputs of a pre-sampled policy_cloud call: 3 objects of N points, 5 envs, 4 points per
+    finger, 2 part slots; (pts, part, ids, poses, loc2, fposes, frame, aff)."""
+    rng = np.random.default_rng(seed)
+    K, E, F, P = 3, 5, 4, 2
     pts = rng.normal(size=(K, N, 3)).astype(np.float32)
     part = rng.integers(0, 2, (K, N)).astype(np.int32)
-    part[0, :3] = [0, 1, 5]  # an out-of-range slot is clamped to the last part
     ids = np.array([2, 0, 1, 2, 0], np.int32)
     poses = random_poses(rng, E * P).reshape(E, P, 7)
     loc2 = rng.normal(size=(2, F, 3)).astype(np.float32) * 0.01
     fposes = random_poses(rng, 2 * E).reshape(E, 2, 7)
     frame = random_poses(rng, E)
     aff = rng.random((E, N)).astype(np.float32)
+    return pts, part, ids, poses, loc2, fposes, frame, aff
+
+
+@pytest.mark.parametrize("tpp", [1, 2, "tile"])
+def test_policy_cloud_presampled_against_numpy(tpp):
+    N, E, F = 40, 5, 4
+    pts, part, ids, poses, loc2, fposes, frame, aff = _presampled_case(3, N)
+    part[0, :3] = [0, 1, 5]  # an out-of-range slot is clamped to the last part
     got = policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
                        part_poses_world=T(poses), affordance=T(aff), frame_pose_world=T(frame),
                        threads_per_point=tpp).numpy()
@@ -168,7 +176,7 @@ def test_policy_cloud_presampled_against_numpy(tpp):
     assert policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
                         part_poses_world=T(poses), out=out, threads_per_point=tpp) is out
     assert not (out == 7.0).any()  # every channel of every point written
-    with pytest.raises(ValueError, match="threads_per_point must be 1, 2, 3 or 6.*got 4"):
+    with pytest.raises(ValueError, match="threads_per_point must be 1, 2 or 'tile', got 4"):
         policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
                      part_poses_world=T(poses), threads_per_point=4)
 
@@ -178,16 +186,7 @@ def test_policy_cloud_tile_layout_with_real_blocks():
     """The tiled layout with 128-thread blocks as on a GPU (Warp's CPU blocks): 308 points per env
     make two full blocks and a partial one, whose rows past the env's end must not spill into the
     next env."""
-    rng = np.random.default_rng(5)
-    K, N, E, F, P = 3, 300, 5, 4, 2
-    pts = rng.normal(size=(K, N, 3)).astype(np.float32)
-    part = rng.integers(0, 2, (K, N)).astype(np.int32)
-    ids = np.array([2, 0, 1, 2, 0], np.int32)
-    poses = random_poses(rng, E * P).reshape(E, P, 7)
-    loc2 = rng.normal(size=(2, F, 3)).astype(np.float32) * 0.01
-    fposes = random_poses(rng, 2 * E).reshape(E, 2, 7)
-    frame = random_poses(rng, E)
-    aff = rng.random((E, N)).astype(np.float32)
+    pts, part, ids, poses, loc2, fposes, frame, aff = _presampled_case(5, 300)
     wp.config.enable_cpu_blocks = True
     try:
         got = policy_cloud(T(loc2), T(fposes), points=T(pts), point_part=T(part), object_ids=T(ids),
@@ -199,7 +198,7 @@ def test_policy_cloud_tile_layout_with_real_blocks():
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
-@pytest.mark.parametrize("tpp", [1, 6, "tile"])
+@pytest.mark.parametrize("tpp", [1, 2, "tile"])
 def test_policy_cloud_given_xyz_one_point_and_empty(tpp):
     rng = np.random.default_rng(4)
     E, F = 2, 3

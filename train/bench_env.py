@@ -119,7 +119,7 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=None,
                    help="timing rounds of physics / graph env / eager env, alternating; the medians give the ratios "
                         "(default 3 on CUDA, 1 on the CPU): one short run is at the mercy of clocks and order")
-    p.add_argument("--cloud-threads", default=None, choices=("1", "2", "3", "6", "tile"),
+    p.add_argument("--cloud-threads", default=None, choices=("1", "2", "tile"),
                    help="threads per point of the cloud kernel, or 'tile' (default "
                         "kernels.pointcloud.POLICY_CLOUD_THREADS_PER_POINT)")
     p.add_argument("--stage-ab", action="store_true",

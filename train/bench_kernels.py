@@ -427,7 +427,7 @@ def bench_policy_cloud(dev, E, Kn, N, F, iters, warmup, rows):
     ms_c = time_call(composite, dev, iters, warmup)
     gb = (out.numel() + aff.numel()) * 4 / 1e9  # the cloud written + the affordance read
     # every thread layout (same values; POLICY_CLOUD_THREADS_PER_POINT is the env's choice)
-    for tpp in (1, 2, 3, 6, "tile"):
+    for tpp in (1, 2, "tile"):
         out.fill_(float("nan"))
         fused(tpp)
         err = float((out - ref).abs().max())
