@@ -21,10 +21,10 @@ def _run(script, *args, timeout=600):
 def test_bench_env_runs_and_reports_rounds(tmp_path):
     out = tmp_path / "env.jsonl"
     proc = _run("bench_env.py", "--num-envs", "4", "--objects", "2", "--steps", "2", "--rounds", "2",
-                "--cloud-threads", "3", "--out", str(out))
+                "--cloud-threads", "2", "--out", str(out))
     assert "[bench_env] round 1:" in proc.stdout  # progress lines, one per round
     (row,) = [json.loads(line) for line in out.read_text().splitlines()]
-    assert row["num_envs"] == 4 and row["rounds"] == 2 and row["cloud_threads_per_point"] == 3
+    assert row["num_envs"] == 4 and row["rounds"] == 2 and row["cloud_threads_per_point"] == 2
     assert len(row["round_ms_per_step"]["physics"]) == len(row["round_ms_per_step"]["env"]) == 2
     assert row["round_ms_per_step"]["eager"] == []  # eager vs graph is a CUDA A/B
     assert math.isfinite(row["ratio"]) and row["ratio"] > 0
