@@ -68,9 +68,6 @@ def torch_graph_physics(env, E: int):
     capture. Returns ``run(steps)``; timing it against the Warp-captured physics graph tells whether
     that route itself makes the physics slower (CUDA only)."""
     import torch
-    import warp as wp
-
-    from warp_afford.kernels import _util as U
 
     dev = env.device
     with torch.inference_mode(False):
@@ -78,20 +75,12 @@ def torch_graph_physics(env, E: int):
     snap = env._snapshot()
     stream = torch.cuda.Stream(device=dev)
     stream.wait_stream(torch.cuda.current_stream(dev))
-    graph = torch.cuda.CUDAGraph()
-    env._capturing = True
-    try:
-        with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
-            wps = U.wp_stream(dev)
-            wp.capture_begin(stream=wps, external=True)
-            try:
-                with wp.ScopedStream(wps, sync_enter=False, sync_exit=False):
-                    env._stage("apply_actions")(a_static)
-                    env._substeps()
-            finally:
-                wp_graph = wp.capture_end(stream=wps)
-    finally:
-        env._capturing = False
+
+    def physics():
+        env._stage("apply_actions")(a_static)
+        env._substeps()
+
+    graph, wp_graph, _ = env._capture(physics, stream)  # the env's own capture route
     env._restore(snap)
     gen = torch.Generator(device=dev).manual_seed(1)
 
@@ -204,26 +193,23 @@ def main(argv=None):
     rounds = args.rounds or (3 if cuda else 1)
     if rounds < 1:
         raise SystemExit(f"--rounds must be >= 1, got {rounds}")
-    t_phys_r, t_env_r, t_eager_r, t_split_r = [], [], [], []
+    # the step modes of every round (EnvCfg.step_graph): the whole step as one verified CUDA graph;
+    # on CUDA also stage by stage (op by op where not compiled) and the split graph (actions + the
+    # physics graph launched, the rest one graph); each switch recaptures
+    modes = {"env": True, "eager": False, "split": "split"} if cuda else {"env": True}
+    times: dict[str, list] = {"physics": [], "env": [], "eager": [], "split": []}
     print(f"[bench_env] built {E} envs in {t_build:.1f} s", flush=True)
     for r in range(rounds):
-        t_phys_r.append(timed(run_physics, args.steps))
+        times["physics"].append(timed(run_physics, args.steps))
+        for kind, mode in modes.items():
+            env.cfg.step_graph = mode
+            times[kind].append(timed(run_env, args.steps))
         env.cfg.step_graph = True
-        t_env_r.append(timed(run_env, args.steps))  # on CUDA: the whole step as one verified CUDA graph
-        if cuda:
-            env.cfg.step_graph = False  # the same step, launched stage by stage (op by op where not compiled)
-            t_eager_r.append(timed(run_env, args.steps))
-            env.cfg.step_graph = "split"  # actions + physics graph launched, the rest one graph (recaptured)
-            t_split_r.append(timed(run_env, args.steps))
-            env.cfg.step_graph = True
         # progress (a run cut short by a time limit still says what it measured)
-        print(f"[bench_env] round {r}: ms/step physics {1e3 * t_phys_r[-1] / args.steps:.3f}, env graph "
-              f"{1e3 * t_env_r[-1] / args.steps:.3f}" + (f", env eager {1e3 * t_eager_r[-1] / args.steps:.3f}, "
-                                                         f"env split graph {1e3 * t_split_r[-1] / args.steps:.3f}"
-                                                         if t_eager_r else ""), flush=True)
-    t_phys, t_env = statistics.median(t_phys_r), statistics.median(t_env_r)
-    t_eager = statistics.median(t_eager_r) if t_eager_r else None
-    t_split = statistics.median(t_split_r) if t_split_r else None
+        print(f"[bench_env] round {r}: ms/step " + ", ".join(
+            f"{k} {1e3 * v[-1] / args.steps:.3f}" for k, v in times.items() if v), flush=True)
+    med = {k: statistics.median(v) if v else None for k, v in times.items()}
+    t_phys, t_env, t_eager, t_split = med["physics"], med["env"], med["eager"], med["split"]
     graph_active = env._step_graph is not None and bool(env.cfg.step_graph)
     compiled = env.compiled_stages
     t_plain = t_single = None
@@ -284,9 +270,7 @@ def main(argv=None):
         eager_ratio=None if t_eager is None else t_eager / t_phys,
         split_graph_env_sps=None if t_split is None else E * args.steps / t_split,
         split_graph_ratio=None if t_split is None else t_split / t_phys,
-        rounds=rounds, round_ms_per_step=dict(
-            physics=[1e3 * t / args.steps for t in t_phys_r], env=[1e3 * t / args.steps for t in t_env_r],
-            eager=[1e3 * t / args.steps for t in t_eager_r], split=[1e3 * t / args.steps for t in t_split_r]),
+        rounds=rounds, round_ms_per_step={k: [1e3 * t / args.steps for t in v] for k, v in times.items()},
         profile_ms_per_step=profile, kernel_ms_per_step=kernel_ms, kernels_per_10_steps=kernels,
         nonfinite_resets=int(env.num_nonfinite_resets), overflow_resets=int(env.num_overflow_resets),
         cloud_threads_per_point=pointcloud.POLICY_CLOUD_THREADS_PER_POINT,

@@ -260,6 +260,11 @@ class AffordEnv(VecEnv):
         changes from step to step. ``_stage(name)`` is the torch stage ``_name`` (compiled on CUDA,
         see ``EnvCfg.compile_stages``); everything else is a Warp / Newton launch."""
         self._mark("start")
+        self._pre_physics(actions)
+        return self._post_physics()
+
+    def _pre_physics(self, actions: torch.Tensor):
+        """Steps 1-2 of the env step (outside the split step graph's part)."""
         # 1. actions -> accumulated joint targets (clamped to limits) and finger efforts.
         self._stage("apply_actions")(actions)
         self._mark("actions")
@@ -270,7 +275,6 @@ class AffordEnv(VecEnv):
         else:
             self._simulate()
         self._mark("physics")
-        return self._post_physics()
 
     def _post_physics(self):
         """Steps 3-7 of the env step: everything after the physics (the split step graph's part)."""
@@ -422,8 +426,7 @@ class AffordEnv(VecEnv):
             return self._capture_step(actions, key)
         io = self._step_graph_io
         if io["split"]:  # actions and physics as in an eager step, then the post-physics graph
-            self._stage("apply_actions")(actions)
-            self._simulate()
+            self._pre_physics(actions)
         else:
             io["actions"].copy_(actions)
         j = io["next"]
@@ -454,14 +457,35 @@ class AffordEnv(VecEnv):
         for o, d in zip(self.graph_state_objects, snap[1:]):
             o.load_state_dict(d)
 
+    def _capture(self, fn, stream):
+        """``(torch CUDA graph, Warp capture record, fn())`` of one capture of ``fn`` on ``stream``:
+        torch drives the capture and Warp / Newton launch into it through an external Warp capture
+        (so MuJoCo Warp's conditional solver loops become graph nodes). Nothing executes. The Warp
+        record owns the memory Warp allocated inside the capture: keep it as long as the graph."""
+        from .kernels import _util as U
+
+        graph = torch.cuda.CUDAGraph()
+        self._capturing = True
+        try:
+            with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
+                wps = U.wp_stream(self.device)  # the capture stream's Warp wrapper, the one the kernels launch on
+                wp.capture_begin(stream=wps, external=True)
+                try:
+                    with wp.ScopedStream(wps, sync_enter=False, sync_exit=False):
+                        out = fn()
+                finally:
+                    wp_graph = wp.capture_end(stream=wps)
+        finally:
+            self._capturing = False
+        return graph, wp_graph, out
+
     def _capture_step(self, actions: torch.Tensor, key: tuple):
         """Capture ``_step_impl`` in a CUDA graph and verify it against an eager step.
 
         From one snapshot of the state (env + ``graph_state_objects``): an eager step gives the
         reference outputs (and loads every module on the device); the state is restored; the step
-        is captured once per output buffer (``step_graph_buffers``; torch drives the capture, Warp
-        and Newton launch into it through an external Warp capture, so MuJoCo Warp's conditional
-        solver loops become graph nodes) and each graph is replayed once from the snapshot. With
+        is captured once per output buffer (``step_graph_buffers``, :meth:`_capture`) and each graph
+        is replayed once from the snapshot. With
         ``step_graph="split"`` only ``_post_physics`` is captured; the actions stage and the physics
         graph run before each replay.
         Outputs within ``step_graph_atol`` of the eager ones (and equal dones) enable the graphs;
@@ -469,8 +493,6 @@ class AffordEnv(VecEnv):
         results, only slower).
         """
         import warnings
-
-        from .kernels import _util as U
 
         dev = self.device
         with torch.inference_mode(False):  # a normal tensor: later replays may run outside inference mode
@@ -486,37 +508,26 @@ class AffordEnv(VecEnv):
         graphs, outs, wp_graphs = [], [], []
         stream = torch.cuda.Stream(device=dev)
         stream.wait_stream(torch.cuda.current_stream(dev))
-        self._capturing = True
         try:
             for _ in range(n):  # nothing executes during a capture: the state stays the snapshot
-                graph = torch.cuda.CUDAGraph()
-                with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
-                    wps = U.wp_stream(dev)  # the capture stream's Warp wrapper, the one the kernels launch on
-                    wp.capture_begin(stream=wps, external=True)
-                    try:
-                        with wp.ScopedStream(wps, sync_enter=False, sync_exit=False):
-                            outs.append(self._post_physics() if split else self._step_impl(a_static))
-                    finally:
-                        # Warp's record of the capture owns the memory Warp allocated inside it: keep it
-                        # alive as long as the torch graph that replays those addresses.
-                        wp_graphs.append(wp.capture_end(stream=wps))
+                graph, wp_graph, out = self._capture(
+                    self._post_physics if split else (lambda: self._step_impl(a_static)), stream)
                 graphs.append(graph)
+                wp_graphs.append(wp_graph)
+                outs.append(out)
         except Exception as exc:
-            self._capturing = False
             warnings.warn(f"CUDA graph capture of the env step failed ({exc!r}); stepping eagerly "
                           "(same results, slower; pass step_graph=False to silence)", stacklevel=3)
             self.cfg.step_graph = False
             self._restore(snap)
             return self._step_impl(actions)
-        self._capturing = False
         # Verify every graph against the eager step from the same state; the last one's replay is this step.
         diff = 0.0
         for j, graph in enumerate(graphs):
             if j:
                 self._restore(snap)
             if split:
-                self._stage("apply_actions")(a_static)
-                self._simulate()
+                self._pre_physics(a_static)
             graph.replay()
             res = self._detach_outputs(outs[j], keep_points=n > 1)
             d = max(float((res[0][k] - ref[0][k]).abs().max()) for k in ref[0].keys())
