@@ -105,9 +105,9 @@ def distributed_rank(args) -> tuple[int, int, int]:
 
 def triton_available() -> bool:
     """Whether Triton imports (CUDA builds of torch ship it): the fused PointNet kernels need it."""
-    from warp_afford.models import fused_pointnet
+    from warp_afford.models.fused_pointnet import fused_available
 
-    return fused_pointnet.triton is not None
+    return fused_available("cuda")[0]
 
 
 def runner_cfg(args, num_envs: int, cpu: bool):
