@@ -367,8 +367,8 @@ class AffordEnv(VecEnv):
 
     def _count_steps(self, bad_physics, overflow, solver_limit, dones, finished_success) -> dict:
         """The counters summed over envs, and the log dict. Plain torch, outside the compiled
-        stages, which keeps those per-env elementwise work: one Triton reduction in the compiled
-        reward stage took 481 us per step at 4092 envs (H100, session 8), where ATen's sums take
+        stages, which keeps those per-env elementwise work: a Triton reduction took 481 us per step
+        in the reward + resets segment at 4092 envs (H100, session 8), where ATen's sums take
         microseconds."""
         self.num_solver_limit_steps += solver_limit.sum()
         # Success of the episodes finished since reset_log_window() (the runner calls it per
