@@ -9,7 +9,9 @@
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags)
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
 #        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
-#         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call)
+#         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call;
+#         MPS=1 shares the card through an MPS daemon instead of time slices)
+#   bash train/gpu_evidence.sh share   OUT_DIR [MINUTES]  # RUNS=6 runs at 352 envs sharing the card: time-sliced vs MPS (share.json)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
 # Figures land in OUT_DIR as JSON lines / logs; the card is recorded in every bench row. PACK=1 leaves
 # one OUT_DIR.tgz instead (the device returns only a few files per call). `train` also copies every
@@ -107,6 +109,16 @@ case "$stage" in
     # A run whose checkpoint is already in RUNS_DIR (carried over from an earlier device call or
     # session) continues from it: long budgets accumulate over several calls. At 352 envs one run
     # leaves most of the card idle (small kernels), so several seeds cost little more than one.
+    # MPS=1: the runs share the SMs through an MPS control daemon (started here as a user process,
+    # quit after the runs) instead of time-slicing one context after another; small 352-env kernels
+    # of several processes then run side by side. mps.txt records whether it was on.
+    mps_on=0
+    if [ "${MPS:-0}" = 1 ] && command -v nvidia-cuda-mps-control > /dev/null; then
+      export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
+      mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+      nvidia-cuda-mps-control -d && mps_on=1
+    fi
+    echo "mps=$mps_on (asked: ${MPS:-0})" > "$out/mps.txt"
     for s in $seeds; do for v in ours rl; do
       dir="$runs/${task}_${v}_s${s}"
       resume=(); [ -f "$dir/latest.pt" ] && resume=(--resume "$dir/latest.pt")
@@ -115,6 +127,7 @@ case "$stage" in
         --checkpoint-every "$ckpt" --log-dir "$dir" "${resume[@]}" >> "$out/train_${task}_${v}_s${s}.log" 2>&1 &
     done; done
     wait
+    [ "$mps_on" = 1 ] && { echo quit | nvidia-cuda-mps-control; cat "$CUDA_MPS_LOG_DIRECTORY"/control.log >> "$out/mps.txt" 2>/dev/null; }
     dirs=()
     for s in $seeds; do for v in ours rl; do
       name="${task}_${v}_s${s}"; dirs+=("$runs/$name")
@@ -138,6 +151,46 @@ case "$stage" in
         --out "$out/eval_${task}" > "$out/eval_${task}.log" 2>&1 || echo "eval join failed: $?" >> "$out/failures.txt"
     fi
     ;;
+  share)
+    # How runs share one card: RUNS processes (ours / rl alternating, NUM_ENVS=352) train for MINUTES
+    # each, first time-sliced (no MPS), then through an MPS daemon; share.json has every run's
+    # iterations and env-steps/s per mode. Decides whether `train` should run with MPS=1.
+    minutes=${1:-1}; nrun=${RUNS:-6}
+    for mode in 0 1; do
+      if [ $mode = 1 ]; then
+        command -v nvidia-cuda-mps-control > /dev/null || { echo "no nvidia-cuda-mps-control" >> "$out/failures.txt"; break; }
+        export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
+        mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+        nvidia-cuda-mps-control -d || { echo "mps daemon failed" >> "$out/failures.txt"; break; }
+      fi
+      for i in $(seq 0 $((nrun - 1))); do
+        v=$([ $((i % 2)) = 0 ] && echo ours || echo rl)
+        timeout $(( ${minutes%.*} * 60 + 150 )) python train/run.py --task pull_drawer --variant $v --seed $((i / 2)) \
+          --num-envs ${NUM_ENVS:-352} --max-minutes "$minutes" --max-iterations 1000000 --no-progress --profile \
+          --checkpoint-every 100000 --log-dir /tmp/share_${mode}_$i > "$out/share_${mode}_$i.log" 2>&1 &
+      done
+      wait
+      [ $mode = 1 ] && echo quit | nvidia-cuda-mps-control
+    done
+    python - "$out" "$nrun" > "$out/share.json" <<'PY'
+import json, sys
+out, n = sys.argv[1], int(sys.argv[2])
+res = {}
+for mode in (0, 1):
+    rows = []
+    for i in range(n):
+        try:
+            rows.append(json.load(open(f"/tmp/share_{mode}_{i}/perf.json")))
+        except OSError:
+            pass
+    res["mps" if mode else "time_sliced"] = dict(
+        runs=len(rows), iterations=[r["iterations_timed"] + 1 for r in rows],
+        env_steps_per_s=[round(r.get("env_steps_per_s", 0)) for r in rows],  # 0: one iteration only
+        total_env_steps_per_s=round(sum(r.get("env_steps_per_s", 0) for r in rows)),
+        ms_per_iteration=[r.get("ms_per_iteration") for r in rows])
+print(json.dumps(res, indent=1))
+PY
+    ;;
   eval)
     for ck in "$@"; do
       name=$(basename "$(dirname "$ck")")
@@ -145,7 +198,7 @@ case "$stage" in
     done
     wait
     ;;
-  *) echo "unknown stage $stage (bench | bench2 | ab | fused | memory | smoke | train | eval)"; exit 2 ;;
+  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | fused | memory | smoke | train | share | eval)"; exit 2 ;;
 esac
 # PACK=1: one archive OUT_DIR.tgz instead of the folder (the device returns a limited number of files
 # per call: session 7 lost four of six training logs to that limit).

@@ -94,9 +94,9 @@ class AffordRunner(OnPolicyRunner):
                  checkpoint_every: int | None = None, run_info: dict | None = None, progress: bool = True,
                  max_seconds: float | None = None):
         self.save_dir = log_dir
+        """Where checkpoints go (every rank knows it; only rank 0 writes)."""
         self.max_seconds = max_seconds
         """Wall-clock budget of one learn() call (rank 0's clock decides under torch.distributed)."""
-        """Where checkpoints go (every rank knows it; only rank 0 writes)."""
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.loop = loop
         self.checkpoint_every = checkpoint_every or int(train_cfg.get("save_interval", 50))
