@@ -84,10 +84,13 @@ def main(argv=None):
     p.add_argument("--points", type=int, default=2112)
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--out", default=None)
+    p.add_argument("--gemm-chunks", default="1024,128,32",
+                   help="clouds per chunk of the dense-GEMM backward's rows, comma separated (\"\": none)")
     p.add_argument("--configs", default=None, help="kernel configurations BMxBNxWFxWB, comma separated "
                    "(points per tile, channels per program, forward / backward warps); default: the sweep above")
     args = p.parse_args(argv)
-    configs = parse_configs(args.configs) if args.configs else CONFIGS
+    configs = parse_configs(args.configs) if args.configs is not None else CONFIGS
+    gemm_chunks = [int(v) for v in args.gemm_chunks.split(",") if v.strip()]
 
     import torch
 
@@ -132,8 +135,11 @@ def main(argv=None):
     candidates = [("torch_bf16", torch_bf16), ("torch_bf16_compile", compiled)]
     # the fused forward with the dense-GEMM backward (cuBLAS, chunks of 1024 clouds) right after the
     # baselines: the candidate for the PPO update (session 7: the fused backward kernel is the slow half)
-    candidates.append(("fused_bm32_bn64_w44_gemm_bwd",
-                       lambda xx: fused_point_mlp_pool(xx, *ps, K, block_m=32, block_n=64, backward="gemm")))
+    # (chunks of --gemm-chunks clouds: small ones keep a chunk's activations in L2, at more launches)
+    for ch in gemm_chunks:
+        candidates.append((f"fused_bm32_bn64_w44_gemm_bwd_c{ch}",
+                           lambda xx, ch=ch: fused_point_mlp_pool(xx, *ps, K, block_m=32, block_n=64, backward="gemm",
+                                                                  gemm_chunk=ch)))
     for bm, bn, wf, wb in configs:
         candidates.append((f"fused_bm{bm}_bn{bn}_w{wf}{wb}",
                            lambda xx, c=(bm, bn, wf, wb): fused_point_mlp_pool(

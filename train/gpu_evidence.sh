@@ -80,7 +80,7 @@ case "$stage" in
     echo "cloud threads per point: $tpp" > "$out/cloud_tpp.txt"
     for n in ${SIZES:-4096 1024 16384}; do
       timeout $([ $n = 4096 ] && echo 420 || echo 150) python train/bench_env.py --task pull_drawer --num-envs $n \
-        --steps 100 --rounds 3 --cloud-threads $tpp $([ $n = 4096 ] && echo --kernels --stage-ab) --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 \
+        --steps 100 --rounds 3 --cloud-threads $tpp $([ $n = 4096 ] && echo --kernels $([ "${STAGE_AB:-1}" = 1 ] && echo --stage-ab)) --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 \
         || echo "bench_env $n failed: $?" >> "$out/failures.txt"
     done
     if [ "${LOOP:-1}" = 1 ]; then  # graph vs eager with the training's affordance loop (contact buffer, MPO hooks)

@@ -206,14 +206,18 @@ def gemm_backward(x, w1, b1, w2, b2, out, idx, g, max_channels: int, dot_dtype: 
     """Weight gradients of the fused forward through dense GEMMs (cuBLAS on CUDA): the ``"gemm"``
     backward of :func:`fused_point_mlp_pool`, in plain torch.
 
-    The same math as the Triton backward kernel (module doc): the first layer is recomputed from
-    ``x``, a max-pooled channel's gradient goes to its argmax point only (``idx``; none where the
-    pooled max is 0), a mean-pooled channel's ``g / P`` to every point with ``z2 > 0``. Instead of
-    looping over point tiles in registers, each chunk of ``chunk_clouds`` clouds runs five GEMMs
-    over all its points (``z1``, ``z2`` of the mean half, ``dW2``, ``dh1``, ``dW1``) in
-    ``dot_dtype`` (bf16 on CUDA: cuBLAS accumulates in float32 and rounds the products to bf16, as
-    autocast does), so the per-point activations of one chunk pass through memory once or twice
-    each. Returns ``(dw1 [D1, C], db1 [D1], dw2 [D2, D1], db2 [D2])`` float32.
+    The same math as the Triton backward kernel (module doc). A max-pooled channel's gradient goes
+    to its argmax point only (``idx``; none where the pooled max is 0): that half runs once for the
+    whole batch on the gathered argmax points (``[B, K]`` of them, first layer recomputed there).
+    A mean-pooled channel's ``g / P`` goes to every point with ``z2 > 0``: that half loops over
+    chunks of ``chunk_clouds`` clouds, each recomputing the first layer and the mean half of the
+    second from ``x`` and running four GEMMs over all its points (``z1``, ``z2``, ``dW2``, ``dh1``,
+    then ``dW1``) in ``dot_dtype`` (bf16 on CUDA: cuBLAS accumulates in float32 and rounds the
+    products to bf16, as autocast does). Small chunks keep one chunk's activations in the L2 cache
+    (32 clouds x 2112 points x 256 channels of bf16 are 35 MB) at the price of more launches
+    (``train/bench_fused.py --gemm-chunks``). Both halves meet only in ``dW1`` / ``db1``: the
+    first layer's ReLU gate is per point, so the two contributions add. Returns
+    ``(dw1 [D1, C], db1 [D1], dw2 [D2, D1], db2 [D2])`` float32.
     """
     bsz, p, c = x.shape
     d1, d2, k = w1.shape[0], w2.shape[0], int(max_channels)
@@ -226,39 +230,38 @@ def gemm_backward(x, w1, b1, w2, b2, out, idx, g, max_channels: int, dot_dtype: 
     if bsz == 0:
         return dw1, db1, dw2, db2
     g = g.float()
-    g_max = g[:, :k] * (out[:, :k] > 0)  # [B, K]: the ReLU passes no gradient where the max is 0
-    g_mean = g[:, k:] / p  # [B, D2 - K]
     w1d, b1d = w1.to(dt), b1.to(dt)
-    w2_max, w2_mean = w2[:k].to(dt), w2[k:].to(dt)
-    b2_mean = b2[k:].to(dt)
-    for s in range(0, bsz, max(1, int(chunk_clouds))):
-        xb = x[s : s + chunk_clouds].to(dt)  # [b, P, C]
-        b = xb.shape[0]
-        x2 = xb.reshape(b * p, c)
-        h1 = _addmm_relu(b1d, x2, w1d.t())  # [bP, D1]
-        if d2 > k:  # mean half: dense
+    if k:  # max half: sparse, one point per cloud and channel, all clouds at once
+        g_max = g[:, :k] * (out[:, :k] > 0)  # [B, K]: the ReLU passes no gradient where the max is 0
+        sel = idx[:, :k].long()  # [B, K]
+        x_sel = x.gather(1, sel[..., None].expand(bsz, k, c)).to(dt).reshape(bsz * k, c)  # [BK, C]
+        h1_sel = _addmm_relu(b1d, x_sel, w1d.t())  # [BK, D1]: the first layer at the argmax points
+        dw2[:k] = torch.einsum("bk,bkd->kd", g_max, h1_sel.view(bsz, k, d1).float())
+        db2[:k] = g_max.sum(0)
+        dh1_sel = (g_max[..., None] * w2[:k].float()[None]).to(dt).reshape(bsz * k, d1)  # [BK, D1]
+        dz1_sel = torch.ops.aten.threshold_backward(dh1_sel, h1_sel, 0)  # the first layer's ReLU
+        dw1 += (dz1_sel.t() @ x_sel).float()
+        db1 += dz1_sel.sum(0, dtype=torch.float32)
+        del x_sel, h1_sel, dh1_sel, dz1_sel
+    if d2 > k:  # mean half: dense, chunk by chunk
+        g_mean = (g[:, k:] / p).to(dt)  # [B, D2 - K]
+        w2_mean, b2_mean = w2[k:].to(dt), b2[k:].to(dt)
+        for s in range(0, bsz, max(1, int(chunk_clouds))):
+            xb = x[s : s + chunk_clouds].to(dt)  # [b, P, C]
+            b = xb.shape[0]
+            x2 = xb.reshape(b * p, c)
+            h1 = _addmm_relu(b1d, x2, w1d.t())  # [bP, D1]
             z2 = torch.addmm(b2_mean, h1, w2_mean.t()).view(b, p, d2 - k)
-            dz2 = torch.where(z2 > 0, g_mean[s : s + b, None, :].to(dt), torch.zeros((), device=dev, dtype=dt))
-            dz2 = dz2.view(b * p, d2 - k)
+            # dz2 = g_mean where z2 > 0 (ReLU gate) in one pass: threshold_backward(grad, input, 0)
+            dz2 = torch.ops.aten.threshold_backward(g_mean[s : s + b, None, :].expand(b, p, d2 - k), z2, 0)
             del z2
+            dz2 = dz2.view(b * p, d2 - k)
             dw2[k:] += (dz2.t() @ h1).float()
             db2[k:] += dz2.sum(0, dtype=torch.float32)
-            dh1 = torch.mm(dz2, w2_mean)  # [bP, D1]
-            del dz2
-        else:
-            dh1 = torch.zeros_like(h1)
-        if k:  # max half: sparse, one point per cloud and channel
-            sel = idx[s : s + b, :k].long()  # [b, K]
-            h1v, dh1v = h1.view(b, p, d1), dh1.view(b, p, d1)
-            h1_sel = h1v.gather(1, sel[..., None].expand(b, k, d1)).float()  # [b, K, D1]
-            gm = g_max[s : s + b]  # [b, K]
-            dw2[:k] += torch.einsum("bk,bkd->kd", gm, h1_sel)
-            db2[:k] += gm.sum(0)
-            dh1v.scatter_add_(1, sel[..., None].expand(b, k, d1), (gm[..., None] * w2_max.float()[None]).to(dt))
-        dz1 = dh1.masked_fill_(h1 <= 0, 0)  # [bP, D1], in place: the ReLU of the first layer
-        del h1
-        dw1 += (dz1.t() @ x2).float()
-        db1 += dz1.sum(0, dtype=torch.float32)
+            dz1 = torch.ops.aten.threshold_backward(torch.mm(dz2, w2_mean), h1, 0)  # [bP, D1]
+            del dz2, h1
+            dw1 += (dz1.t() @ x2).float()
+            db1 += dz1.sum(0, dtype=torch.float32)
     return dw1, db1, dw2, db2
 
 
@@ -291,7 +294,7 @@ def _check(x, w1, b1, w2, b2, max_channels, block_n):
 class _FusedPointMLPPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, w1, b1, w2, b2, max_channels, dot_dtype, block_m, block_n, clouds_per_prog, warps,
-                backward_mode="fused"):
+                backward_mode="fused", gemm_chunk=1024):
         _check(x, w1, b1, w2, b2, max_channels, block_n)
         x = x.contiguous() if x.stride(-1) != 1 else x
         w1, b1, w2, b2 = (t.detach().float().contiguous() for t in (w1, b1, w2, b2))
@@ -307,7 +310,7 @@ class _FusedPointMLPPool(torch.autograd.Function):
                 D1=d1, BN=block_n, BM=block_m, CP=cp, DT=dt, num_warps=warps[0])
         ctx.save_for_backward(x, w1, b1, w2, b2, out, idx)
         ctx.cfg = (max_channels, dt, block_m, block_n, clouds_per_prog, cp, warps)
-        ctx.backward_mode, ctx.dot_dtype = backward_mode, dot_dtype
+        ctx.backward_mode, ctx.dot_dtype, ctx.gemm_chunk = backward_mode, dot_dtype, gemm_chunk
         ctx.mark_non_differentiable(idx)
         return out
 
@@ -319,8 +322,9 @@ class _FusedPointMLPPool(torch.autograd.Function):
         d1, d2 = w1.shape[0], w2.shape[0]
         g = g.float().contiguous()
         if ctx.backward_mode == "gemm":
-            dw1, db1, dw2, db2 = gemm_backward(x, w1, b1, w2, b2, out, idx, g, max_channels, ctx.dot_dtype)
-            return (None, dw1, db1, dw2, db2, None, None, None, None, None, None, None)
+            dw1, db1, dw2, db2 = gemm_backward(x, w1, b1, w2, b2, out, idx, g, max_channels, ctx.dot_dtype,
+                                               chunk_clouds=ctx.gemm_chunk)
+            return (None, dw1, db1, dw2, db2, None, None, None, None, None, None, None, None)
         nb = d2 // block_n
         if cpp is None:  # enough programs to fill a GPU, few enough partials to sum cheaply
             cpp = max(1, -(-bsz // 256))
@@ -337,13 +341,14 @@ class _FusedPointMLPPool(torch.autograd.Function):
                 bsz, p, c, max_channels, cpp, x.stride(0), x.stride(1),
                 D1=d1, BN=block_n, BM=block_m, CP=cp, DT=dt, num_warps=warps[1])
         return (None, dw1.sum(dim=(0, 1))[:, :c], db1.sum(dim=(0, 1)), dw2.sum(0), db2.sum(0),
-                None, None, None, None, None, None, None)
+                None, None, None, None, None, None, None, None)
 
 
 def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor,
                          b2: torch.Tensor, max_channels: int, *, dot_dtype: torch.dtype | None = None,
                          block_m: int = 32, block_n: int = 64, clouds_per_prog: int | None = None,
-                         num_warps: tuple[int, int] = (4, 4), backward: str = "fused") -> torch.Tensor:
+                         num_warps: tuple[int, int] = (4, 4), backward: str = "fused",
+                         gemm_chunk: int = 1024) -> torch.Tensor:
     """Two ReLU per-point layers + max/mean pooling, fused: ``[B, P, C] -> [B, D2]`` float32.
 
     Args:
@@ -359,6 +364,7 @@ def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2
         num_warps: warps per program of the forward and the backward kernel.
         backward: ``"fused"`` (the Triton backward kernel) or ``"gemm"`` (:func:`gemm_backward`:
             dense cuBLAS GEMMs per chunk of clouds, the fused forward's argmax for the max half).
+        gemm_chunk: clouds per chunk of the ``"gemm"`` backward's mean half.
     """
     ok, why = fused_available(x.device)  # also says when triton is missing
     if not ok:
@@ -369,5 +375,8 @@ def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2
         raise ValueError(f"dot_dtype must be one of {list(_DOT_DTYPES)}, got {dot_dtype}")
     if backward not in ("fused", "gemm"):
         raise ValueError(f"backward must be 'fused' or 'gemm', got {backward!r}")
+    if int(gemm_chunk) < 1:
+        raise ValueError(f"gemm_chunk must be >= 1 cloud, got {gemm_chunk!r}")
     return _FusedPointMLPPool.apply(x, w1, b1, w2, b2, int(max_channels), dot_dtype, int(block_m),
-                                    int(block_n), clouds_per_prog, tuple(int(w) for w in num_warps), backward)
+                                    int(block_n), clouds_per_prog, tuple(int(w) for w in num_warps), backward,
+                                    int(gemm_chunk))
