@@ -243,26 +243,52 @@ def gemm_backward(x, w1, b1, w2, b2, out, idx, g, max_channels: int, dot_dtype: 
         dw1 += (dz1_sel.t() @ x_sel).float()
         db1 += dz1_sel.sum(0, dtype=torch.float32)
         del x_sel, h1_sel, dh1_sel, dz1_sel
-    if d2 > k:  # mean half: dense, chunk by chunk
+    if d2 > k:  # mean half: dense, chunk by chunk (nine launches a chunk)
+        chunk = max(1, int(chunk_clouds))
         g_mean = (g[:, k:] / p).to(dt)  # [B, D2 - K]
         w2_mean, b2_mean = w2[k:].to(dt), b2[k:].to(dt)
-        for s in range(0, bsz, max(1, int(chunk_clouds))):
-            xb = x[s : s + chunk_clouds].to(dt)  # [b, P, C]
-            b = xb.shape[0]
-            x2 = xb.reshape(b * p, c)
+        xd = x.to(dt)  # [B, P, C]: one cast for all chunks
+        dw2_mean = torch.zeros(d2 - k, d1, device=dev, dtype=torch.float32)
+        n_chunks = -(-bsz // chunk)
+        db2_parts = torch.empty(n_chunks, d2 - k, device=dev, dtype=torch.float32)
+        db1_parts = torch.empty(n_chunks, d1, device=dev, dtype=torch.float32)
+        for i, s in enumerate(range(0, bsz, chunk)):
+            b = min(chunk, bsz - s)
+            x2 = xd[s : s + b].reshape(b * p, c)
             h1 = _addmm_relu(b1d, x2, w1d.t())  # [bP, D1]
             z2 = torch.addmm(b2_mean, h1, w2_mean.t()).view(b, p, d2 - k)
             # dz2 = g_mean where z2 > 0 (ReLU gate) in one pass: threshold_backward(grad, input, 0)
             dz2 = torch.ops.aten.threshold_backward(g_mean[s : s + b, None, :].expand(b, p, d2 - k), z2, 0)
             del z2
             dz2 = dz2.view(b * p, d2 - k)
-            dw2[k:] += (dz2.t() @ h1).float()
-            db2[k:] += dz2.sum(0, dtype=torch.float32)
+            _acc_mm(dw2_mean, dz2.t(), h1)
+            torch.sum(dz2, 0, dtype=torch.float32, out=db2_parts[i])
             dz1 = torch.ops.aten.threshold_backward(torch.mm(dz2, w2_mean), h1, 0)  # [bP, D1]
             del dz2, h1
-            dw1 += (dz1.t() @ x2).float()
-            db1 += dz1.sum(0, dtype=torch.float32)
+            _acc_mm(dw1, dz1.t(), x2)
+            torch.sum(dz1, 0, dtype=torch.float32, out=db1_parts[i])
+        dw2[k:] = dw2_mean
+        db2[k:] = db2_parts.sum(0)
+        db1 += db1_parts.sum(0)
     return dw1, db1, dw2, db2
+
+
+_MM_OUT_DTYPE = [True]  # cuBLAS GEMM with a float32 output from bf16 operands (torch.addmm out_dtype)
+
+
+def _acc_mm(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
+    """``acc += a @ b`` with ``acc`` float32: one GEMM writing float32 on CUDA where torch has
+    ``addmm(..., out_dtype=)``, else the product in ``a``'s dtype, then a cast and an add."""
+    if a.dtype == acc.dtype:
+        acc.addmm_(a, b)
+        return
+    if a.is_cuda and _MM_OUT_DTYPE[0]:
+        try:
+            torch.addmm(acc, a, b, out_dtype=acc.dtype, out=acc)
+            return
+        except (RuntimeError, TypeError):
+            _MM_OUT_DTYPE[0] = False
+    acc += (a @ b).float()
 
 
 def _addmm_relu(bias: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
