@@ -70,13 +70,14 @@ case "$stage" in
     # first the cloud kernel's thread layouts (the fastest drives the env runs). To split it over two
     # calls, use a folder that outlives a call (/tmp/ratio on the warm machine, not $OUT): SIZES=4096
     # LOOP=0, then SIZES="1024 16384"; the layouts are timed once per folder. Then tar it into $OUT.
+    # Shorter: STAGE_AB=0 drops the per-stage compile A/B at 4096, CLOUD_TPP=1|2|tile the layout timing.
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
-    if [ ! -s "$out/bench_cloud.json" ]; then
+    if [ -z "${CLOUD_TPP:-}" ] && [ ! -s "$out/bench_cloud.json" ]; then  # CLOUD_TPP=1|2|tile skips the layout timing
       timeout 90 python train/bench_kernels.py --only cloud --out "$out/bench_cloud.json" > "$out/bench_cloud.log" 2>&1 \
         || echo "cloud failed: $?" >> "$out/failures.txt"
     fi
     # (only a layout whose values equal the composite's may be picked)
-    tpp=$(python -c "import json,sys; r=[x for x in json.load(open(sys.argv[1]))['results'] if x['case'].startswith('policy_cloud_tpp') and x['max_abs_err'] <= 1e-5]; print(min(r, key=lambda x: x['kernel_ms'] or x['ms'])['case'].removeprefix('policy_cloud_tpp'))" "$out/bench_cloud.json" 2>/dev/null || echo 1)
+    [ -n "${CLOUD_TPP:-}" ] && tpp=$CLOUD_TPP || tpp=$(python -c "import json,sys; r=[x for x in json.load(open(sys.argv[1]))['results'] if x['case'].startswith('policy_cloud_tpp') and x['max_abs_err'] <= 1e-5]; print(min(r, key=lambda x: x['kernel_ms'] or x['ms'])['case'].removeprefix('policy_cloud_tpp'))" "$out/bench_cloud.json" 2>/dev/null || echo 1)
     echo "cloud threads per point: $tpp" > "$out/cloud_tpp.txt"
     for n in ${SIZES:-4096 1024 16384}; do
       timeout $([ $n = 4096 ] && echo 420 || echo 150) python train/bench_env.py --task pull_drawer --num-envs $n \
