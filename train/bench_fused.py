@@ -6,7 +6,9 @@ For each kernel configuration (points per tile, channels per program, warps) in 
 forward and the forward + backward time of the per-point MLP + pooling at the given batch, next to
 the same computation by torch (bf16 autocast, eager and ``torch.compile``) in the same run, and the
 error of each against a float32 torch reference on the first 64 clouds (relative max error of the
-pooled output, cosine similarity and relative error of the weight gradients).
+pooled output, cosine similarity and relative error of the weight gradients). ``--graph`` adds the
+forward + backward replayed from a CUDA graph: the GPU time alone, without the host's launches
+(the dense-GEMM backward with small chunks launches nine kernels per chunk).
 """
 
 from __future__ import annotations
@@ -35,6 +37,23 @@ def timed_ms(fn, iters: int, cuda: bool) -> float:
         fn()
     sync()
     return (time.perf_counter() - t) / iters * 1e3
+
+
+def graphed(fn):
+    """``fn`` captured in a CUDA graph (after three warm-up calls on a side stream): the returned
+    replay runs it with no host launches, so its time is the GPU's alone."""
+    import torch
+
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for _ in range(3):
+            fn()
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        fn()
+    return graph.replay
 
 
 def agreement(out, grad, ref_out, ref_grad) -> dict:
@@ -84,6 +103,8 @@ def main(argv=None):
     p.add_argument("--points", type=int, default=2112)
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--out", default=None)
+    p.add_argument("--graph", action="store_true",
+                   help="also time each forward + backward replayed from a CUDA graph (no host launch cost)")
     p.add_argument("--gemm-chunks", default="1024,128,32",
                    help="clouds per chunk of the dense-GEMM backward's rows, comma separated (\"\": none)")
     p.add_argument("--configs", default=None, help="kernel configurations BMxBNxWFxWB, comma separated "
@@ -162,6 +183,11 @@ def main(argv=None):
             row = dict(name=name, **err, fwd_ms=timed_ms(infer, args.iters, cuda),
                        fwd_bwd_ms=timed_ms(train, args.iters, cuda))
             row["fwd_tflops"] = flops / row["fwd_ms"] / 1e9
+            if cuda and args.graph:  # the same forward + backward replayed from a CUDA graph: GPU time only
+                try:
+                    row["fwd_bwd_graph_ms"] = timed_ms(graphed(train), args.iters, cuda)
+                except Exception as exc:
+                    row["graph_error"] = f"{type(exc).__name__}: {str(exc)[:200]}"
         except Exception as exc:  # a configuration that does not fit the card (registers, shared memory)
             row = dict(name=name, error=f"{type(exc).__name__}: {str(exc)[:300]}")
         rows.append(row)
