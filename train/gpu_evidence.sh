@@ -20,6 +20,15 @@ set -u
 stage=$1; out=$2; shift 2
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
+# An MPS control daemon (a user process, quit by mps_stop): the processes that start while it runs
+# share the SMs instead of taking time slices of the card one context after another.
+mps_start() {
+  command -v nvidia-cuda-mps-control > /dev/null || { echo "no nvidia-cuda-mps-control" >> "$out/failures.txt"; return 1; }
+  export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
+  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+  nvidia-cuda-mps-control -d || { echo "mps daemon failed" >> "$out/failures.txt"; return 1; }
+}
+mps_stop() { echo quit | nvidia-cuda-mps-control; cat "$CUDA_MPS_LOG_DIRECTORY"/control.log >> "$out/mps.txt" 2>/dev/null; }
 case "$stage" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
@@ -114,11 +123,7 @@ case "$stage" in
     # quit after the runs) instead of time-slicing one context after another; small 352-env kernels
     # of several processes then run side by side. mps.txt records whether it was on.
     mps_on=0
-    if [ "${MPS:-0}" = 1 ] && command -v nvidia-cuda-mps-control > /dev/null; then
-      export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
-      mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
-      nvidia-cuda-mps-control -d && mps_on=1
-    fi
+    [ "${MPS:-0}" = 1 ] && mps_start && mps_on=1
     echo "mps=$mps_on (asked: ${MPS:-0})" > "$out/mps.txt"
     for s in $seeds; do for v in ours rl; do
       dir="$runs/${task}_${v}_s${s}"
@@ -128,7 +133,7 @@ case "$stage" in
         --checkpoint-every "$ckpt" --log-dir "$dir" "${resume[@]}" >> "$out/train_${task}_${v}_s${s}.log" 2>&1 &
     done; done
     wait
-    [ "$mps_on" = 1 ] && { echo quit | nvidia-cuda-mps-control; cat "$CUDA_MPS_LOG_DIRECTORY"/control.log >> "$out/mps.txt" 2>/dev/null; }
+    [ "$mps_on" = 1 ] && mps_stop
     dirs=()
     for s in $seeds; do for v in ours rl; do
       name="${task}_${v}_s${s}"; dirs+=("$runs/$name")
@@ -158,12 +163,7 @@ case "$stage" in
     # iterations and env-steps/s per mode. Decides whether `train` should run with MPS=1.
     minutes=${1:-1}; nrun=${RUNS:-6}
     for mode in 0 1; do
-      if [ $mode = 1 ]; then
-        command -v nvidia-cuda-mps-control > /dev/null || { echo "no nvidia-cuda-mps-control" >> "$out/failures.txt"; break; }
-        export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
-        mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
-        nvidia-cuda-mps-control -d || { echo "mps daemon failed" >> "$out/failures.txt"; break; }
-      fi
+      [ $mode = 1 ] && { mps_start || break; }
       for i in $(seq 0 $((nrun - 1))); do
         v=$([ $((i % 2)) = 0 ] && echo ours || echo rl)
         timeout $(( ${minutes%.*} * 60 + 150 )) python train/run.py --task pull_drawer --variant $v --seed $((i / 2)) \
@@ -171,7 +171,7 @@ case "$stage" in
           --checkpoint-every 100000 --log-dir /tmp/share_${mode}_$i > "$out/share_${mode}_$i.log" 2>&1 &
       done
       wait
-      [ $mode = 1 ] && echo quit | nvidia-cuda-mps-control
+      [ $mode = 1 ] && mps_stop
     done
     python - "$out" "$nrun" > "$out/share.json" <<'PY'
 import json, sys
