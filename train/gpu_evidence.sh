@@ -9,7 +9,8 @@
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags)
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
 #        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
-#         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call;
+#         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call
+#         (EVAL_TIMEOUT, default 60 s + 60 s a seed: leave that much of the call for it);
 #         MPS=1 shares the card through an MPS daemon instead of time slices)
 #   bash train/gpu_evidence.sh share   OUT_DIR [MINUTES]  # RUNS=6 runs at 352 envs sharing the card: time-sliced vs MPS (share.json)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
@@ -148,7 +149,7 @@ case "$stage" in
     if [ "${EVAL:-0}" = 1 ]; then
       for v in ours rl; do
         cks=(); for s in $seeds; do cks+=("$runs/${task}_${v}_s${s}/latest.pt"); done
-        timeout ${EVAL_TIMEOUT:-240} python train/eval.py --checkpoint "${cks[@]}" --cloud-mode train \
+        timeout ${EVAL_TIMEOUT:-$((60 + 60 * $(echo $seeds | wc -w)))} python train/eval.py --checkpoint "${cks[@]}" --cloud-mode train \
           --out "$out/eval_${task}_${v}" > "$out/eval_${task}_${v}.log" 2>&1 &
       done
       wait
