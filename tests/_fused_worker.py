@@ -70,6 +70,12 @@ def main() -> None:
     # the "gemm" backward (dense torch GEMMs) after the fused forward
     check("gemm backward", torch.randn(5, 70, 9), params(9, 32, 64, 11, bias2_shift=[3]), 32, 1e-5, block_m=16,
           block_n=16, backward="gemm")
+    # small chunks (one cloud, two clouds with a partial last chunk), and the graphed variant's entry
+    # point (eager on the CPU: the CUDA graph itself is measured and checked by train/bench_fused.py --graph)
+    check("gemm backward, 1-cloud chunks", torch.randn(3, 40, 9), params(9, 32, 64, 12), 32, 1e-5, block_m=16,
+          block_n=16, backward="gemm", gemm_chunk=1)
+    check("gemm_graph backward", torch.randn(5, 40, 9), params(9, 32, 64, 13), 32, 1e-5, block_m=16,
+          block_n=16, backward="gemm_graph", gemm_chunk=2)
     # a strided (non-contiguous) input and an empty batch
     xs = torch.randn(3, 30, 12)[..., :9]
     check("strided input", xs, params(9, 32, 32, 8), 16, 1e-5, block_m=16, block_n=16)

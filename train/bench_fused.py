@@ -157,10 +157,15 @@ def main(argv=None):
     # the fused forward with the dense-GEMM backward (cuBLAS, chunks of 1024 clouds) right after the
     # baselines: the candidate for the PPO update (session 7: the fused backward kernel is the slow half)
     # (chunks of --gemm-chunks clouds: small ones keep a chunk's activations in L2, at more launches)
+    # (and, with --graph, the same backward captured in its own CUDA graph inside autograd: "gemm_graph")
+    twins = {}  # a captured backward's name -> its eager twin (the replay is checked against it)
     for ch in gemm_chunks:
-        candidates.append((f"fused_bm32_bn64_w44_gemm_bwd_c{ch}",
-                           lambda xx, ch=ch: fused_point_mlp_pool(xx, *ps, K, block_m=32, block_n=64, backward="gemm",
-                                                                  gemm_chunk=ch)))
+        for mode in ("gemm", "gemm_graph") if (args.graph and cuda) else ("gemm",):
+            name = f"fused_bm32_bn64_w44_{mode}_bwd_c{ch}"
+            candidates.append((name, lambda xx, ch=ch, mode=mode: fused_point_mlp_pool(
+                xx, *ps, K, block_m=32, block_n=64, backward=mode, gemm_chunk=ch)))
+            if mode == "gemm_graph":
+                twins[name] = candidates[-2][1]
     for bm, bn, wf, wb in configs:
         candidates.append((f"fused_bm{bm}_bn{bn}_w{wf}{wb}",
                            lambda xx, c=(bm, bn, wf, wb): fused_point_mlp_pool(
@@ -183,6 +188,9 @@ def main(argv=None):
             row = dict(name=name, **err, fwd_ms=timed_ms(infer, args.iters, cuda),
                        fwd_bwd_ms=timed_ms(train, args.iters, cuda))
             row["fwd_tflops"] = flops / row["fwd_ms"] / 1e9
+            if name in twins:  # the replayed backward (full batch, after the timing) against the eager one
+                got, want = grads(fn, x, g_out)[1], grads(twins[name], x, g_out)[1]
+                row["replay_vs_eager_rel"] = ((got - want).norm() / want.norm()).item()
             if cuda and args.graph:  # the same forward + backward replayed from a CUDA graph: GPU time only
                 try:
                     row["fwd_bwd_graph_ms"] = timed_ms(graphed(train), args.iters, cuda)

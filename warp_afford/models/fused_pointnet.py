@@ -273,6 +273,45 @@ def gemm_backward(x, w1, b1, w2, b2, out, idx, g, max_channels: int, dot_dtype: 
     return dw1, db1, dw2, db2
 
 
+class _GraphedGemmBackward:
+    """:func:`gemm_backward` captured once per input layout in a CUDA graph, then replayed: the
+    ``"gemm_graph"`` backward. Small chunks launch nine kernels per chunk (over a thousand per
+    backward at 32-cloud chunks); a replay launches none from the host.
+
+    The first call with a new layout runs eagerly (its result is returned; it also warms cuBLAS
+    and the ``out_dtype`` probe) and captures a graph over static copies of the inputs. Later
+    calls copy the inputs in, replay, and return clones of the outputs (autograd may keep a
+    returned gradient as ``.grad``, which the next replay would overwrite). CUDA only; on the CPU
+    it is :func:`gemm_backward` itself."""
+
+    def __init__(self) -> None:
+        self._graphs: dict = {}
+
+    def __call__(self, x, w1, b1, w2, b2, out, idx, g, max_channels: int, dot_dtype: torch.dtype,
+                 chunk_clouds: int):
+        args = (x, w1, b1, w2, b2, out, idx, g)
+        if not x.is_cuda:
+            return gemm_backward(*args, max_channels, dot_dtype, chunk_clouds=chunk_clouds)
+        key = tuple((tuple(a.shape), a.dtype) for a in args) + (int(max_channels), dot_dtype, int(chunk_clouds),
+                                                                 x.device.index)
+        entry = self._graphs.get(key)
+        if entry is None:
+            res = gemm_backward(*args, max_channels, dot_dtype, chunk_clouds=chunk_clouds)
+            static = [a.detach().clone() for a in args]
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph, capture_error_mode="thread_local"):  # autograd's device thread
+                outs = gemm_backward(*static, max_channels, dot_dtype, chunk_clouds=chunk_clouds)
+            self._graphs[key] = (graph, static, outs)
+            return res
+        graph, static, outs = entry
+        for dst, src in zip(static, args):
+            dst.copy_(src)
+        graph.replay()
+        return tuple(o.clone() for o in outs)
+
+
+_graphed_gemm_backward = _GraphedGemmBackward()
+
 _MM_OUT_DTYPE = [True]  # cuBLAS GEMM with a float32 output from bf16 operands (torch.addmm out_dtype)
 
 
@@ -347,9 +386,10 @@ class _FusedPointMLPPool(torch.autograd.Function):
         bsz, p, c = x.shape
         d1, d2 = w1.shape[0], w2.shape[0]
         g = g.float().contiguous()
-        if ctx.backward_mode == "gemm":
-            dw1, db1, dw2, db2 = gemm_backward(x, w1, b1, w2, b2, out, idx, g, max_channels, ctx.dot_dtype,
-                                               chunk_clouds=ctx.gemm_chunk)
+        if ctx.backward_mode in ("gemm", "gemm_graph"):
+            bwd = _graphed_gemm_backward if ctx.backward_mode == "gemm_graph" else gemm_backward
+            dw1, db1, dw2, db2 = bwd(x, w1, b1, w2, b2, out, idx, g, max_channels, ctx.dot_dtype,
+                                     chunk_clouds=ctx.gemm_chunk)
             return (None, dw1, db1, dw2, db2, None, None, None, None, None, None, None, None)
         nb = d2 // block_n
         if cpp is None:  # enough programs to fill a GPU, few enough partials to sum cheaply
@@ -389,7 +429,8 @@ def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2
         clouds_per_prog: clouds reduced by one backward program (default: enough for ~256 groups).
         num_warps: warps per program of the forward and the backward kernel.
         backward: ``"fused"`` (the Triton backward kernel) or ``"gemm"`` (:func:`gemm_backward`:
-            dense cuBLAS GEMMs per chunk of clouds, the fused forward's argmax for the max half).
+            dense cuBLAS GEMMs per chunk of clouds, the fused forward's argmax for the max half) or
+            ``"gemm_graph"`` (the same, replayed from a CUDA graph per input layout: :class:`_GraphedGemmBackward`).
         gemm_chunk: clouds per chunk of the ``"gemm"`` backward's mean half.
     """
     ok, why = fused_available(x.device)  # also says when triton is missing
@@ -399,8 +440,8 @@ def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2
         dot_dtype = torch.bfloat16 if x.is_cuda else torch.float32
     if dot_dtype not in _DOT_DTYPES:
         raise ValueError(f"dot_dtype must be one of {list(_DOT_DTYPES)}, got {dot_dtype}")
-    if backward not in ("fused", "gemm"):
-        raise ValueError(f"backward must be 'fused' or 'gemm', got {backward!r}")
+    if backward not in ("fused", "gemm", "gemm_graph"):
+        raise ValueError(f"backward must be 'fused', 'gemm' or 'gemm_graph', got {backward!r}")
     if int(gemm_chunk) < 1:
         raise ValueError(f"gemm_chunk must be >= 1 cloud, got {gemm_chunk!r}")
     return _FusedPointMLPPool.apply(x, w1, b1, w2, b2, int(max_channels), dot_dtype, int(block_m),
