@@ -191,7 +191,8 @@ def main(argv=None):
             if name in twins:  # the replayed backward (full batch, after the timing) against the eager one
                 got, want = grads(fn, x, g_out)[1], grads(twins[name], x, g_out)[1]
                 row["replay_vs_eager_rel"] = ((got - want).norm() / want.norm()).item()
-            if cuda and args.graph:  # the same forward + backward replayed from a CUDA graph: GPU time only
+            if cuda and args.graph and name not in twins:  # replayed from a CUDA graph: GPU time only
+                # (not around a backward that replays its own graph)
                 try:
                     row["fwd_bwd_graph_ms"] = timed_ms(graphed(train), args.iters, cuda)
                 except Exception as exc:
