@@ -318,6 +318,12 @@ def test_runner_cfg_per_device(monkeypatch):
     assert PointNetEncoder(6, fused=True, fused_bwd_warps=8).fused_bwd_warps == 8
     cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-policy", "--fused-backward", "gemm"]), 4092, cpu=False)
     assert comp == "fused-gemm-bwd" and cfg["actor"]["pointnet_cfg"]["fused_backward"] == "gemm"
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-policy", "--fused-backward", "gemm_graph", "--gemm-chunk", "32"]),
+                                  4092, cpu=False)
+    assert comp == "fused-gemm-graph-bwd" and cfg["critic"]["pointnet_cfg"]["gemm_chunk"] == 32
+    assert PointNetEncoder(6, fused=True, fused_backward="gemm_graph", gemm_chunk=32).gemm_chunk == 32
+    with pytest.raises(ValueError, match="gemm_chunk must be >= 1 cloud, got 0"):
+        PointNetEncoder(6, gemm_chunk=0)
     with pytest.raises(SystemExit, match="--fused-act needs a CUDA device"):
         run.runner_cfg(p.parse_args(["--fused-act"]), 4, cpu=True)
 

@@ -82,8 +82,10 @@ class PointNetEncoder(nn.Module):
             layout) a warning says why once and ``compile`` / eager is used instead.
         fused_bwd_warps: warps per program of the fused backward kernel (4 or 8; ``train/bench_fused.py``
             times both).
-        fused_backward: the fused path's backward, ``"fused"`` (Triton kernel) or ``"gemm"``
-            (dense cuBLAS GEMMs per chunk of clouds: :func:`warp_afford.models.fused_pointnet.gemm_backward`).
+        fused_backward: the fused path's backward, ``"fused"`` (Triton kernel), ``"gemm"``
+            (dense cuBLAS GEMMs per chunk of clouds: :func:`warp_afford.models.fused_pointnet.gemm_backward`)
+            or ``"gemm_graph"`` (the same, replayed from a CUDA graph per minibatch layout).
+        gemm_chunk: clouds per chunk of the ``"gemm"`` / ``"gemm_graph"`` backward.
         fused_inference: use the fused kernels only where no gradient is recorded (acting, values
             for the returns: rsl-rl runs them under ``torch.inference_mode``), and ``compile`` /
             eager for the PPO update. The fused forward is 1.5-2x faster than the compiled one
@@ -115,11 +117,15 @@ class PointNetEncoder(nn.Module):
         fused_inference: bool = False,
         fused_backward: str = "fused",
         fused_bwd_warps: int = 4,
+        gemm_chunk: int = 1024,
     ) -> None:
         super().__init__()
-        if fused_backward not in ("fused", "gemm"):
-            raise ValueError(f"fused_backward must be 'fused' or 'gemm', got {fused_backward!r}")
+        if fused_backward not in ("fused", "gemm", "gemm_graph"):
+            raise ValueError(f"fused_backward must be 'fused', 'gemm' or 'gemm_graph', got {fused_backward!r}")
         self.fused_backward = fused_backward
+        if int(gemm_chunk) < 1:
+            raise ValueError(f"gemm_chunk must be >= 1 cloud, got {gemm_chunk!r}")
+        self.gemm_chunk = int(gemm_chunk)
         if fused_bwd_warps not in (4, 8):
             raise ValueError(f"fused_bwd_warps must be 4 or 8, got {fused_bwd_warps!r}")
         self.fused_bwd_warps = int(fused_bwd_warps)
@@ -248,6 +254,7 @@ class PointNetEncoder(nn.Module):
         block_n = fused_block_n(l1.out_features, l2.out_features, self.max_channels, widest=widest)
         return fused_point_mlp_pool(points.float(), l1.weight, l1.bias, l2.weight, l2.bias, self.max_channels,
                                     dot_dtype=dot, block_n=block_n, backward=self.fused_backward,
+                                    gemm_chunk=self.gemm_chunk,
                                     num_warps=(4, self.fused_bwd_warps))
 
     def __getstate__(self):  # copies and pickles never carry the reused output
