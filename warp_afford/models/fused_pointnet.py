@@ -238,7 +238,7 @@ def gemm_backward(x, w1, b1, w2, b2, out, idx, g, max_channels: int, dot_dtype: 
         h1_sel = _addmm_relu(b1d, x_sel, w1d.t())  # [BK, D1]: the first layer at the argmax points
         dw2[:k] = torch.einsum("bk,bkd->kd", g_max, h1_sel.view(bsz, k, d1).float())
         db2[:k] = g_max.sum(0)
-        dh1_sel = (g_max[..., None] * w2[:k].float()[None]).to(dt).reshape(bsz * k, d1)  # [BK, D1]
+        dh1_sel = (g_max.to(dt)[..., None] * w2[:k].to(dt)[None]).reshape(bsz * k, d1)  # [BK, D1], in dot_dtype
         dz1_sel = torch.ops.aten.threshold_backward(dh1_sel, h1_sel, 0)  # the first layer's ReLU
         dw1 += (dz1_sel.t() @ x_sel).float()
         db1 += dz1_sel.sum(0, dtype=torch.float32)
