@@ -161,13 +161,14 @@ case "$stage" in
   share)
     # How runs share one card: RUNS processes (ours / rl alternating, NUM_ENVS=352) train for MINUTES
     # each, first time-sliced (no MPS), then through an MPS daemon; share.json has every run's
-    # iterations and env-steps/s per mode. Decides whether `train` should run with MPS=1.
+    # iterations and env-steps/s per mode. Decides whether `train` should run with MPS=1. Run it on a
+    # warm machine (after the ratio stage): a cold first CUDA compile takes about 3 minutes.
     minutes=${1:-1}; nrun=${RUNS:-6}
     for mode in 0 1; do
       [ $mode = 1 ] && { mps_start || break; }
       for i in $(seq 0 $((nrun - 1))); do
         v=$([ $((i % 2)) = 0 ] && echo ours || echo rl)
-        timeout $(( ${minutes%.*} * 60 + 150 )) python train/run.py --task pull_drawer --variant $v --seed $((i / 2)) \
+        timeout $(( ${minutes%.*} * 60 + 240 )) python train/run.py --task pull_drawer --variant $v --seed $((i / 2)) \
           --num-envs ${NUM_ENVS:-352} --max-minutes "$minutes" --max-iterations 1000000 --no-progress --profile \
           --checkpoint-every 100000 --log-dir /tmp/share_${mode}_$i > "$out/share_${mode}_$i.log" 2>&1 &
       done
