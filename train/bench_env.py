@@ -88,8 +88,8 @@ def torch_graph_physics(env, E: int):
         for _ in range(steps):
             a_static.copy_(torch.rand(E, env.num_actions, generator=gen, device=dev) * 2 - 1)
             graph.replay()
-        run.keep = (graph, wp_graph)  # the Warp record owns the memory the graph replays
 
+    run.keep = (graph, wp_graph)  # from now on: the Warp record owns the memory the graph replays
     return run
 
 
