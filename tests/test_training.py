@@ -324,6 +324,12 @@ def test_runner_cfg_per_device(monkeypatch):
     assert PointNetEncoder(6, fused=True, fused_backward="gemm_graph", gemm_chunk=32).gemm_chunk == 32
     with pytest.raises(ValueError, match="gemm_chunk must be >= 1 cloud, got 0"):
         PointNetEncoder(6, gemm_chunk=0)
+    with pytest.raises(ValueError, match=r"backward must be one of \['fused', 'gemm', 'gemm_graph'\], got 'dense'"):
+        PointNetEncoder(6, fused_backward="dense")
+    from warp_afford.models.fused_pointnet import BACKWARDS  # run.py spells the choices out (lazy imports)
+
+    (action,) = [a for a in p._actions if a.dest == "fused_backward"]
+    assert tuple(action.choices) == BACKWARDS
     with pytest.raises(SystemExit, match="--fused-act needs a CUDA device"):
         run.runner_cfg(p.parse_args(["--fused-act"]), 4, cpu=True)
 

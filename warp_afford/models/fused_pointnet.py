@@ -410,6 +410,18 @@ class _FusedPointMLPPool(torch.autograd.Function):
                 None, None, None, None, None, None, None, None)
 
 
+BACKWARDS = ("fused", "gemm", "gemm_graph")
+"""The backward modes of :func:`fused_point_mlp_pool`."""
+
+
+def check_backward(backward: str, gemm_chunk: int) -> None:
+    """A clear error for a backward mode not in :data:`BACKWARDS` or a chunk below one cloud."""
+    if backward not in BACKWARDS:
+        raise ValueError(f"backward must be one of {list(BACKWARDS)}, got {backward!r}")
+    if int(gemm_chunk) < 1:
+        raise ValueError(f"gemm_chunk must be >= 1 cloud, got {gemm_chunk!r}")
+
+
 def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor,
                          b2: torch.Tensor, max_channels: int, *, dot_dtype: torch.dtype | None = None,
                          block_m: int = 32, block_n: int = 64, clouds_per_prog: int | None = None,
@@ -440,10 +452,7 @@ def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2
         dot_dtype = torch.bfloat16 if x.is_cuda else torch.float32
     if dot_dtype not in _DOT_DTYPES:
         raise ValueError(f"dot_dtype must be one of {list(_DOT_DTYPES)}, got {dot_dtype}")
-    if backward not in ("fused", "gemm", "gemm_graph"):
-        raise ValueError(f"backward must be 'fused', 'gemm' or 'gemm_graph', got {backward!r}")
-    if int(gemm_chunk) < 1:
-        raise ValueError(f"gemm_chunk must be >= 1 cloud, got {gemm_chunk!r}")
+    check_backward(backward, gemm_chunk)
     return _FusedPointMLPPool.apply(x, w1, b1, w2, b2, int(max_channels), dot_dtype, int(block_m),
                                     int(block_n), clouds_per_prog, tuple(int(w) for w in num_warps), backward,
                                     int(gemm_chunk))

@@ -120,11 +120,10 @@ class PointNetEncoder(nn.Module):
         gemm_chunk: int = 1024,
     ) -> None:
         super().__init__()
-        if fused_backward not in ("fused", "gemm", "gemm_graph"):
-            raise ValueError(f"fused_backward must be 'fused', 'gemm' or 'gemm_graph', got {fused_backward!r}")
+        from warp_afford.models.fused_pointnet import check_backward
+
+        check_backward(fused_backward, gemm_chunk)
         self.fused_backward = fused_backward
-        if int(gemm_chunk) < 1:
-            raise ValueError(f"gemm_chunk must be >= 1 cloud, got {gemm_chunk!r}")
         self.gemm_chunk = int(gemm_chunk)
         if fused_bwd_warps not in (4, 8):
             raise ValueError(f"fused_bwd_warps must be 4 or 8, got {fused_bwd_warps!r}")
