@@ -201,6 +201,7 @@ def main(argv=None):
             row = dict(name=name, error=f"{type(exc).__name__}: {str(exc)[:300]}")
         rows.append(row)
         print(json.dumps(row), flush=True)
+        finish(rows, args.out, batch=B, points=P)  # after every row: a run cut short keeps what it timed
     return finish(rows, args.out, batch=B, points=P)
 
 
