@@ -326,7 +326,13 @@ def test_runner_cfg_per_device(monkeypatch):
         PointNetEncoder(6, gemm_chunk=0)
     with pytest.raises(ValueError, match=r"backward must be one of \['fused', 'gemm', 'gemm_graph'\], got 'dense'"):
         PointNetEncoder(6, fused_backward="dense")
-    from warp_afford.models.fused_pointnet import BACKWARDS  # run.py spells the choices out (lazy imports)
+    from warp_afford.models.fused_pointnet import BACKWARDS, GEMM_CHUNK  # run.py spells the choices out (lazy imports)
+
+    cfg, _, _ = run.runner_cfg(p.parse_args([]), 4092, cpu=False)  # the chunk default lives in one place
+    assert cfg["actor"]["pointnet_cfg"]["gemm_chunk"] is None
+    assert PointNetEncoder(6, **{k: v for k, v in cfg["actor"]["pointnet_cfg"].items()
+                                 if k in ("gemm_chunk", "fused_backward")}).gemm_chunk == GEMM_CHUNK
+    assert f"GEMM_CHUNK, {GEMM_CHUNK}" in [a for a in p._actions if a.dest == "gemm_chunk"][0].help
 
     (action,) = [a for a in p._actions if a.dest == "fused_backward"]
     assert tuple(action.choices) == BACKWARDS

@@ -68,8 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="backward of --fused-policy: the Triton kernel, dense cuBLAS GEMMs per chunk of clouds "
                         "(warp_afford.models.fused_pointnet.gemm_backward), or those GEMMs replayed from a CUDA graph "
                         "(gemm_graph); train/bench_fused.py times them")
-    p.add_argument("--gemm-chunk", type=int, default=1024,
-                   help="clouds per chunk of the gemm / gemm_graph backward (train/bench_fused.py --gemm-chunks)")
+    p.add_argument("--gemm-chunk", type=int, default=None,
+                   help="clouds per chunk of the gemm / gemm_graph backward (default "
+                        "warp_afford.models.fused_pointnet.GEMM_CHUNK, 1024; train/bench_fused.py --gemm-chunks)")
     p.add_argument("--fused-bwd-warps", type=int, choices=(4, 8), default=4,
                    help="warps per program of --fused-policy's Triton backward (train/bench_fused.py sweeps both)")
     p.add_argument("--fused-act", action=argparse.BooleanOptionalAction, default=None,
@@ -157,7 +158,7 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg[part]["pointnet_cfg"]["fused_inference"] = fused_act
         train_cfg[part]["pointnet_cfg"]["fused_backward"] = getattr(args, "fused_backward", "fused")
         train_cfg[part]["pointnet_cfg"]["fused_bwd_warps"] = getattr(args, "fused_bwd_warps", 4)
-        train_cfg[part]["pointnet_cfg"]["gemm_chunk"] = getattr(args, "gemm_chunk", 1024)
+        train_cfg[part]["pointnet_cfg"]["gemm_chunk"] = getattr(args, "gemm_chunk", None)
     bwd = getattr(args, "fused_backward", "fused")
     kernel = ("fused" if bwd == "fused" else f"fused-{bwd.replace('_', '-')}-bwd") if fused else (
         "compile" if compile_policy else "eager")

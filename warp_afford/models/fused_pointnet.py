@@ -44,6 +44,11 @@ except ImportError:  # pragma: no cover - exercised where triton is absent
 
 __all__ = ["fused_available", "fused_block_n", "fused_point_mlp_pool", "gemm_backward", "reference_point_mlp_pool"]
 
+GEMM_CHUNK = 1024
+"""Default clouds per chunk of the ``"gemm"`` / ``"gemm_graph"`` backward (the encoder, this module
+and ``train/run.py --gemm-chunk`` all take it from here; ``train/bench_fused.py --gemm-chunks`` times
+other sizes)."""
+
 
 def fused_available(device: torch.device | str) -> tuple[bool, str]:
     """Whether the fused kernels can run on ``device``: (ok, reason when not)."""
@@ -359,7 +364,7 @@ def _check(x, w1, b1, w2, b2, max_channels, block_n):
 class _FusedPointMLPPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, w1, b1, w2, b2, max_channels, dot_dtype, block_m, block_n, clouds_per_prog, warps,
-                backward_mode="fused", gemm_chunk=1024):
+                backward_mode="fused", gemm_chunk=GEMM_CHUNK):
         _check(x, w1, b1, w2, b2, max_channels, block_n)
         x = x.contiguous() if x.stride(-1) != 1 else x
         w1, b1, w2, b2 = (t.detach().float().contiguous() for t in (w1, b1, w2, b2))
@@ -426,7 +431,7 @@ def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2
                          b2: torch.Tensor, max_channels: int, *, dot_dtype: torch.dtype | None = None,
                          block_m: int = 32, block_n: int = 64, clouds_per_prog: int | None = None,
                          num_warps: tuple[int, int] = (4, 4), backward: str = "fused",
-                         gemm_chunk: int = 1024) -> torch.Tensor:
+                         gemm_chunk: int = GEMM_CHUNK) -> torch.Tensor:
     """Two ReLU per-point layers + max/mean pooling, fused: ``[B, P, C] -> [B, D2]`` float32.
 
     Args:
@@ -443,7 +448,7 @@ def fused_point_mlp_pool(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2
         backward: ``"fused"`` (the Triton backward kernel) or ``"gemm"`` (:func:`gemm_backward`:
             dense cuBLAS GEMMs per chunk of clouds, the fused forward's argmax for the max half) or
             ``"gemm_graph"`` (the same, replayed from a CUDA graph per input layout: :class:`_GraphedGemmBackward`).
-        gemm_chunk: clouds per chunk of the ``"gemm"`` backward's mean half.
+        gemm_chunk: clouds per chunk of the ``"gemm"`` backward's mean half (default :data:`GEMM_CHUNK`).
     """
     ok, why = fused_available(x.device)  # also says when triton is missing
     if not ok:

@@ -85,7 +85,8 @@ class PointNetEncoder(nn.Module):
         fused_backward: the fused path's backward, ``"fused"`` (Triton kernel), ``"gemm"``
             (dense cuBLAS GEMMs per chunk of clouds: :func:`warp_afford.models.fused_pointnet.gemm_backward`)
             or ``"gemm_graph"`` (the same, replayed from a CUDA graph per minibatch layout).
-        gemm_chunk: clouds per chunk of the ``"gemm"`` / ``"gemm_graph"`` backward.
+        gemm_chunk: clouds per chunk of the ``"gemm"`` / ``"gemm_graph"`` backward (``None``:
+            :data:`warp_afford.models.fused_pointnet.GEMM_CHUNK`).
         fused_inference: use the fused kernels only where no gradient is recorded (acting, values
             for the returns: rsl-rl runs them under ``torch.inference_mode``), and ``compile`` /
             eager for the PPO update. The fused forward is 1.5-2x faster than the compiled one
@@ -117,11 +118,12 @@ class PointNetEncoder(nn.Module):
         fused_inference: bool = False,
         fused_backward: str = "fused",
         fused_bwd_warps: int = 4,
-        gemm_chunk: int = 1024,
+        gemm_chunk: int | None = None,
     ) -> None:
         super().__init__()
-        from warp_afford.models.fused_pointnet import check_backward
+        from warp_afford.models.fused_pointnet import GEMM_CHUNK, check_backward
 
+        gemm_chunk = GEMM_CHUNK if gemm_chunk is None else gemm_chunk
         check_backward(fused_backward, gemm_chunk)
         self.fused_backward = fused_backward
         self.gemm_chunk = int(gemm_chunk)
