@@ -82,3 +82,20 @@ def test_gemm_backward_equals_autograd_of_the_reference(bsz, p, d1, d2, k, chunk
     for a, t in zip(got, ps):
         want = t.grad if t.grad is not None else torch.zeros_like(t)
         torch.testing.assert_close(a, want, rtol=1e-5, atol=1e-6)
+
+
+def test_graphed_gemm_backward_keeps_at_most_max_graphs_layouts_lru():
+    """The "gemm_graph" cache of captured layouts is bounded: the least recently used layout goes
+    first, and a lookup counts as a use. (The capture itself needs CUDA; this is its bookkeeping.)"""
+    from warp_afford.models.fused_pointnet import _GraphedGemmBackward
+
+    cache = _GraphedGemmBackward(max_graphs=2)
+    cache._put("a", 1)
+    cache._put("b", 2)
+    assert cache._get("a") == 1  # "a" is now the most recent
+    cache._put("c", 3)  # evicts "b"
+    assert cache._get("b") is None and list(cache._graphs) == ["a", "c"]
+    cache._put("d", 4)
+    assert list(cache._graphs) == ["c", "d"]
+    with pytest.raises(ValueError, match="max_graphs must be >= 1, got 0"):
+        _GraphedGemmBackward(max_graphs=0)

@@ -32,6 +32,7 @@ dot, so there they use float32 or float16 dots (``dot_dtype``).
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 
 import torch
 
@@ -286,11 +287,30 @@ class _GraphedGemmBackward:
     The first call with a new layout runs eagerly (its result is returned; it also warms cuBLAS
     and the ``out_dtype`` probe) and captures a graph over static copies of the inputs. Later
     calls copy the inputs in, replay, and return clones of the outputs (autograd may keep a
-    returned gradient as ``.grad``, which the next replay would overwrite). CUDA only; on the CPU
-    it is :func:`gemm_backward` itself."""
+    returned gradient as ``.grad``, which the next replay would overwrite). At most ``max_graphs``
+    layouts are kept, the least recently used dropped first (PPO's minibatches have one or two
+    layouts; a caller that varies its batch size would otherwise hold a graph and its static
+    buffers per size). CUDA only; on the CPU it is :func:`gemm_backward` itself."""
 
-    def __init__(self) -> None:
-        self._graphs: dict = {}
+    def __init__(self, max_graphs: int = 8) -> None:
+        if max_graphs < 1:
+            raise ValueError(f"max_graphs must be >= 1, got {max_graphs!r}")
+        self.max_graphs = int(max_graphs)
+        self._graphs: OrderedDict = OrderedDict()
+
+    def _get(self, key):
+        """The entry of ``key`` (marked most recently used) or ``None``."""
+        entry = self._graphs.get(key)
+        if entry is not None:
+            self._graphs.move_to_end(key)
+        return entry
+
+    def _put(self, key, entry) -> None:
+        """Store ``entry``, dropping the least recently used layouts beyond ``max_graphs``."""
+        self._graphs[key] = entry
+        self._graphs.move_to_end(key)
+        while len(self._graphs) > self.max_graphs:
+            self._graphs.popitem(last=False)
 
     def __call__(self, x, w1, b1, w2, b2, out, idx, g, max_channels: int, dot_dtype: torch.dtype,
                  chunk_clouds: int):
@@ -299,14 +319,14 @@ class _GraphedGemmBackward:
             return gemm_backward(*args, max_channels, dot_dtype, chunk_clouds=chunk_clouds)
         key = tuple((tuple(a.shape), a.dtype) for a in args) + (int(max_channels), dot_dtype, int(chunk_clouds),
                                                                  x.device.index)
-        entry = self._graphs.get(key)
+        entry = self._get(key)
         if entry is None:
             res = gemm_backward(*args, max_channels, dot_dtype, chunk_clouds=chunk_clouds)
             static = [a.detach().clone() for a in args]
             graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(graph, capture_error_mode="thread_local"):  # autograd's device thread
                 outs = gemm_backward(*static, max_channels, dot_dtype, chunk_clouds=chunk_clouds)
-            self._graphs[key] = (graph, static, outs)
+            self._put(key, (graph, static, outs))
             return res
         graph, static, outs = entry
         for dst, src in zip(static, args):
