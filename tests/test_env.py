@@ -483,3 +483,26 @@ def test_step_graph_outputs_stay_valid_through_the_next_step(mode):  # pragma: n
         if len(outs) >= 2:  # the previous step's cloud is untouched by this step
             assert torch.equal(outs[-2][0]["points"], outs[-2][1])
     assert len(env._step_graph) == 2 and env.step_graph_verify_diff is not None
+
+
+def test_step_refuses_a_non_default_torch_cuda_stream(monkeypatch, door_env):
+    """Newton launches on Warp's blocking streams, ordered only with torch's legacy default stream:
+    under a side stream the env would race, so step/reset say so (the check itself, with torch's
+    current stream faked: this machine has no CUDA)."""
+    import types
+
+    from warp_afford import env as env_mod
+
+    env_mod._check_torch_stream(torch.device("cpu"))  # no CUDA device: nothing to check
+    handles = {"cuda:0": 0}
+    monkeypatch.setattr(torch.cuda, "current_stream",
+                        lambda device=None: types.SimpleNamespace(cuda_stream=handles[str(device)]))
+    env_mod._check_torch_stream(torch.device("cuda:0"))  # the legacy default stream
+    handles["cuda:0"] = 0x5F00
+    with pytest.raises(RuntimeError, match=r"torch CUDA stream 0x5f00 on cuda:0, not the default stream"):
+        env_mod._check_torch_stream(torch.device("cuda:0"))
+    seen = []  # step and reset both check (on the env's device)
+    monkeypatch.setattr(env_mod, "_check_torch_stream", lambda device: seen.append(device))
+    door_env.step(torch.zeros(door_env.num_envs, door_env.num_actions))
+    door_env.reset()
+    assert seen == [door_env.device, door_env.device]

@@ -242,6 +242,7 @@ class AffordEnv(VecEnv):
         With the CUDA step graph and ``step_graph_buffers=2`` the returned ``obs["points"]`` is one
         of the graph's two output buffers: valid until the step after next (clone it to keep it
         longer); every other output is a fresh copy."""
+        _check_torch_stream(self.device)
         self._draw_reset_noise()  # outside the graph: the torch generator advances on the host
         if self._step_graph_enabled():
             return self._step_graphed(actions)
@@ -732,6 +733,7 @@ class AffordEnv(VecEnv):
 
     def reset(self):
         """Reset every env; returns the observations."""
+        _check_torch_stream(self.device)
         self._draw_reset_noise()
         self._reset_envs(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
         return self.get_observations()
@@ -810,6 +812,21 @@ class AffordEnv(VecEnv):
         data = self.solver.mjw_data
         for k, v in d["mjw"].items():
             wp.to_torch(getattr(data, k)).copy_(v)
+
+
+def _check_torch_stream(device: torch.device) -> None:
+    """A clear error when ``step`` / ``reset`` is called under a torch CUDA stream other than the
+    legacy default one. Newton and MuJoCo Warp launch on Warp's streams, which are blocking: they
+    are ordered with torch's legacy default stream (where the env's torch stages then run) and with
+    nothing else, so on a side stream physics and the torch stages would race."""
+    if device.type != "cuda":
+        return
+    handle = torch.cuda.current_stream(device).cuda_stream
+    if handle != 0:
+        raise RuntimeError(
+            f"AffordEnv.step/reset ran under the torch CUDA stream {handle:#x} on {device}, not the default "
+            "stream: Newton's launches are ordered only with the default stream. Call it outside "
+            "`with torch.cuda.stream(...)` (the env's own CUDA graph already runs on a side stream).")
 
 
 def _stage_set(on) -> frozenset:
