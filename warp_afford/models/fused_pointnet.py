@@ -384,7 +384,7 @@ def _check(x, w1, b1, w2, b2, max_channels, block_n):
 class _FusedPointMLPPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, w1, b1, w2, b2, max_channels, dot_dtype, block_m, block_n, clouds_per_prog, warps,
-                backward_mode="fused", gemm_chunk=GEMM_CHUNK):
+                backward_mode, gemm_chunk):  # all given by fused_point_mlp_pool, its one caller
         _check(x, w1, b1, w2, b2, max_channels, block_n)
         x = x.contiguous() if x.stride(-1) != 1 else x
         w1, b1, w2, b2 = (t.detach().float().contiguous() for t in (w1, b1, w2, b2))
