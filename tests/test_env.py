@@ -466,6 +466,38 @@ def test_double_buffered_outputs_keep_only_the_cloud(door_env):
     assert rew.data_ptr() != out[1].data_ptr() and extras["success"].data_ptr() != out[3]["success"].data_ptr()
     copied = env._detach_outputs(out)[0]
     assert copied["points"].data_ptr() != out[0]["points"].data_ptr()
+    assert extras["time_outs"] is extras["episode_done"]  # one tensor under two names, as in an eager step
+    assert extras["object_id"] is out[3]["object_id"]  # static: not copied
+
+
+def test_packed_outputs_detach_like_per_tensor_clones(door_env):
+    """The step graph's PackedOutputs path of _detach_outputs hands out the same values, shapes,
+    dtypes and aliasing as per-tensor clones, in fresh memory that a later write does not touch."""
+    from warp_afford.packed_outputs import PackedOutputs
+
+    env = door_env
+    out = env._step_impl(torch.zeros(env.num_envs, env.num_actions))
+    pack = PackedOutputs(env._small_outputs(out))
+    assert pack.num_buffers == 3  # float32 (state, rewards, log), int64 (dones), bool (time-outs, success)
+    pack.write()
+    plain = env._detach_outputs(out, keep_points=True)
+    packed = env._detach_outputs(out, keep_points=True, pack=pack)
+    assert sorted(packed[0].keys()) == sorted(plain[0].keys()) and packed[0]["points"] is out[0]["points"]
+    assert torch.equal(packed[0]["policy"], plain[0]["policy"])
+    for a, b in ((packed[1], plain[1]), (packed[2], plain[2])):
+        assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
+    assert packed[3].keys() == plain[3].keys() and packed[3]["log"].keys() == plain[3]["log"].keys()
+    for k, v in plain[3].items():
+        if k != "log" and torch.is_tensor(v):
+            assert packed[3][k].dtype == v.dtype and torch.equal(packed[3][k], v), k
+    for k, v in plain[3]["log"].items():
+        assert torch.equal(packed[3]["log"][k], v), k
+    assert packed[3]["time_outs"] is packed[3]["episode_done"]
+    # fresh memory: the sources change (as at the next replay) and the handed-out copies do not
+    out[1].add_(1.0)
+    out[0]["policy"].mul_(2.0)
+    pack.write()
+    assert torch.equal(packed[1], plain[1]) and torch.equal(packed[0]["policy"], plain[0]["policy"])
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="the step graph is CUDA only")

@@ -23,6 +23,7 @@ except ImportError:  # pragma: no cover - rsl-rl is a dependency
 
 from . import tmath
 from .assets.spec import quat_to_matrix
+from .packed_outputs import PackedOutputs
 from .robot import HAND_QUAT_IN_LINK7, HAND_TIP_IN_LINK7
 from .scene import Scene, SceneCfg, build_scene
 from .tasks import Task, TaskView
@@ -433,22 +434,36 @@ class AffordEnv(VecEnv):
         j = io["next"]
         self._step_graph[j].replay()
         io["next"] = (j + 1) % len(self._step_graph)
-        return self._detach_outputs(io["outs"][j], keep_points=len(self._step_graph) > 1)
+        return self._detach_outputs(io["outs"][j], keep_points=len(self._step_graph) > 1, pack=io["packs"][j])
 
-    def _detach_outputs(self, out, keep_points: bool = False):
+    @staticmethod
+    def _small_outputs(out) -> list:
+        """The tensors of a step's outputs that :meth:`_detach_outputs` copies, except the cloud."""
+        obs, rewards, dones, extras = out
+        ts = [v for k, v in obs.items() if k != "points"] + [rewards, dones]
+        ts += [v for k, v in extras.items() if torch.is_tensor(v) and k not in ("object_id", "log")]
+        return ts + list(extras["log"].values())
+
+    def _detach_outputs(self, out, keep_points: bool = False, pack: PackedOutputs | None = None):
         """Copies of a step's outputs (a graph overwrites its own outputs at its next replay, and
         rsl-rl keeps the observations of step t until after step t+1). ``keep_points``: the cloud
-        is returned as is (double-buffered graphs: its buffer is next written two steps later)."""
+        is returned as is (double-buffered graphs: its buffer is next written two steps later).
+        ``pack``: the graph's :class:`PackedOutputs` of :meth:`_small_outputs`, written by the
+        replay: one clone per dtype instead of one per tensor. Aliases stay aliases."""
         obs, rewards, dones, extras = out
-        ex = {k: (v.clone() if torch.is_tensor(v) and k != "object_id" else v) for k, v in extras.items() if k != "log"}
-        ex["log"] = {k: v.clone() for k, v in extras["log"].items()}
+        copies = pack.copies() if pack is not None else {}
+
+        def dup(t: torch.Tensor) -> torch.Tensor:
+            if id(t) not in copies:  # only without a pack (the pack holds every small output)
+                copies[id(t)] = t.clone()
+            return copies[id(t)]
+
+        ex = {k: (dup(v) if torch.is_tensor(v) and k != "object_id" else v) for k, v in extras.items() if k != "log"}
+        ex["log"] = {k: dup(v) for k, v in extras["log"].items()}
         self.extras = ex
-        if keep_points:
-            obs = TensorDict({k: (v if k == "points" else v.clone()) for k, v in obs.items()},
-                             batch_size=obs.batch_size, device=obs.device)
-        else:
-            obs = obs.clone()
-        return obs, rewards.clone(), dones.clone(), ex
+        obs = TensorDict({k: ((v if keep_points else v.clone()) if k == "points" else dup(v)) for k, v in obs.items()},
+                         batch_size=obs.batch_size, device=obs.device)
+        return obs, dup(rewards), dup(dones), ex
 
     def _snapshot(self) -> list:
         return [self.state_dict()] + [o.state_dict() for o in self.graph_state_objects]
@@ -506,16 +521,24 @@ class AffordEnv(VecEnv):
         n = int(self.cfg.step_graph_buffers)
         if n not in (1, 2):
             raise ValueError(f"step_graph_buffers must be 1 or 2, got {n}")
-        graphs, outs, wp_graphs = [], [], []
+        graphs, outs, wp_graphs, packs = [], [], [], []
         stream = torch.cuda.Stream(device=dev)
         stream.wait_stream(torch.cuda.current_stream(dev))
         try:
+            step = self._post_physics if split else (lambda: self._step_impl(a_static))
+
+            def step_and_pack():
+                out = step()
+                pack = PackedOutputs(self._small_outputs(out))
+                pack.write()  # the graph gathers its small outputs: one clone per dtype after a replay
+                return out, pack
+
             for _ in range(n):  # nothing executes during a capture: the state stays the snapshot
-                graph, wp_graph, out = self._capture(
-                    self._post_physics if split else (lambda: self._step_impl(a_static)), stream)
+                graph, wp_graph, (out, pack) = self._capture(step_and_pack, stream)
                 graphs.append(graph)
                 wp_graphs.append(wp_graph)
                 outs.append(out)
+                packs.append(pack)
         except Exception as exc:
             warnings.warn(f"CUDA graph capture of the env step failed ({exc!r}); stepping eagerly "
                           "(same results, slower; pass step_graph=False to silence)", stacklevel=3)
@@ -530,20 +553,23 @@ class AffordEnv(VecEnv):
             if split:
                 self._pre_physics(a_static)
             graph.replay()
-            res = self._detach_outputs(outs[j], keep_points=n > 1)
+            res = self._detach_outputs(outs[j], keep_points=n > 1, pack=packs[j])
             d = max(float((res[0][k] - ref[0][k]).abs().max()) for k in ref[0].keys())
-            d = max(d, float((res[1] - ref[1]).abs().max()))
-            same_dones = bool(torch.equal(res[2], ref[2]))
+            d = max([d, float((res[1] - ref[1]).abs().max())]
+                    + [float((res[3]["log"][k] - v).abs().max()) for k, v in ref[3]["log"].items()])
+            same_dones = bool(torch.equal(res[2], ref[2]) and torch.equal(res[3]["success"], ref[3]["success"]))
             diff = max(diff, d)
             if not (d <= self.cfg.step_graph_atol and same_dones):
-                warnings.warn(f"The captured env step differs from the eager one (max |diff| {d:.3g}, dones equal: "
-                              f"{same_dones}); stepping eagerly (pass step_graph=False to silence)", stacklevel=3)
+                warnings.warn(f"The captured env step differs from the eager one (max |diff| {d:.3g}, dones and "
+                              f"success equal: {same_dones}); stepping eagerly (pass step_graph=False to silence)",
+                              stacklevel=3)
                 self.cfg.step_graph = False
                 self._restore(snap)
                 return self._step_impl(actions)
         self._step_graph, self._step_graph_key = graphs, key
-        self._step_graph_io = {"actions": a_static, "outs": outs, "warp_graphs": wp_graphs, "stream": stream,
-                               "next": 0, "split": split}  # graph n - 1 made this step: graph 0 makes the next
+        self._step_graph_io = {"actions": a_static, "outs": outs, "packs": packs, "warp_graphs": wp_graphs,
+                               "stream": stream, "next": 0, "split": split}
+        # graph n - 1 made this step: graph 0 makes the next
         self.num_step_graph_captures += 1
         self.step_graph_verify_diff = diff
         """Largest |graph - eager| output difference seen at the last capture."""
