@@ -78,6 +78,11 @@ def test_every_variant_runs_one_iteration(tmp_path, variant):
     base_dim = 11 * 3 + 3 + 4
     extra = {"ours": 3, "rl": 0, "no_mpo": 0, "no_mpr": 3, "multitask": 2}[variant]
     assert obs["policy"].shape[1] == base_dim + extra
+    sl = r.env.policy_obs_slices()
+    assert max(v.stop for v in sl.values()) == obs["policy"].shape[1] and ("mpo" in sl) == (extra == 3)
+    if "mpo" in sl:
+        torch.testing.assert_close(obs["policy"][:, sl["mpo"]], r.env.mpo_robot)
+    torch.testing.assert_close(obs["policy"][:, sl["prev_actions"]], r.env.prev_actions)
     assert (r.env.extra_reward is not None) == (variant in ("ours", "no_mpo"))
     r.learn(1)
     assert r.completed_iterations == 1
@@ -95,20 +100,104 @@ def test_two_stage_needs_a_pretrained_policy(tmp_path):
                   "--max-iterations", "1", "--log-dir", str(tmp_path), "--no-progress"])
 
 
-def test_two_stage_trains_cp_on_pretrained_contacts_then_freezes(tmp_path):
+@pytest.fixture(scope="module")
+def rl_checkpoint(tmp_path_factory):
+    """A 'rl' close_door policy after one iteration (the two-stage variant's pretrained policy)."""
+    d = tmp_path_factory.mktemp("rl")
+    rl = make_runner(d, "--task", "close_door", "--variant", "rl")
+    rl.learn(1)
+    return str(d / "latest.pt")
+
+
+TWO_STAGE = ["--device", "cpu", "--task", "close_door", "--variant", "two_stage", "--num-objects", "2",
+             "--replicas", "1", "--steps-per-env", "4", "--num-points", "128", "--no-progress"]
+
+
+def test_two_stage_trains_cp_on_pretrained_contacts_then_fine_tunes_the_pretrained_policy(tmp_path, monkeypatch,
+                                                                                          rl_checkpoint):
+    """Stage 1 trains the CP on the fixed policy's episodes (success counted over all of them), then
+    freezes it; stage 2 starts from the pretrained actor and critic with zero weight on the MPO."""
+    import dataclasses
+
     import run
 
-    rl = make_runner(tmp_path / "rl", "--task", "close_door", "--variant", "rl")
-    rl.learn(1)
-    ck = str(tmp_path / "rl" / "latest.pt")
-    runner = run.main(["--device", "cpu", "--task", "close_door", "--variant", "two_stage", "--pretrained", ck,
-                       "--stage1-iterations", "1", "--num-objects", "2", "--replicas", "1", "--steps-per-env", "4",
-                       "--num-points", "128", "--max-iterations", "1", "--log-dir", str(tmp_path / "ts"),
-                       "--no-progress"])
-    assert runner.loop.frozen
-    counts = runner.loop.buffer.counts.clone()
+    from warp_afford.tasks import TASKS
+
+    # 4-step episodes that all succeed (closed enough at any opening): each stage-1 iteration ends one
+    # episode per env, and the CP gate passes at once.
+    monkeypatch.setitem(TASKS, "close_door", dataclasses.replace(TASKS["close_door"], success_threshold=10.0,
+                                                                 episode_length=4))
+    seen_affordance = []
+    stage1_obs = run._stage1_obs
+    monkeypatch.setattr(run, "_stage1_obs", lambda o: seen_affordance.append(o["points"][..., 4].abs().max())
+                        or stage1_obs(o))
+    runner = run.main(TWO_STAGE + ["--pretrained", rl_checkpoint, "--stage1-iterations", "3",
+                                   "--max-iterations", "0", "--log-dir", str(tmp_path / "ts")])
+    loop = runner.loop
+    assert loop.frozen and loop.num_cp_updates == 3 and len(loop.trainer.optimizer.state) > 0
+    torch.testing.assert_close(loop.success_rate, torch.ones(2))  # the mean over every stage-1 episode
+    assert len(seen_affordance) == 12 and max(seen_affordance) > 0  # maps were live, and zeroed for the policy
+    assert not runner.env.use_mpo or "mpo" in runner.env.policy_obs_slices()
+    # stage 2 starts from the pretrained policy: every weight copied, the 3 MPO columns zero
+    pre = torch.load(rl_checkpoint, weights_only=False)
+    at = runner.env.policy_obs_slices()["mpo"].start
+    for key, model in (("actor_state_dict", runner.alg._raw_actor), ("critic_state_dict", runner.alg._raw_critic)):
+        for k, v in model.state_dict().items():
+            old = pre[key][k]
+            if k == "mlp.0.weight":
+                assert v.shape[1] == old.shape[1] + 3 and torch.all(v[:, at : at + 3] == 0)
+                assert torch.equal(v[:, :at], old[:, :at]) and torch.equal(v[:, at + 3 :], old[:, at:])
+            else:
+                assert torch.equal(v, old), k
+    counts = loop.buffer.counts.clone()
     runner.learn(1)
-    torch.testing.assert_close(runner.loop.buffer.counts, counts)  # frozen: no more inserts
+    torch.testing.assert_close(loop.buffer.counts, counts)  # frozen: no more inserts
+
+
+def test_two_stage_refuses_a_cp_that_was_never_trained(tmp_path, rl_checkpoint):
+    import run
+
+    # An untrained policy never closes the door: the gate never passes, stage 1 says so
+    with pytest.raises(SystemExit, match="Contact Predictor was never trained in stage 1"):
+        run.main(TWO_STAGE + ["--pretrained", rl_checkpoint, "--stage1-iterations", "1", "--max-iterations", "0",
+                              "--log-dir", str(tmp_path / "ts")])
+
+
+def test_two_stage_checks_the_pretrained_checkpoint(tmp_path):
+    import run
+
+    with pytest.raises(SystemExit, match="no such checkpoint"):
+        run.main(TWO_STAGE + ["--pretrained", str(tmp_path / "nope.pt"), "--log-dir", str(tmp_path / "ts")])
+    r = make_runner(tmp_path / "ours", "--task", "close_door", "--variant", "ours")
+    r.save(str(tmp_path / "ours.pt"))
+    with pytest.raises(SystemExit, match="trained with --task close_door --variant ours; two_stage needs a --variant rl"):
+        run.main(TWO_STAGE + ["--pretrained", str(tmp_path / "ours.pt"), "--log-dir", str(tmp_path / "ts")])
+
+
+def test_stage1_obs_zeroes_only_the_affordance_channel_of_a_copy():
+    import run
+    from tensordict import TensorDict
+
+    pts = torch.rand(2, 5, 6)
+    obs = TensorDict({"policy": torch.rand(2, 3), "points": pts}, batch_size=[2])
+    out = run._stage1_obs(obs)
+    assert torch.all(out["points"][..., 4] == 0) and torch.all(pts[..., 4] > 0)
+    keep = [0, 1, 2, 3, 5]
+    assert torch.equal(out["points"][..., keep], pts[..., keep]) and torch.equal(out["policy"], obs["policy"])
+
+
+def test_widen_state_dict():
+    from warp_afford.finetune import widen_state_dict
+
+    old = {"w": torch.arange(6.0).view(2, 3), "b": torch.ones(2)}
+    new = {"w": torch.full((2, 5), 9.0), "b": torch.zeros(2)}
+    out = widen_state_dict(old, new, insert_at=1, n=2)
+    assert torch.equal(out["w"], torch.tensor([[0.0, 0, 0, 1, 2], [3, 0, 0, 4, 5]])) and torch.equal(out["b"], old["b"])
+    assert torch.equal(widen_state_dict(old, new, 3, 2)["w"][:, 3:], torch.zeros(2, 2))  # appended at the end
+    with pytest.raises(ValueError, match=r"'w' has shape \(2, 3\); the model's is \(2, 4\)"):
+        widen_state_dict(old, {"w": torch.zeros(2, 4), "b": torch.zeros(2)}, 1, 2)
+    with pytest.raises(ValueError, match=r"missing \['c'\]"):
+        widen_state_dict(old, dict(new, c=torch.zeros(1)), 1, 2)
 
 
 def test_unknown_variant():

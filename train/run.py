@@ -11,7 +11,8 @@ hold everything needed to resume; ``--resume`` continues a run (same task, objec
 
 Variants: ours (E2E affordance: map in the points, MPO in the observation, MPR in the reward),
 rl (point-cloud PPO), no_mpo, no_mpr, two_stage (w/o E2E: CP trained on the contacts of a fixed
-pretrained policy ``--pretrained CKPT``, then frozen while PPO trains), multitask (one-hot object id).
+pretrained policy ``--pretrained CKPT``, then frozen while PPO fine-tunes that policy), multitask
+(one-hot object id).
 
 Several GPUs: ``torchrun --nproc_per_node=G train/run.py ...`` (or ``--distributed``): one process per
 GPU, objects sharded across processes (each owns its objects' envs and contact buffers), PPO and
@@ -46,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--resume", default=None, help="checkpoint to continue from")
     p.add_argument("--pretrained", default=None, help="two_stage: checkpoint of a trained 'rl' policy")
-    p.add_argument("--stage1-iterations", type=int, default=20, help="two_stage: contact-collection iterations")
+    p.add_argument("--stage1-iterations", type=int, default=50,
+                   help="two_stage: iterations of stage 1 (the fixed pretrained policy's contacts train the CP)")
     p.add_argument("--cloud-mode", default="presampled", choices=["presampled", "raycast"])
     p.add_argument("--contact-source", default="physics", choices=["physics", "proxy"])
     p.add_argument("--num-points", type=int, default=None, help="object points per env (default 2048; CPU 256)")
@@ -241,16 +243,17 @@ def main(argv=None):
         with open(os.path.join(log_dir, "run_info.json"), "w") as f:
             json.dump(info, f, indent=1)
 
-    if args.variant == "two_stage" and args.resume is None:
-        if not args.pretrained:
-            raise SystemExit("--variant two_stage needs --pretrained CHECKPOINT (a policy trained with --variant rl "
-                             "on the same task): its contacts train the Contact Predictor in stage 1")
-        _two_stage_collect(env, loop, train_cfg, args)
+    two_stage = args.variant == "two_stage" and args.resume is None
+    if two_stage:
+        pretrained = _load_pretrained(args.pretrained, args.task, info["device"])
+        _two_stage_collect(env, loop, train_cfg, args, pretrained)
 
     runner = AffordRunner(env, train_cfg, loop=loop, log_dir=log_dir, device=info["device"],
                           checkpoint_every=args.checkpoint_every, run_info=info, progress=not args.no_progress,
                           max_seconds=None if args.max_minutes is None else 60.0 * args.max_minutes)
     runner.profile = args.profile
+    if two_stage:
+        _two_stage_finetune_init(runner, env, pretrained)
     if args.resume:
         runner.load(args.resume)
         print(f"[warp-afford] resumed from {args.resume} at iteration {runner.completed_iterations}", flush=True)
@@ -260,32 +263,80 @@ def main(argv=None):
     return runner
 
 
-def _two_stage_collect(env, loop, train_cfg, args):
-    """Stage 1 of w/o E2E: roll out a fixed pretrained 'rl' policy, fill the buffers, train the CP."""
+def _load_pretrained(path, task: str, device: str) -> dict:
+    """The two-stage variant's pretrained checkpoint: a ``--variant rl`` policy of the same task."""
+    import torch
+
+    if not path:
+        raise SystemExit("--variant two_stage needs --pretrained CHECKPOINT (a policy trained with --variant rl "
+                         "on the same task): it collects the contacts of stage 1 and is fine-tuned in stage 2")
+    if not os.path.isfile(path):
+        raise SystemExit(f"--pretrained {path}: no such checkpoint")
+    d = torch.load(path, weights_only=False, map_location=device)
+    ri = d.get("run_info") or {}
+    if ri.get("variant", "rl") != "rl" or ri.get("task", task) != task:
+        raise SystemExit(f"--pretrained {path} was trained with --task {ri.get('task')} --variant {ri.get('variant')}; "
+                         f"two_stage needs a --variant rl policy of --task {task}")
+    return d
+
+
+def _stage1_obs(obs):
+    """The pretrained 'rl' policy's view of an observation: affordance channel (4) of the cloud zeroed
+    (an 'rl' policy is trained with it at zero). A copy: the env's buffers are not touched."""
+    obs = obs.clone()
+    obs["points"][..., 4] = 0.0
+    return obs
+
+
+def _two_stage_collect(env, loop, train_cfg, args, pretrained: dict):
+    """Stage 1 of w/o E2E (VA module trained upon a fixed pretrained MA module): roll out the fixed
+    'rl' policy in the observation it was trained on (no MPO, no MPR, zero affordance channel), with
+    the envs' episodes out of phase; fill the contact buffers and update the CP after every
+    iteration, its loss weighted by each object's success rate over all stage-1 episodes (the policy
+    is fixed); then freeze the CP. Exits with an error if the CP was never updated (the pretrained
+    policy's mean success never passed the gate): a frozen untrained CP would make the ablation void."""
     import torch
 
     from warp_afford.runner import AffordRunner
 
     use_mpo, extra_reward = env.use_mpo, env.extra_reward
-    env.use_mpo, env.extra_reward = False, None  # the pretrained policy's observation
-    saved_affordance = loop.cfg.uses_affordance
+    env.use_mpo, env.extra_reward = False, None  # the pretrained policy's observation and reward
     pre = AffordRunner(env, train_cfg, loop=None, log_dir=None, device=str(env.device), progress=False)
-    d = torch.load(args.pretrained, weights_only=False, map_location=str(env.device))
-    pre.alg.load(d, {"actor": True}, strict=True)
+    pre.alg.load(pretrained, {"actor": True}, strict=True)
     policy = pre.get_inference_policy(str(env.device))
+    buf = env.episode_length_buf
+    buf.copy_(torch.randint(0, int(env.max_episode_length), tuple(buf.shape), device=buf.device))
     obs = env.get_observations()
     stats = {}
     for it in range(args.stage1_iterations):
         with torch.inference_mode():
             for _ in range(train_cfg["num_steps_per_env"]):
-                obs, _, dones, extras = env.step(policy(obs))
+                obs, _, dones, extras = env.step(policy(_stage1_obs(obs)))
                 loop.on_episode_end(dones, extras["success"])
-        stats = loop.update(it)
-    print(f"[warp-afford] two_stage: stage 1 done ({args.stage1_iterations} iterations), {stats}", flush=True)
-    assert saved_affordance
+        stats = loop.update(it, cumulative_success=True)
+    mean_sr = float(loop.success_rate.mean())
+    print(f"[warp-afford] two_stage: stage 1 done ({args.stage1_iterations} iterations, {loop.num_cp_updates} CP "
+          f"updates, mean success {mean_sr:.3f}), {stats}", flush=True)
+    if loop.num_cp_updates == 0:
+        raise SystemExit(f"two_stage: the Contact Predictor was never trained in stage 1: the pretrained policy's mean "
+                         f"success {mean_sr:.3f} did not pass the gate ({loop.cfg.success_gate}) in "
+                         f"{args.stage1_iterations} iterations. Pass a better --pretrained policy or more "
+                         "--stage1-iterations")
     loop.freeze()
     env.use_mpo, env.extra_reward = use_mpo, extra_reward
     env.reset()
+
+
+def _two_stage_finetune_init(runner, env, pretrained: dict):
+    """Stage 2 starts from the pretrained policy (the paper fine-tunes the MA module on the frozen VA
+    module): actor and critic weights (and the action std) copied, the MPO inputs given zero weight;
+    a fresh optimiser."""
+    from warp_afford.finetune import widen_state_dict
+
+    at = env.policy_obs_slices()["mpo"].start
+    alg = runner.alg
+    for key, model in (("actor_state_dict", alg._raw_actor), ("critic_state_dict", alg._raw_critic)):
+        model.load_state_dict(widen_state_dict(pretrained[key], model.state_dict(), at, 3), strict=True)
 
 
 if __name__ == "__main__":

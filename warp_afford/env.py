@@ -773,6 +773,23 @@ class AffordEnv(VecEnv):
         policy = self._stage("policy_obs")()
         return TensorDict({"policy": policy, "points": points}, batch_size=[self.num_envs], device=self.device)
 
+    def policy_obs_slices(self) -> dict:
+        """Name -> slice of the ``policy`` observation's columns, in :meth:`_policy_obs`'s order
+        (``mpo``, ``object_joint`` and ``extra`` only where present)."""
+        A = self.num_actions
+        parts = [("joint_pos", A), ("joint_vel", A), ("hand_tip", 3), ("hand_quat", 4), ("prev_actions", A)]
+        if self.use_mpo:
+            parts.append(("mpo", 3))
+        if self.cfg.full_obs:
+            parts.append(("object_joint", 2))
+        if self.extra_obs is not None:
+            parts.append(("extra", int(self.extra_obs.shape[1])))
+        out, at = {}, 0
+        for name, n in parts:
+            out[name] = slice(at, at + n)
+            at += n
+        return out
+
     def _policy_obs(self) -> torch.Tensor:
         """float32 [E, S]: joints (normalised to [-1, 1]), scaled joint speeds, hand tip (robot
         frame), hand orientation, previous action [, MPO (robot frame)] [, object joint] [, extra]."""

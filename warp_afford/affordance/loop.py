@@ -120,6 +120,9 @@ class AffordanceLoop:
         self.last_stats: dict = {}
         self._ep_success = torch.zeros(K, device=dev)
         self._ep_count = torch.zeros(K, device=dev)
+        self._cum_success = self._cum_count = None  # float32 [K] each, once update(cumulative_success=True) ran
+        self.num_cp_updates = 0
+        """CP updates made (gate passed) by this loop since it was built or loaded."""
         env.use_mpo = c.uses_mpo
         if c.variant == "multitask":
             env.extra_obs = torch.nn.functional.one_hot(env.object_id, K).float()
@@ -210,14 +213,26 @@ class AffordanceLoop:
         return dynamic_ground_truth(self.points_obj0, rec_obj0.contiguous(), self.buffer.counts, self.cfg.dgt_radius,
                                     mask=self.dgt_mask)
 
-    def update(self, iteration: int) -> dict:
-        """Per-object success EMA, then (every cp_every iterations) a gated CP update."""
+    def update(self, iteration: int, cumulative_success: bool = False) -> dict:
+        """Per-object success EMA, then (every cp_every iterations) a gated CP update.
+
+        ``cumulative_success``: the success rate is the mean over every episode since the first such
+        call instead of the EMA (a fixed policy's rate is stationary: the two-stage variant's stage 1).
+        """
         from . import affordance_concentration
 
-        a = self.cfg.success_ema
-        seen = self._ep_count > 0
-        rate = self._ep_success / self._ep_count.clamp(min=1.0)
-        self.success_rate = torch.where(seen, a * self.success_rate + (1 - a) * rate, self.success_rate)
+        if cumulative_success:
+            if self._cum_count is None:
+                self._cum_success, self._cum_count = torch.zeros_like(self._ep_success), torch.zeros_like(self._ep_count)
+            self._cum_success += self._ep_success
+            self._cum_count += self._ep_count
+            rate = self._cum_success / self._cum_count.clamp(min=1.0)
+            self.success_rate = torch.where(self._cum_count > 0, rate, self.success_rate)
+        else:
+            a = self.cfg.success_ema
+            seen = self._ep_count > 0
+            rate = self._ep_success / self._ep_count.clamp(min=1.0)
+            self.success_rate = torch.where(seen, a * self.success_rate + (1 - a) * rate, self.success_rate)
         self._ep_success.zero_()
         self._ep_count.zero_()
         stats = {"Affordance/mean_success": float(self.success_rate.mean()),
@@ -225,6 +240,7 @@ class AffordanceLoop:
         if self.trainer is not None and not self.frozen and iteration % self.cfg.cp_every == 0:
             out = self.trainer.update(self.points_obj0, self.dgt(), self.success_rate)
             if out.get("updated"):
+                self.num_cp_updates += 1
                 self._refresh_scores()
                 self._update_env_maps()
             stats["Affordance/cp_loss"] = float(out.get("loss") or 0.0)
