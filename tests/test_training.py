@@ -241,6 +241,32 @@ def test_eval_maps_and_export_commands(tmp_path):
     torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
 
 
+def test_multitask_one_hot_is_over_the_run_objects_in_training_and_evaluation(tmp_path):
+    """The one-hot id indexes the run's object list (run_info['object_vocab']), so evaluating on a
+    subset of them keeps the width and the codes; an object outside it is refused by name."""
+    import eval as eval_cmd
+
+    from warp_afford.affordance.loop import AffordanceLoop
+
+    r = make_runner(tmp_path / "mt", "--task", "close_door", "--variant", "multitask")
+    vocab = r.run_info["object_vocab"]
+    assert vocab == [o.name for o in r.env.scene.objects] and len(vocab) == 2
+    names = [o.name for o in r.env.scene.objects]
+    oh = AffordanceLoop._object_one_hot(r.env, vocab[::-1])  # reversed vocab: reversed codes
+    want = torch.tensor([vocab[::-1].index(names[i]) for i in r.env.object_id.tolist()])
+    assert oh.shape == (r.env.num_envs, 2) and torch.equal(oh.argmax(1), want)
+    with pytest.raises(ValueError, match=r"object\(s\) \['" + names[0] + r"'\] are not among the 1 objects"):
+        AffordanceLoop._object_one_hot(r.env, vocab[1:])
+    r.learn(1)
+    ck = str(tmp_path / "mt" / "latest.pt")
+    rows = eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
+                          "--splits", "train", "--cloud-mode", "train", "--out", str(tmp_path / "eval")])
+    assert rows[0]["method"] == "multitask" and rows[0]["train_asr"] is not None  # width 2 from 1 object
+    with pytest.raises(ValueError, match="not among the 2 objects the one-hot id was trained on"):
+        eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
+                       "--splits", "test", "--cloud-mode", "train", "--out", str(tmp_path / "eval2")])
+
+
 def test_raycast_mode_scores_each_step_with_the_cp(tmp_path):
     r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast", "--step-graph", "split")
     assert r.loop.per_step_inference

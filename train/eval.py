@@ -60,7 +60,7 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
                    contact_source="none")
     info = dict(info, eval_cloud_mode=cloud_mode)
     acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)),
-                         cp_precision=info.get("cp_precision", "fp32"))
+                         cp_precision=info.get("cp_precision", "fp32"), object_vocab=info.get("object_vocab"))
     loop = AffordanceLoop(env, acfg)
     aff = ck.get("affordance") or {}
     if loop.predictor is not None and "predictor" in aff:

@@ -12,7 +12,7 @@ hold everything needed to resume; ``--resume`` continues a run (same task, objec
 Variants: ours (E2E affordance: map in the points, MPO in the observation, MPR in the reward),
 rl (point-cloud PPO), no_mpo, no_mpr, two_stage (w/o E2E: CP trained on the contacts of a fixed
 pretrained policy ``--pretrained CKPT``, then frozen while PPO fine-tunes that policy), multitask
-(one-hot object id).
+(one-hot object id; trains on the train and test objects: the paper's oracle baseline).
 
 Several GPUs: ``torchrun --nproc_per_node=G train/run.py ...`` (or ``--distributed``): one process per
 GPU, objects sharded across processes (each owns its objects' envs and contact buffers), PPO and
@@ -186,11 +186,17 @@ def build(args):
     cpu = device == "cpu"
     task = get_task(args.task)
     AffordanceCfg(variant=args.variant)  # validates the variant name early
-    objs = load_objects(args.objects) if args.objects else shipped_split(task.category, "train")
+    if args.objects:
+        objs = load_objects(args.objects)
+    elif args.variant == "multitask":  # the paper's oracle baseline trains on the train and test objects
+        objs = shipped_split(task.category, "train") + shipped_split(task.category, "test")
+    else:
+        objs = shipped_split(task.category, "train")
     if args.num_objects:
         objs = objs[: args.num_objects]
     elif cpu and not args.objects:
         objs = objs[:2]
+    vocab = tuple(o.name for o in objs)  # every object of the run (before sharding over processes)
     if world > 1:
         # Objects are sharded across ranks: each rank owns the envs and contact buffers of its objects,
         # so an object's DGT sees every contact made on it without any exchange of contacts.
@@ -216,7 +222,8 @@ def build(args):
     if cpu:
         overrides["cloud__num_surface"] = 4 * num_points
     env = make_env(args.task, num_envs, device=device, seed=args.seed + 7919 * rank, objects=objs, **overrides)
-    acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu, cp_precision=args.cp_precision)
+    acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu, cp_precision=args.cp_precision,
+                         object_vocab=vocab if args.variant == "multitask" else None)
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     loop = AffordanceLoop(env, acfg, seed=args.seed)
@@ -227,6 +234,8 @@ def build(args):
                 cp_precision=acfg.cp_precision,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"])
+    if args.variant == "multitask":
+        info["object_vocab"] = list(vocab)
     return env, loop, train_cfg, info
 
 

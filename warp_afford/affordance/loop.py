@@ -49,6 +49,9 @@ class AffordanceCfg:
     mpo_delta: float = 0.1
     success_ema: float = 0.9
     """EMA factor of the per-object success rate used to weight the CP loss."""
+    object_vocab: tuple | None = None
+    """multitask: the object names the one-hot id indexes, in order (every object of the run, all
+    processes: the same object gets the same code in training and evaluation); None: this env's objects."""
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -125,7 +128,7 @@ class AffordanceLoop:
         """CP updates made (gate passed) by this loop since it was built or loaded."""
         env.use_mpo = c.uses_mpo
         if c.variant == "multitask":
-            env.extra_obs = torch.nn.functional.one_hot(env.object_id, K).float()
+            env.extra_obs = self._object_one_hot(env, c.object_vocab)
         if c.uses_mpr:
             env.extra_reward = self.mpr
         env.step_hooks.append(self.on_step)
@@ -135,6 +138,18 @@ class AffordanceLoop:
         if self.per_step_inference:
             env.points_hooks.append(self.on_points)
         self._update_env_maps()
+
+    @staticmethod
+    def _object_one_hot(env, vocab) -> torch.Tensor:
+        """float32 [E, V]: each env's object as a one-hot over ``vocab`` (names; None: the env's objects)."""
+        names = [o.name for o in env.scene.objects]
+        vocab = list(vocab) if vocab is not None else names
+        unknown = [n for n in names if n not in vocab]
+        if unknown:
+            raise ValueError(f"multitask: object(s) {unknown} are not among the {len(vocab)} objects the one-hot id "
+                             "was trained on (an oracle baseline: it trains on every object it is evaluated on)")
+        code = torch.tensor([vocab.index(n) for n in names], dtype=torch.long, device=env.device)
+        return torch.nn.functional.one_hot(code[env.object_id], len(vocab)).float()
 
     # ---------------------------------------------------------------- per step (device only)
     def on_step(self, env):
