@@ -92,6 +92,19 @@ def test_every_variant_runs_one_iteration(tmp_path, variant):
         assert "Affordance/cp_loss" in r.last_stats
 
 
+def test_same_seed_same_initial_networks(tmp_path):
+    """--seed fixes the Contact Predictor's initial weights (fresh runs reproduce; it was built unseeded)."""
+    import run
+
+    nets = []
+    for seed in (3, 3, 4):
+        env, loop, cfg, info = run.build(args_for(tmp_path, "--task", "close_door", "--seed", str(seed)))
+        nets.append({k: v.clone() for k, v in loop.predictor.state_dict().items()})
+        torch.manual_seed(123)  # whatever ran in between: build() seeds what it builds
+    assert all(torch.equal(nets[0][k], nets[1][k]) for k in nets[0])
+    assert not all(torch.equal(nets[0][k], nets[2][k]) for k in nets[0])
+
+
 def test_two_stage_needs_a_pretrained_policy(tmp_path):
     import run
 

@@ -226,8 +226,9 @@ def build(args):
                          object_vocab=vocab if args.variant == "multitask" else None)
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
+    torch.manual_seed(args.seed)  # the Contact Predictor's initial weights (the same on every rank)
     loop = AffordanceLoop(env, acfg, seed=args.seed)
-    torch.manual_seed(args.seed + 7919 * rank)  # decorrelated action noise across ranks
+    torch.manual_seed(args.seed + 7919 * rank)  # the policy's initial weights; decorrelated action noise across ranks
     train_cfg, precision, policy_kernel = runner_cfg(args, num_envs, cpu)
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
