@@ -280,6 +280,35 @@ def test_multitask_one_hot_is_over_the_run_objects_in_training_and_evaluation(tm
                        "--splits", "test", "--cloud-mode", "train", "--out", str(tmp_path / "eval2")])
 
 
+def test_eval_select_best_checkpoint_of_a_run(tmp_path):
+    """--select-best: a run directory's checkpoints are scored on the train objects and the best
+    train ASR is reported (the later one on a tie); selection.csv lists the candidates."""
+    import csv
+
+    import eval as eval_cmd
+
+    assert eval_cmd.pick_best([(50, 0.2), (100, 0.5), (150, 0.5), (200, 0.1)]) == 2
+    assert eval_cmd.pick_best([(1, 0.0)]) == 0
+    r = make_runner(tmp_path / "run", "--task", "close_door", "--variant", "rl")
+    r.learn(3)
+    run_dir = str(tmp_path / "run")
+    names = lambda paths: [os.path.basename(p) for p in paths]  # noqa: E731
+    assert names(eval_cmd.run_candidates(run_dir)) == ["model_1.pt", "model_2.pt", "model_3.pt"]
+    assert names(eval_cmd.run_candidates(run_dir, every=2)) == ["model_1.pt", "model_3.pt"]
+    os.remove(os.path.join(run_dir, "model_3.pt"))  # latest.pt (iteration 3) is then the newest
+    assert names(eval_cmd.run_candidates(run_dir)) == ["model_1.pt", "model_2.pt", "latest.pt"]
+    rows = eval_cmd.main(["--checkpoint", run_dir, "--select-best", "--device", "cpu", "--num-objects", "1",
+                          "--episodes", "1", "--cloud-mode", "train", "--out", str(tmp_path / "eval")])
+    assert rows[0]["seeds"] == 1 and rows[0]["test_asr"] is not None
+    with open(tmp_path / "eval" / "selection.csv", newline="") as f:
+        sel = list(csv.DictReader(f))
+    assert [int(x["iteration"]) for x in sel] == [1, 2, 3] and sum(int(x["chosen"]) for x in sel) == 1
+    chosen = next(x for x in sel if x["chosen"] == "1")
+    assert float(chosen["train_asr"]) == max(float(x["train_asr"]) for x in sel)
+    with pytest.raises(SystemExit, match="keep 'train' in --splits"):
+        eval_cmd.main(["--checkpoint", run_dir, "--select-best", "--splits", "test", "--out", str(tmp_path / "e2")])
+
+
 def test_raycast_mode_scores_each_step_with_the_cp(tmp_path):
     r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast", "--step-graph", "split")
     assert r.loop.per_step_inference

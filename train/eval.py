@@ -12,6 +12,11 @@ difference of seed means and its permutation p-value) to
 ``--out``. The Contact Predictor of the checkpoint predicts the maps of the evaluated objects
 (test objects were never in its contact buffers).
 
+``--select-best`` follows the paper's protocol: each ``--checkpoint`` may be a run directory, whose
+checkpoints (``model_<iteration>.pt``, every ``--select-every``-th) are evaluated on the train
+objects; the one with the best train ASR is reported (its test split evaluated too), and
+``selection.csv`` lists every candidate's train ASR.
+
 Clouds (``--cloud-mode``): ``raycast`` by default, i.e. true occlusion rendered every step (the
 policy of a pre-sampled-cloud run then also meets the occlusion changes it never saw; the CP
 scores each env's cloud every step), ``presampled``, or ``train`` (whatever the run trained on).
@@ -90,6 +95,44 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     return episode_success_table(ids, succ, split=split), info
 
 
+def run_candidates(path: str, every: int = 1) -> list:
+    """Checkpoints of one run to choose from (``--select-best``): a directory's ``model_<iteration>.pt``
+    in iteration order, every ``every``-th of them and always the last (plus ``latest.pt`` when it is
+    newer than all of them); a file is its own only candidate."""
+    import glob
+    import re
+
+    if os.path.isfile(path):
+        return [path]
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"checkpoint or run directory not found: {path}")
+    found = []
+    for f in glob.glob(os.path.join(path, "model_*.pt")):
+        m = re.fullmatch(r"model_(\d+)\.pt", os.path.basename(f))
+        if m:
+            found.append((int(m.group(1)), f))
+    found.sort()
+    picked = [f for i, (_, f) in enumerate(found) if i % max(1, every) == 0 or i == len(found) - 1]
+    latest = os.path.join(path, "latest.pt")
+    if os.path.isfile(latest):
+        import torch
+
+        it = int(torch.load(latest, weights_only=False, map_location="cpu").get("iter", -1))
+        if not found or it > found[-1][0]:
+            picked.append(latest)
+    if not picked:
+        raise FileNotFoundError(f"{path}: no model_<iteration>.pt or latest.pt checkpoints in this run directory")
+    return picked
+
+
+def pick_best(scores: list) -> int:
+    """Index of the best of ``[(iteration, train ASR), ...]``: highest train ASR, the later
+    iteration on a tie (the paper keeps the checkpoint with the best train ASR)."""
+    if not scores:
+        raise ValueError("pick_best: no candidates")
+    return max(range(len(scores)), key=lambda i: (scores[i][1], scores[i][0]))
+
+
 def read_per_object_tables(paths) -> dict:
     """``{checkpoint: (ObjectSuccess rows, info)}`` from ``per_object.csv`` files written by this
     command (columns object, split, episodes, successes, checkpoint, clouds, task, variant)."""
@@ -129,8 +172,15 @@ def main(argv=None):
     p.add_argument("--baseline", default="rl",
                    help="method the others are compared with (difference of seed means, permutation p-value): "
                         "comparison.md / .csv when its checkpoints are among the given ones")
+    p.add_argument("--select-best", action="store_true",
+                   help="each --checkpoint may be a run directory: evaluate its checkpoints on the train objects "
+                        "and report the one with the best train ASR (the paper's protocol; selection.csv lists them)")
+    p.add_argument("--select-every", type=int, default=1,
+                   help="--select-best: consider every N-th checkpoint of a run directory (and always its last)")
     p.add_argument("--out", default="runs/eval")
     args = p.parse_args(argv)
+    if args.select_best and "train" not in args.splits:
+        raise SystemExit("--select-best chooses on the train ASR: keep 'train' in --splits")
 
     from warp_afford.metrics import (compare_methods, object_rows, seed_metrics, summary_rows, write_csv_table,
                                      write_markdown_table)
@@ -152,19 +202,43 @@ def main(argv=None):
             add(ck, table, info)
         args.splits = [s for s in args.splits if any(f"{s}_asr" in m for v in results.values()
                                                       for seeds in v.values() for m in seeds)]
-    for ck in args.checkpoint or []:
+    def evaluate(ck, splits):
         table, info = [], {}
-        for split in args.splits:
+        for split in splits:
             rows, info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas, args.num_objects,
                                              cloud_mode=args.cloud_mode)
             table += rows
-        add(ck, table, info)
+        return table, info
+
+    selection = []
+    for ck in args.checkpoint or []:
+        if not args.select_best:
+            add(ck, *evaluate(ck, args.splits))
+            continue
+        import torch
+
+        cands = []
+        for c in run_candidates(ck, args.select_every):
+            table, info = evaluate(c, ["train"])
+            it = int(torch.load(c, weights_only=False, map_location="cpu").get("iter", -1))
+            cands.append((c, it, seed_metrics(table)["train_asr"], table, info))
+        best = pick_best([(it, asr) for _, it, asr, _, _ in cands])
+        for i, (c, it, asr, _, _) in enumerate(cands):
+            selection.append(dict(run=ck, checkpoint=c, iteration=it, train_asr=asr, chosen=int(i == best)))
+        c, _, _, table, info = cands[best]
+        rest = [sp for sp in args.splits if sp != "train"]
+        if rest:
+            more, info = evaluate(c, rest)
+            table = table + more
+        add(c, table, info)
     metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
     rows = [dict(r, clouds="/".join(sorted(modes))) for r in summary_rows(results, metrics=metrics)]
     os.makedirs(args.out, exist_ok=True)
     md = write_markdown_table(os.path.join(args.out, "results.md"), rows)
     write_csv_table(os.path.join(args.out, "results.csv"), rows)
     write_csv_table(os.path.join(args.out, "per_object.csv"), per_object)
+    if selection:
+        write_csv_table(os.path.join(args.out, "selection.csv"), selection)
     print(md)
     comps = compare_methods(results, baseline=args.baseline, metrics=metrics)
     if comps:
