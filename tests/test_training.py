@@ -105,6 +105,29 @@ def test_same_seed_same_initial_networks(tmp_path):
     assert not all(torch.equal(nets[0][k], nets[2][k]) for k in nets[0])
 
 
+def test_observed_mpo_follows_the_reset_pose(tmp_path, monkeypatch):
+    """The MPO in the observation of a reset env is computed from the reset poses, not from the
+    pre-reset ones that the step's MPR used."""
+    import dataclasses
+
+    from warp_afford.tasks import TASKS
+
+    monkeypatch.setitem(TASKS, "close_door", dataclasses.replace(TASKS["close_door"], episode_length=2))
+    r = make_runner(tmp_path, "--task", "close_door", "--variant", "ours")
+    env, loop = r.env, r.loop
+    loop.scores = env.clouds.object_part_mask.float()  # the max-affordance points lie on the door
+    loop._update_env_maps()
+    zeros = torch.zeros(env.num_envs, env.num_actions)
+    env.reset()
+    env.step(zeros)
+    env._q[:, env.scene.part_dof_local] = 1.2  # swung far open; the next step times out and resets to 0.3 rad
+    obs, _, dones, _ = env.step(zeros)
+    assert dones.all()
+    observed = obs["policy"][:, env.policy_obs_slices()["mpo"]].clone()
+    loop._update_mpo()  # from the current (reset) poses
+    torch.testing.assert_close(observed, env.mpo_robot)
+
+
 def test_two_stage_needs_a_pretrained_policy(tmp_path):
     import run
 

@@ -3,7 +3,8 @@
 Per env step (a step hook of the env, on device):
   contacts of the step (part frame) -> ContactBuffer.insert (one launch for all envs);
   per-env affordance map gathered from the per-object CP scores; max-affordance point (MPO) in the
-  robot frame -> observation; MPR = weight * (1/(1+d^2))^2 (doubled within 0.1 m) -> reward.
+  robot frame -> MPR = weight * (1/(1+d^2))^2 (doubled within 0.1 m) -> reward; after the resets
+  (a points hook) the MPO again, from the reset poses -> observation.
 Between PPO iterations (``update``):
   DGT = dynamic_ground_truth(canonical clouds, buffers) per object; the Contact Predictor is trained
   with the success-weighted loss (gated until mean success passes the threshold); CP scores are
@@ -137,6 +138,8 @@ class AffordanceLoop:
         """Ray-cast clouds change every step: the CP then scores each env's current cloud per step."""
         if self.per_step_inference:
             env.points_hooks.append(self.on_points)
+        elif c.uses_affordance and c.uses_mpo:
+            env.points_hooks.append(self.on_points_presampled)
         self._update_env_maps()
 
     @staticmethod
@@ -176,6 +179,11 @@ class AffordanceLoop:
         env.affordance.copy_(scores)
         if self.cfg.uses_mpo or self.cfg.uses_mpr:
             env.mpo_robot.copy_(max_affordance_point(xyz_robot.contiguous(), scores, delta=self.cfg.mpo_delta))
+
+    def on_points_presampled(self, env, points: torch.Tensor):
+        """Pre-sampled mode, at the observation (after the step's resets): the MPO again, from the
+        poses the cloud was moved with (``on_step`` computed it before the resets, for the MPR)."""
+        self._update_mpo()
 
     def _update_env_maps(self):
         """Gather the per-object scores into every env's affordance map, then refresh the MPO."""
