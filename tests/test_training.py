@@ -78,6 +78,7 @@ def test_every_variant_runs_one_iteration(tmp_path, variant):
     base_dim = 11 * 3 + 3 + 4
     extra = {"ours": 3, "rl": 0, "no_mpo": 0, "no_mpr": 3, "multitask": 2}[variant]
     assert obs["policy"].shape[1] == base_dim + extra
+    assert r.loop.buffer.capacity == 512 and r.run_info["buffer_capacity"] == 512
     sl = r.env.policy_obs_slices()
     assert max(v.stop for v in sl.values()) == obs["policy"].shape[1] and ("mpo" in sl) == (extra == 3)
     if "mpo" in sl:
@@ -102,6 +103,9 @@ def test_same_seed_same_initial_networks(tmp_path):
         nets.append({k: v.clone() for k, v in loop.predictor.state_dict().items()})
         torch.manual_seed(123)  # whatever ran in between: build() seeds what it builds
     assert all(torch.equal(nets[0][k], nets[1][k]) for k in nets[0])
+    assert loop.buffer.capacity == 512
+    env, loop, cfg, info = run.build(args_for(tmp_path, "--task", "close_door", "--buffer-capacity", "64"))
+    assert loop.buffer.capacity == 64 and info["buffer_capacity"] == 64
     assert not all(torch.equal(nets[0][k], nets[2][k]) for k in nets[0])
 
 

@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pretrained", default=None, help="two_stage: checkpoint of a trained 'rl' policy")
     p.add_argument("--stage1-iterations", type=int, default=50,
                    help="two_stage: iterations of stage 1 (the fixed pretrained policy's contacts train the CP)")
+    p.add_argument("--buffer-capacity", type=int, default=512,
+                   help="contact records per object (the paper's l = 512; random eviction, so the history it "
+                        "spans shortens as replicas grow)")
     p.add_argument("--cloud-mode", default="presampled", choices=["presampled", "raycast"])
     p.add_argument("--contact-source", default="physics", choices=["physics", "proxy"])
     p.add_argument("--num-points", type=int, default=None, help="object points per env (default 2048; CPU 256)")
@@ -223,7 +226,8 @@ def build(args):
         overrides["cloud__num_surface"] = 4 * num_points
     env = make_env(args.task, num_envs, device=device, seed=args.seed + 7919 * rank, objects=objs, **overrides)
     acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu, cp_precision=args.cp_precision,
-                         object_vocab=vocab if args.variant == "multitask" else None)
+                         object_vocab=vocab if args.variant == "multitask" else None,
+                         buffer_capacity=args.buffer_capacity)
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     torch.manual_seed(args.seed)  # the Contact Predictor's initial weights (the same on every rank)
@@ -232,7 +236,7 @@ def build(args):
     train_cfg, precision, policy_kernel = runner_cfg(args, num_envs, cpu)
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
-                cp_precision=acfg.cp_precision,
+                cp_precision=acfg.cp_precision, buffer_capacity=acfg.buffer_capacity,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"])
     if args.variant == "multitask":
