@@ -44,10 +44,12 @@ def params(runner):
     return out
 
 
-@pytest.mark.parametrize("task", ["pull_drawer"])
-def test_checkpoint_resume_reproduces_uninterrupted_run(tmp_path, task):
+@pytest.mark.parametrize("task,mode", [("pull_drawer", "presampled"), ("open_door", "raycast")])
+def test_checkpoint_resume_reproduces_uninterrupted_run(tmp_path, task, mode):
+    """(ray-cast clouds: a resumed run's first observation repeats the sampling of the uninterrupted
+    run's, which took it before the checkpoint was written)"""
     torch.manual_seed(0)
-    a = make_runner(tmp_path / "a", "--task", task)
+    a = make_runner(tmp_path / "a", "--task", task, "--cloud-mode", mode)
     a.learn(2)
     assert os.path.isfile(tmp_path / "a" / "model_2.pt") and os.path.isfile(tmp_path / "a" / "latest.pt")
     ck = torch.load(tmp_path / "a" / "model_1.pt", weights_only=False)
@@ -58,7 +60,7 @@ def test_checkpoint_resume_reproduces_uninterrupted_run(tmp_path, task):
     buf_full = a.loop.buffer.state_dict()
 
     # A fresh process-equivalent: new env and runner, resumed from the iteration-1 checkpoint.
-    b = make_runner(tmp_path / "b", "--task", task)
+    b = make_runner(tmp_path / "b", "--task", task, "--cloud-mode", mode)
     b.load(str(tmp_path / "a" / "model_1.pt"))
     assert b.completed_iterations == 1
     b.learn(1)
@@ -583,3 +585,63 @@ def test_eval_writes_the_comparison_with_the_baseline(tmp_path, monkeypatch):
     (tmp_path / "bad.csv").write_text("object,split\nx,train\n")
     with pytest.raises(SystemExit, match="not a per_object.csv of train/eval.py"):
         eval_cmd.main(["--from-tables", str(tmp_path / "bad.csv"), "--out", str(tmp_path / "bad")])
+
+
+def test_broken_transitions_never_train(tmp_path):
+    """A broken env's transition (reset, reported as a time-out with reward 0) ends its trajectory
+    at s_t with V(s_t): zero advantage, return V(s_t); it is left out of the advantage
+    normalisation and of every mini-batch; its episode is not counted as finished."""
+    r = make_runner(tmp_path, "--task", "close_door", "--variant", "rl", "--steps-per-env", "6")
+    env, alg = r.env, r.alg
+    assert type(alg).__name__ == "AffordPPO"
+    T, E = 6, env.num_envs
+    obs = env.get_observations()
+    with torch.inference_mode():
+        for t in range(T):
+            actions = alg.act(obs)
+            if t == 2:
+                env._qd[1, 2] = float("nan")  # env 1's physics breaks in this step
+            obs, rew, dones, extras = env.step(actions)
+            assert extras["broken"].tolist() == [False, t == 2]
+            alg.process_env_step(obs, rew, dones, extras)
+        alg.compute_returns(obs)
+    st = alg.storage
+    assert alg.num_invalid_last == 1 and bool(alg.invalid[2, 1, 0]) and int(alg.invalid.sum()) == 1
+    assert torch.equal(st.rewards[2, 1], st.values[2, 1])  # the trajectory ends at s_t with its own value
+    torch.testing.assert_close(st.returns[2, 1], st.values[2, 1])
+    # the step before it bootstraps from V(s_t) (a truncation), not from the broken transition
+    raw1 = st.returns[1, 1] - st.values[1, 1]
+    torch.testing.assert_close(raw1, st.rewards[1, 1] + alg.gamma * st.values[2, 1] - st.values[1, 1])
+    valid = st.advantages[~alg.invalid]
+    assert torch.isnan(st.advantages[2, 1]).all() and not torch.isnan(valid).any()
+    assert abs(float(valid.mean())) < 1e-5 and abs(float(valid.std()) - 1.0) < 1e-4  # normalised over valid only
+    rows = []
+    forward = alg.actor.forward
+
+    def spy(obs, *a, **k):
+        rows.append(obs.batch_size[0])
+        return forward(obs, *a, **k)
+
+    alg.actor.forward = spy
+    losses = alg.update()
+    del alg.actor.forward
+    epochs = alg.num_learning_epochs
+    assert sum(rows) == epochs * (T * E - 1), rows  # every valid transition once per epoch, the broken one never
+    assert all(torch.isfinite(torch.tensor(float(v))) for v in losses.values())
+    assert "mini_batch_generator" not in vars(st)  # the filter was for that update only
+
+
+def test_broken_episode_is_not_a_finished_episode(tmp_path):
+    from warp_afford.runner import _finished
+
+    dones = torch.tensor([1, 1, 0])
+    ex = {"broken": torch.tensor([False, True, False])}
+    assert _finished(dones, ex).tolist() == [True, False, False] and _finished(dones, {}).tolist() == [True, True, False]
+    r = make_runner(tmp_path, "--task", "close_door", "--variant", "ours")
+    env = r.env
+    env.reset_log_window()
+    env._qd[0, 2] = float("nan")
+    _, _, dones, extras = env.step(torch.zeros(env.num_envs, env.num_actions))
+    assert bool(dones[0]) and bool(extras["broken"][0])
+    assert float(extras["log"]["nonfinite_resets"]) == 1.0  # counted in this step's log, not the next one's
+    assert float(env._done_window) == 0.0  # the broken episode is not in the success window

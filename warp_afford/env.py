@@ -295,18 +295,21 @@ class AffordEnv(VecEnv):
         extra = self.extra_reward(self) if self.extra_reward is not None else None
         rewards, dones, success_any, finished_success = self._stage("reward_and_reset")(bad_physics, overflow, broken,
                                                                                         extra)
-        log = self._count_steps(bad_physics, overflow, solver_limit, dones, finished_success)
+        log = self._count_steps(bad_physics, overflow, broken, solver_limit, dones, finished_success)
         self._reset_physics()  # the reset worlds' solver warm start and body poses (Newton)
         self.extras = {
             "time_outs": dones,  # time-out or broken: the value of the last state bootstraps
             "success": success_any,
             "episode_done": dones,
             "object_id": self.object_id,
+            "broken": broken,  # reset for broken physics: not a finished episode, its transition must not train
             "log": log,
         }
         self._mark("reward+resets")
 
-        # 7. observations (point clouds + robot state).
+        # 7. observations (point clouds + robot state; ray-cast clouds sample afresh every step).
+        if self.clouds.raycast is not None:
+            self.clouds.raycast.advance()
         obs = self.get_observations()
         self._mark("observations")
         return obs, rewards, dones.to(torch.long), self.extras
@@ -367,25 +370,26 @@ class AffordEnv(VecEnv):
         self._reset_state(dones)
         return rewards, dones, success_any, finished_success
 
-    def _count_steps(self, bad_physics, overflow, solver_limit, dones, finished_success) -> dict:
-        """The counters summed over envs, and the log dict. Plain torch, outside the compiled
-        stages, which keeps those per-env elementwise work: a Triton reduction took 481 us per step
-        in the reward + resets segment at 4092 envs (H100, session 8), where ATen's sums take
-        microseconds."""
+    def _count_steps(self, bad_physics, overflow, broken, solver_limit, dones, finished_success) -> dict:
+        """The counters summed over envs (this step included), and the log dict. Plain torch,
+        outside the compiled stages, which keeps those per-env elementwise work: a Triton reduction
+        took 481 us per step in the reward + resets segment at 4092 envs (H100, session 8), where
+        ATen's sums take microseconds."""
         self.num_solver_limit_steps += solver_limit.sum()
+        self.num_nonfinite_resets += bad_physics.sum()
+        self.num_overflow_resets += overflow.sum()
         # Success of the episodes finished since reset_log_window() (the runner calls it per
-        # iteration); a per-step ratio would be diluted by the steps where no episode ends.
-        self._succ_window += finished_success.sum()
-        self._done_window += dones.sum()
-        log = {
+        # iteration); a per-step ratio would be diluted by the steps where no episode ends. An
+        # episode cut short by broken physics is not a finished one.
+        ok = ~broken
+        self._succ_window += (finished_success & ok).sum()
+        self._done_window += (dones & ok).sum()
+        return {
             "success_rate": self._succ_window / self._done_window.clamp(min=1.0),
             "nonfinite_resets": self.num_nonfinite_resets.float(),
             "overflow_resets": self.num_overflow_resets.float(),
             "solver_limit_steps": self.num_solver_limit_steps.float(),
         }
-        self.num_nonfinite_resets += bad_physics.sum()
-        self.num_overflow_resets += overflow.sum()
-        return log
 
     def _apply_actions(self, actions: torch.Tensor):
         """Actions [E, A] in [-1, 1] -> accumulated PD joint targets (clamped to the joint limits)

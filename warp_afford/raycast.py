@@ -45,7 +45,10 @@ class RaycastClouds:
         """float32 [E, V, 7]: camera -> world of every env's cameras."""
         self.capacity = len(cfg.views) * W * H
         self.step = torch.zeros((1,), dtype=torch.int32, device=dev)
-        """int32 [1]: clouds computed so far (on device, advanced in place: the step graph replays it)."""
+        """int32 [1]: env steps so far, the sampling seed's offset (on device, advanced in place by
+        :meth:`advance` in every env step: the step graph replays it). Observations taken between
+        steps (reset, the runner's refresh after a CP update, a resumed run's first) reuse it, so
+        they repeat the last step's sampling and a resumed run samples as the uninterrupted one."""
 
     def compute(self, env):
         """(points float32 [E, N, 3] robot frame, is_part bool [E, N], valid bool [E, N])."""
@@ -56,5 +59,8 @@ class RaycastClouds:
             capacity=self.capacity, num_points=self.cfg.num_points, method="uniform",
             seed=(self.cfg.seed * 1000003) & 0x3FFFFFFF, seed_offset=self.step, frame_pose_world=env.mount_pose_world,
         )
-        self.step.add_(1).remainder_(1 << 30)
         return out["points"], out["labels"] == 2, out["mask"]
+
+    def advance(self):
+        """The next env step's sampling (called once per step, before its observation)."""
+        self.step.add_(1).remainder_(1 << 30)

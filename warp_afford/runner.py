@@ -78,6 +78,13 @@ def atomic_save(obj, path: str):
     os.replace(tmp, path)
 
 
+
+def _finished(dones: torch.Tensor, extras: dict) -> torch.Tensor:
+    """bool [E]: episodes that ended this step, without those cut short by broken physics."""
+    d = dones.bool()
+    broken = extras.get("broken")
+    return d if broken is None else d & ~broken.to(d.device)
+
 class AffordRunner(OnPolicyRunner):
     """OnPolicyRunner + AffordanceLoop + resumable checkpoints.
 
@@ -185,15 +192,16 @@ class AffordRunner(OnPolicyRunner):
                     timer.mark("env_step")
                     if cfg.get("check_for_nan", True):
                         nan_seen = _nan_flags(obs, rewards, nan_seen)  # on device: no per-step host sync
-                    if self.loop is not None:
-                        self.loop.on_episode_end(dones, extras["success"])
+                    if self.loop is not None:  # episodes cut short by broken physics are not counted
+                        self.loop.on_episode_end(_finished(dones, extras), extras["success"])
                     obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
                     self.alg.process_env_step(obs, rewards, dones, extras)
                     self._episode_stats_step(rewards, dones, extras)
                 if nan_seen is not None and bool(nan_seen.any()):  # one sync per iteration
                     bad = [k for k, f in zip([*obs.keys(), "rewards"], nan_seen.tolist()) if f]
                     raise ValueError(f"NaN in the env outputs {bad} during iteration {it}: a bug in the env's step() "
-                                     "(non-finite physics is reset on device and never reaches PPO)")
+                                     "(non-finite physics is made finite and reset on device, and AffordPPO keeps "
+                                     "its transitions out of the update)")
                 timer.mark("storage")
                 self._episode_stats_flush()
                 collect_time = time.time() - t0
@@ -281,7 +289,8 @@ class AffordRunner(OnPolicyRunner):
         lg.cur_reward_sum += rewards
         lg.cur_episode_length += 1
         d = dones > 0
-        self._ep_pending.append(torch.stack([d.float(), lg.cur_reward_sum, lg.cur_episode_length]))  # stack copies
+        finished = _finished(dones, extras)  # a broken env's episode is reset but not recorded
+        self._ep_pending.append(torch.stack([finished.float(), lg.cur_reward_sum, lg.cur_episode_length]))  # copies
         lg.cur_reward_sum.masked_fill_(d, 0.0)
         lg.cur_episode_length.masked_fill_(d, 0.0)
 

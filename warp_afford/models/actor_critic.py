@@ -321,7 +321,7 @@ def default_train_cfg(
         "logger": logger,
         "obs_groups": copy.deepcopy(groups),
         "algorithm": {
-            "class_name": "rsl_rl.algorithms:PPO",
+            "class_name": "warp_afford.ppo:AffordPPO",  # rsl-rl PPO; broken envs' transitions never train
             "num_learning_epochs": int(num_learning_epochs),
             "num_mini_batches": int(num_mini_batches),
             "clip_param": 0.2,
