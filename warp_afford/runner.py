@@ -1,7 +1,8 @@
 """rsl-rl's OnPolicyRunner with the affordance loop between PPO iterations and full checkpoints.
 
-The PPO algorithm, storage and models are rsl-rl's own (the policy is plugged in through the
-``class_name`` of the runner cfg). This runner only adds, per iteration: the per-object episode
+The PPO algorithm and storage are rsl-rl's own, except that ``warp_afford.ppo.AffordPPO`` keeps
+the transitions of broken envs out of the update; the policy is plugged in through the
+``class_name`` of the runner cfg. This runner only adds, per iteration: the per-object episode
 bookkeeping and the Contact Predictor update of ``AffordanceLoop``; atomic checkpoints holding
 policy, optimiser, CP, its optimiser, contact buffers, env state, iteration and every RNG state,
 so that a resumed CPU run reproduces the uninterrupted one exactly; and a progress bar.
