@@ -4,7 +4,8 @@
 
 For each checkpoint and split, every object gets ``--replicas`` envs that run ``--episodes``
 episodes each with the deterministic policy (the mean action); an episode succeeds if the task's
-criterion held at any step. ASR = mean success over objects; MP = share of objects with success
+criterion held at any step (an episode cut short by broken physics counts, with the success it
+had reached by then). ASR = mean success over objects; MP = share of objects with success
 >= 50 % (the paper's definitions). Checkpoints of the same task and variant (e.g. several seeds)
 are aggregated to mean +- std. Writes ``results.md``, ``results.csv`` and ``per_object.csv`` (and,
 with checkpoints of ``--baseline`` among them, ``comparison.md`` / ``.csv``: each other method's

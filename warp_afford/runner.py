@@ -79,12 +79,12 @@ def atomic_save(obj, path: str):
     os.replace(tmp, path)
 
 
-
 def _finished(dones: torch.Tensor, extras: dict) -> torch.Tensor:
     """bool [E]: episodes that ended this step, without those cut short by broken physics."""
     d = dones.bool()
     broken = extras.get("broken")
     return d if broken is None else d & ~broken.to(d.device)
+
 
 class AffordRunner(OnPolicyRunner):
     """OnPolicyRunner + AffordanceLoop + resumable checkpoints.
