@@ -126,6 +126,11 @@ def test_determinism():
     a, b = generate("drawer", 9), generate("drawer", 9, width=0.5)
     pa, pb = a.extra["params"], b.extra["params"]
     assert pb["width"] == 0.5 and {k: v for k, v in pa.items() if k != "width"} == {k: v for k, v in pb.items() if k != "width"}
+    # yes/no overrides read as such (bool("False") is True), and a bad one is named
+    for v, want in (("False", False), ("true", True), (0, False), (True, True)):
+        assert generate("drawer", 9, plinth=v).extra["params"]["plinth"] is want
+    with pytest.raises(ValueError, match="override 'maybe' is not a yes/no value"):
+        generate("drawer", 9, plinth="maybe")
 
 
 def test_parameter_ranges_and_joint_conventions(all_objects):
@@ -630,3 +635,15 @@ def test_mesh_objects_share_a_scene_only_with_equal_piece_counts(tmp_path):
     box_door = generate("door_left", 0)
     with pytest.raises(ValueError, match="convex meshes"):
         build_scene([small, box_door], 2, wp.get_device("cpu"), SceneCfg())
+
+
+def test_make_env_takes_the_task_category_of_a_partnet_cabinet(tmp_path):
+    """A PartNet-Mobility cabinet with a door and a drawer: a door task gets its door joint and a
+    drawer task its drawer joint (make_env and run.py --objects pass the task's category)."""
+    from warp_afford import make_env
+
+    folder = make_partnet_sample(tmp_path / "7001")
+    door = make_env("open_door", 1, device="cpu", objects=folder, cloud__num_points=64, cloud__num_surface=256)
+    assert [o.name for o in door.scene.objects] == ["partnet_7001_joint_0"]
+    drawer = make_env("pull_drawer", 1, device="cpu", objects=[folder], cloud__num_points=64, cloud__num_surface=256)
+    assert [o.name for o in drawer.scene.objects] == ["partnet_7001_joint_1"]

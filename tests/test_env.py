@@ -275,7 +275,7 @@ def test_num_envs_not_multiple_of_objects():
 def test_topology_mismatch_names_the_object():
     from warp_afford import make_env
 
-    with pytest.raises(ValueError, match="needs a revolute joint"):
+    with pytest.raises(ValueError, match=r"object '.*' is a drawer, not a door: pass only door objects"):
         make_env("open_door", 1, device="cpu", objects=[shipped("drawer")[0]])
 
 

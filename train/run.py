@@ -190,7 +190,7 @@ def build(args):
     task = get_task(args.task)
     AffordanceCfg(variant=args.variant)  # validates the variant name early
     if args.objects:
-        objs = load_objects(args.objects)
+        objs = load_objects(args.objects, category=task.category)  # e.g. a cabinet's doors for a door task
     elif args.variant == "multitask":  # the paper's oracle baseline trains on the train and test objects
         objs = shipped_split(task.category, "train") + shipped_split(task.category, "test")
     else:

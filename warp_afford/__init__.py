@@ -71,7 +71,9 @@ def make_env(task: str, num_envs: int, *, device: str | None = None, seed: int =
 
         objs = shipped_split(t.category, split)
     else:
-        objs = load_objects(objects)  # no category filter: a wrong object is an error below, never dropped
+        # The task's category picks which joints of a PartNet-Mobility asset become objects and which
+        # objects a directory search keeps; an object named explicitly of another category is an error.
+        objs = load_objects(objects, category=t.category)
     for o in objs:
         want = t.joint_type
         if o.joint_type != want:

@@ -66,6 +66,15 @@ HANDLE_TYPES = ("bar", "loop", "knob")
 # --------------------------------------------------------------------------------------------
 
 
+
+def _as_bool(v) -> bool:
+    """An override of a yes/no parameter: a bool, 0 / 1 or 'true' / 'false' (bool('False') would be True)."""
+    if isinstance(v, (bool, np.bool_)) or v in (0, 1):
+        return bool(v)
+    if isinstance(v, str) and v.strip().lower() in ("true", "false", "1", "0", "yes", "no"):
+        return v.strip().lower() in ("true", "1", "yes")
+    raise ValueError(f"override {v!r} is not a yes/no value (true / false)")
+
 class Sampler:
     """Named random draws with optional overrides; records every value in ``values``.
 
@@ -86,7 +95,7 @@ class Sampler:
     def choice(self, name: str, options, p=None):
         options = list(options)
         x = options[int(self.rng.choice(len(options), p=p))]
-        value = self._take(name, x, type(x))
+        value = self._take(name, x, _as_bool if isinstance(x, bool) else type(x))
         if value not in options:
             raise ValueError(f"Family {self.family!r}: parameter {name}={value!r} is not one of {options}")
         return value
