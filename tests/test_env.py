@@ -290,6 +290,23 @@ def test_cuda_without_gpu():
         make_env("open_door", 1, device="cuda:0")
 
 
+def test_cuda_index_and_spelling_are_checked(monkeypatch):
+    """A GPU index the machine does not have, or a malformed one, is named (a faked 2-GPU machine)."""
+    import warp as wp
+
+    from warp_afford import resolve_device
+
+    monkeypatch.setattr(wp, "is_cuda_available", lambda: True)
+    monkeypatch.setattr(wp, "get_cuda_device_count", lambda: 2)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert resolve_device("cuda") == "cuda:0" and resolve_device("cuda:1") == "cuda:1"
+    with pytest.raises(ValueError, match=r"device='cuda:2': this machine has 2 CUDA GPU\(s\) \(cuda:0 to cuda:1\)"):
+        resolve_device("cuda:2")
+    with pytest.raises(ValueError, match="Unknown device 'cuda:x'"):
+        resolve_device("cuda:x")
+
+
 def test_missing_and_malformed_usd(tmp_path):
     from warp_afford import make_env
 

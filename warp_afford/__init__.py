@@ -32,6 +32,12 @@ def resolve_device(device: str | None) -> str:
             )
         if device == "cuda":
             device = "cuda:0"
+        idx = device.partition(":")[2]
+        if not idx.isdigit():
+            raise ValueError(f"Unknown device {device!r}; use 'cpu', 'cuda' or 'cuda:N'")
+        count = min(wp.get_cuda_device_count(), torch.cuda.device_count())
+        if int(idx) >= count:
+            raise ValueError(f"device={device!r}: this machine has {count} CUDA GPU(s) (cuda:0 to cuda:{count - 1})")
         return device
     if device != "cpu":
         raise ValueError(f"Unknown device {device!r}; use 'cpu', 'cuda' or 'cuda:N'")

@@ -1,5 +1,7 @@
 """Push drawer: start 0.2 m open, push it to within 0.01 m of closed (RLAfford; close tasks are
-penalised by 10 x the joint position, drawers included: the x2 of drawers is for progress only)."""
+penalised by 10 x the joint position, drawers included: the x2 of drawers is for progress only).
+A drawer that travels less than 0.2 m starts fully open (``Task.start_q`` clamps to the limits):
+3 of the 44 shipped train drawers and 4 of the 16 test ones."""
 
 from .base import Task
 
