@@ -647,3 +647,14 @@ def test_make_env_takes_the_task_category_of_a_partnet_cabinet(tmp_path):
     assert [o.name for o in door.scene.objects] == ["partnet_7001_joint_0"]
     drawer = make_env("pull_drawer", 1, device="cpu", objects=[folder], cloud__num_points=64, cloud__num_surface=256)
     assert [o.name for o in drawer.scene.objects] == ["partnet_7001_joint_1"]
+
+
+def test_partnet_joint_without_range_is_skipped_with_a_warning(tmp_path):
+    folder = make_partnet_sample(tmp_path / "7001")
+    urdf = folder / "mobility.urdf"
+    urdf.write_text(urdf.read_text().replace('<limit lower="0" upper="0.35"/>', '<limit lower="0" upper="0"/>'))
+    with pytest.warns(UserWarning, match=r"joint 'joint_1' has no range to open \(limits 0.0, 0.0\): skipped"):
+        objs = partnet.load_partnet(folder)
+    assert [o.name for o in objs] == ["partnet_7001_joint_0"]
+    with pytest.raises(ValueError, match="joint 'joint_1' has no range to open"):
+        partnet.load_partnet(folder, joint="joint_1")

@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-envs", type=int, default=None, help="total envs (a multiple of the object count)")
     p.add_argument("--num-objects", type=int, default=None, help="use the first N objects of the set")
     p.add_argument("--replicas", type=int, default=None, help="envs per object (alternative to --num-envs)")
-    p.add_argument("--objects", nargs="*", default=None, help="USD files / dirs / PartNet folders (default: shipped)")
+    p.add_argument("--objects", nargs="+", default=None, help="USD files / dirs / PartNet folders (default: shipped)")
     p.add_argument("--device", default=None, help="cuda, cuda:N or cpu (default: cuda if present)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-iterations", type=int, default=None)

@@ -467,6 +467,10 @@ def load_partnet(
         if rng <= 1e-9:
             if joint is not None:
                 raise ValueError(f"{urdf}: joint {j.name!r} has no range to open (limits {j.lower}, {j.upper})")
+            import warnings
+
+            warnings.warn(f"{urdf}: joint {j.name!r} has no range to open (limits {j.lower}, {j.upper}): skipped",
+                          stacklevel=2)
             continue
         axis_p = sign * j.axis
 
