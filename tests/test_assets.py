@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 
 from warp_afford.assets import (
@@ -611,9 +612,10 @@ def test_partnet_malformed_inputs(tmp_path):
         partnet.load_partnet(folder2)
 
 
-def test_mesh_objects_share_a_scene_only_with_equal_piece_counts(tmp_path):
+def test_mesh_objects_of_any_piece_counts_share_a_scene(tmp_path):
     """Newton 1.8 hands MuJoCo Warp per-world mesh data (each world simulates its own convex pieces);
-    a different piece count, or box and mesh objects together, is an error naming the object."""
+    objects with fewer pieces are padded with tiny hidden hulls (copies: the objects are unchanged);
+    box and mesh objects together are an error naming the object."""
     import warp as wp
 
     from warp_afford.scene import SceneCfg, build_scene
@@ -630,10 +632,25 @@ def test_mesh_objects_share_a_scene_only_with_equal_piece_counts(tmp_path):
     fewer = partnet.load_partnet(folder, category="door", scale=1.0)[0]
     fewer.name = "fewer"
     fewer.moving.meshes = fewer.moving.meshes[:-1]
-    with pytest.raises(ValueError, match=r"'fewer' has 12 base / 2 part convex meshes"):
-        build_scene([small, fewer], 2, wp.get_device("cpu"), SceneCfg())
+    sc = build_scene([small, fewer], 2, wp.get_device("cpu"), SceneCfg())
+    assert len(fewer.moving.meshes) == 2  # the given object is unchanged; the scene's copy is padded
+    padded = sc.objects[1].moving.meshes
+    assert len(padded) == 3 and padded[2].volume < 1e-8 and padded[2].is_watertight
+    hull = trimesh.Trimesh(fewer.moving.meshes[0].vertices).convex_hull
+    assert hull.contains(padded[2].vertices).all()  # hidden inside the first piece
+    assert sc.solver.mjw_model.geom_dataid.numpy().shape[0] == 2
+    from warp_afford import make_env
+    from warp_afford.assets.spec import pad_meshes
+
+    env = make_env("open_door", 2, device="cpu", objects=[small, fewer], cloud__num_points=64, cloud__num_surface=256)
+    for _ in range(3):
+        obs, rew, _, _ = env.step(torch.rand(2, env.num_actions) * 2 - 1)
+    assert torch.isfinite(rew).all() and int(env.num_nonfinite_resets) == 0 and int(env.num_overflow_resets) == 0
+
+    with pytest.raises(ValueError, match="more than the 1 slots"):
+        pad_meshes(fewer.moving, 1)
     box_door = generate("door_left", 0)
-    with pytest.raises(ValueError, match="convex meshes"):
+    with pytest.raises(ValueError, match=r"convex meshes but .*box \(procedural\) and mesh \(PartNet\) objects cannot"):
         build_scene([small, box_door], 2, wp.get_device("cpu"), SceneCfg())
 
 

@@ -170,6 +170,22 @@ def _object_world(obj: ArticulatedObject, robot_tpl, layout: RobotLayout, base_l
     return b, role_arr, mount, (base, part, b.joint_dof_count - 1)
 
 
+def _pad_mesh_slots(objects: list) -> list:
+    """Mesh objects (PartNet) padded to the scene's largest base / part convex-piece counts
+    (:func:`assets.spec.pad_meshes`: copies; the given objects are not changed)."""
+    import dataclasses
+
+    from .assets.spec import pad_meshes
+
+    mesh = [o for o in objects if o.base.meshes and o.moving.meshes]
+    if len(mesh) != len(objects):
+        return objects  # box objects (or a mix: refused by the count check)
+    nb = max(len(o.base.meshes) for o in objects)
+    np_ = max(len(o.moving.meshes) for o in objects)
+    return [o if (len(o.base.meshes), len(o.moving.meshes)) == (nb, np_) else
+            dataclasses.replace(o, base=pad_meshes(o.base, nb), moving=pad_meshes(o.moving, np_)) for o in objects]
+
+
 def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: SceneCfg | None = None) -> Scene:
     """Build the Newton model and SolverMuJoCo for ``num_envs`` worlds over ``objects``.
 
@@ -189,6 +205,7 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
             f"(e.g. {k * max(1, round(num_envs / k))})"
         )
     n = num_envs // k
+    objects = _pad_mesh_slots(objects)
     jt = objects[0].joint_type
     nb, np_ = len(objects[0].base.boxes), len(objects[0].moving.boxes)
     for o in objects:
@@ -201,9 +218,8 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
         if meshes != meshes0:
             raise ValueError(
                 f"Object {o.name!r} has {meshes[0]} base / {meshes[1]} part convex meshes but {objects[0].name!r} has "
-                f"{meshes0[0]} / {meshes0[1]}: MuJoCo Warp needs the same geoms in every world (per-world mesh "
-                "shapes may differ, their count may not): group objects by convex-piece count, one scene per group, "
-                "and never put box (procedural) and mesh (PartNet) objects in one scene"
+                f"{meshes0[0]} / {meshes0[1]}: MuJoCo Warp needs the same geoms in every world, so box "
+                "(procedural) and mesh (PartNet) objects cannot share one scene"
             )
         if len(o.base.boxes) != nb or len(o.moving.boxes) != np_:
             raise ValueError(

@@ -231,3 +231,32 @@ def object_digest(obj: ArticulatedObject) -> str:
         if a is not None:
             arr(a)
     return h.hexdigest()
+
+
+PAD_MESH_EDGE = 0.002
+"""Edge length [m] of the tetrahedra that :func:`pad_meshes` hides inside a part's first mesh."""
+
+
+def pad_meshes(part: Part, n: int) -> Part:
+    """A copy of ``part`` with ``n`` convex meshes: tiny regular tetrahedra (edge ``PAD_MESH_EDGE``)
+    appended at the vertex mean of ``part.meshes[0]``, which lies inside that convex hull, so they
+    never touch anything the hull does not. MuJoCo Warp needs the same geoms in every world; the
+    padding lets objects of different convex-piece counts share one scene."""
+    import dataclasses
+
+    import trimesh
+
+    if len(part.meshes) > n:
+        raise ValueError(f"Part has {len(part.meshes)} convex meshes, more than the {n} slots")
+    if len(part.meshes) == n:
+        return part
+    if not part.meshes:
+        raise ValueError("Cannot pad a part without convex meshes: the padding hides inside the first one")
+    c = np.asarray(part.meshes[0].vertices, dtype=np.float64).mean(axis=0)
+    a = PAD_MESH_EDGE / np.sqrt(8.0)  # vertices (+-a, +-a, +-a) with an even number of minus signs: edge 2a*sqrt(2)
+    tet = np.array([[a, a, a], [a, -a, -a], [-a, a, -a], [-a, -a, a]])
+    pads = [trimesh.Trimesh(tet + c, [[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]], process=False)
+            for _ in range(n - len(part.meshes))]
+    for m in pads:
+        m.fix_normals()
+    return dataclasses.replace(part, meshes=list(part.meshes) + pads)
