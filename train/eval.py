@@ -64,7 +64,7 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     env = make_env(info["task"], k * replicas, device=device, seed=int(info.get("seed", 0)) + 1000, objects=objs,
                    cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=cloud_mode,
                    contact_source="none")
-    info = dict(info, eval_cloud_mode=cloud_mode)
+    info = dict(info, eval_cloud_mode=cloud_mode, iteration=int(ck.get("iter", -1)))
     acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)),
                          cp_precision=info.get("cp_precision", "fp32"), object_vocab=info.get("object_vocab"))
     loop = AffordanceLoop(env, acfg)
@@ -216,13 +216,10 @@ def main(argv=None):
         if not args.select_best:
             add(ck, *evaluate(ck, args.splits))
             continue
-        import torch
-
         cands = []
         for c in run_candidates(ck, args.select_every):
             table, info = evaluate(c, ["train"])
-            it = int(torch.load(c, weights_only=False, map_location="cpu").get("iter", -1))
-            cands.append((c, it, seed_metrics(table)["train_asr"], table, info))
+            cands.append((c, info["iteration"], seed_metrics(table)["train_asr"], table, info))
         best = pick_best([(it, asr) for _, it, asr, _, _ in cands])
         for i, (c, it, asr, _, _) in enumerate(cands):
             selection.append(dict(run=ck, checkpoint=c, iteration=it, train_asr=asr, chosen=int(i == best)))

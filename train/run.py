@@ -311,15 +311,14 @@ def _two_stage_collect(env, loop, train_cfg, args, pretrained: dict):
     policy's mean success never passed the gate): a frozen untrained CP would make the ablation void."""
     import torch
 
-    from warp_afford.runner import AffordRunner
+    from warp_afford.runner import AffordRunner, randomize_episode_phase
 
     use_mpo, extra_reward = env.use_mpo, env.extra_reward
     env.use_mpo, env.extra_reward = False, None  # the pretrained policy's observation and reward
     pre = AffordRunner(env, train_cfg, loop=None, log_dir=None, device=str(env.device), progress=False)
     pre.alg.load(pretrained, {"actor": True}, strict=True)
     policy = pre.get_inference_policy(str(env.device))
-    buf = env.episode_length_buf
-    buf.copy_(torch.randint(0, int(env.max_episode_length), tuple(buf.shape), device=buf.device))
+    randomize_episode_phase(env)
     obs = env.get_observations()
     stats = {}
     for it in range(args.stage1_iterations):
@@ -347,10 +346,11 @@ def _two_stage_finetune_init(runner, env, pretrained: dict):
     a fresh optimiser."""
     from warp_afford.finetune import widen_state_dict
 
-    at = env.policy_obs_slices()["mpo"].start
+    mpo = env.policy_obs_slices()["mpo"]
     alg = runner.alg
     for key, model in (("actor_state_dict", alg._raw_actor), ("critic_state_dict", alg._raw_critic)):
-        model.load_state_dict(widen_state_dict(pretrained[key], model.state_dict(), at, 3), strict=True)
+        model.load_state_dict(widen_state_dict(pretrained[key], model.state_dict(), mpo.start, mpo.stop - mpo.start),
+                              strict=True)
 
 
 if __name__ == "__main__":

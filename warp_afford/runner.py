@@ -79,6 +79,13 @@ def atomic_save(obj, path: str):
     os.replace(tmp, path)
 
 
+def randomize_episode_phase(env) -> None:
+    """Start every env at a random point of its current episode (torch's seeded global RNG), so
+    that episodes end out of phase: every rollout holds all phases instead of the same steps."""
+    buf = env.episode_length_buf
+    buf.copy_(torch.randint(0, int(env.max_episode_length), tuple(buf.shape), device=buf.device))
+
+
 def _finished(dones: torch.Tensor, extras: dict) -> torch.Tensor:
     """bool [E]: episodes that ended this step, without those cut short by broken physics."""
     d = dones.bool()
@@ -154,8 +161,7 @@ class AffordRunner(OnPolicyRunner):
         fresh run, never on resume)."""
         env, cfg = self.env, self.cfg
         if init_at_random_ep_len:
-            buf = env.episode_length_buf
-            buf.copy_(torch.randint(0, int(env.max_episode_length), tuple(buf.shape), device=buf.device))
+            randomize_episode_phase(env)
         obs = env.get_observations().to(self.device)
         self.alg.train_mode()
         if self.is_distributed:
@@ -193,11 +199,12 @@ class AffordRunner(OnPolicyRunner):
                     timer.mark("env_step")
                     if cfg.get("check_for_nan", True):
                         nan_seen = _nan_flags(obs, rewards, nan_seen)  # on device: no per-step host sync
-                    if self.loop is not None:  # episodes cut short by broken physics are not counted
-                        self.loop.on_episode_end(_finished(dones, extras), extras["success"])
+                    finished = _finished(dones, extras)  # episodes cut short by broken physics are not counted
+                    if self.loop is not None:
+                        self.loop.on_episode_end(finished, extras["success"])
                     obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
                     self.alg.process_env_step(obs, rewards, dones, extras)
-                    self._episode_stats_step(rewards, dones, extras)
+                    self._episode_stats_step(rewards, dones, finished.to(self.device), extras)
                 if nan_seen is not None and bool(nan_seen.any()):  # one sync per iteration
                     bad = [k for k, f in zip([*obs.keys(), "rewards"], nan_seen.tolist()) if f]
                     raise ValueError(f"NaN in the env outputs {bad} during iteration {it}: a bug in the env's step() "
@@ -276,10 +283,12 @@ class AffordRunner(OnPolicyRunner):
         return out
 
     # ------------------------------------------------------------------------------------------
-    def _episode_stats_step(self, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
+    def _episode_stats_step(self, rewards: torch.Tensor, dones: torch.Tensor, finished: torch.Tensor,
+                            extras: dict) -> None:
         """rsl-rl's Logger.process_env_step without its per-step host sync (``nonzero`` + ``.cpu()``):
         the returns and lengths of finished episodes are kept on device and handed to the logger's
-        buffers once per iteration by ``_episode_stats_flush``."""
+        buffers once per iteration by ``_episode_stats_flush``. ``finished``: the done envs whose
+        episode counts (not cut short by broken physics)."""
         lg = self.logger
         if lg.writer is None:
             return
@@ -289,8 +298,7 @@ class AffordRunner(OnPolicyRunner):
             lg.ep_extras.append(extras["log"])
         lg.cur_reward_sum += rewards
         lg.cur_episode_length += 1
-        d = dones > 0
-        finished = _finished(dones, extras)  # a broken env's episode is reset but not recorded
+        d = dones > 0  # a broken env's episode is reset but not recorded
         self._ep_pending.append(torch.stack([finished.float(), lg.cur_reward_sum, lg.cur_episode_length]))  # copies
         lg.cur_reward_sum.masked_fill_(d, 0.0)
         lg.cur_episode_length.masked_fill_(d, 0.0)

@@ -44,7 +44,7 @@ from typing import Callable
 
 import numpy as np
 
-from .spec import ArticulatedObject, Box, Part
+from .spec import ArticulatedObject, Box, Part, pad_count
 
 GAP = 0.003
 """Clearance between the moving part and the base [m] (front gap, drawer side/top/bottom gaps)."""
@@ -249,12 +249,8 @@ def generate_set(category: str, count: int, seed: int) -> list[ArticulatedObject
 def pad_boxes(part: Part, n: int) -> Part:
     """Append tiny boxes (half extents ``PAD_HALF_EXTENT``) at the centre of ``part.boxes[0]`` (hidden
     inside it) until ``part`` has ``n`` boxes; returns ``part`` (modified in place)."""
-    if len(part.boxes) > n:
-        raise ValueError(f"Part has {len(part.boxes)} boxes, more than the {n} slots")
-    if len(part.boxes) == n:
+    if pad_count(len(part.boxes), n, "boxes") == 0:
         return part
-    if not part.boxes:
-        raise ValueError("Cannot pad a part without boxes: the padding hides inside the first box")
     first = part.boxes[0]
     if np.any(first.half_extents <= PAD_HALF_EXTENT):
         raise ValueError(

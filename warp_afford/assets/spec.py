@@ -233,6 +233,16 @@ def object_digest(obj: ArticulatedObject) -> str:
     return h.hexdigest()
 
 
+def pad_count(have: int, n: int, what: str) -> int:
+    """How many padding pieces bring a part's ``have`` ``what`` (boxes, convex meshes) to ``n`` slots;
+    the padding hides inside the part's first piece, so a part with none cannot be padded."""
+    if have > n:
+        raise ValueError(f"Part has {have} {what}, more than the {n} slots")
+    if have == 0 and n > 0:
+        raise ValueError(f"Cannot pad a part without {what}: the padding hides inside the first one")
+    return n - have
+
+
 PAD_MESH_EDGE = 0.002
 """Edge length [m] of the tetrahedra that :func:`pad_meshes` hides inside a part's first mesh."""
 
@@ -246,17 +256,14 @@ def pad_meshes(part: Part, n: int) -> Part:
 
     import trimesh
 
-    if len(part.meshes) > n:
-        raise ValueError(f"Part has {len(part.meshes)} convex meshes, more than the {n} slots")
-    if len(part.meshes) == n:
+    extra = pad_count(len(part.meshes), n, "convex meshes")
+    if extra == 0:
         return part
-    if not part.meshes:
-        raise ValueError("Cannot pad a part without convex meshes: the padding hides inside the first one")
     c = np.asarray(part.meshes[0].vertices, dtype=np.float64).mean(axis=0)
     a = PAD_MESH_EDGE / np.sqrt(8.0)  # vertices (+-a, +-a, +-a) with an even number of minus signs: edge 2a*sqrt(2)
     tet = np.array([[a, a, a], [a, -a, -a], [-a, a, -a], [-a, -a, a]])
     pads = [trimesh.Trimesh(tet + c, [[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]], process=False)
-            for _ in range(n - len(part.meshes))]
+            for _ in range(extra)]
     for m in pads:
         m.fix_normals()
     return dataclasses.replace(part, meshes=list(part.meshes) + pads)
