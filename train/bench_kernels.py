@@ -30,6 +30,7 @@ import trimesh
 import warp as wp
 
 import warp_afford.kernels as K
+from warp_afford.clouds import CH_AFFORDANCE
 
 
 def sync(dev: torch.device):
@@ -417,7 +418,7 @@ def bench_policy_cloud(dev, E, Kn, N, F, iters, warmup, rows):
         out[:, :N, :3] = K.transform_points_by_part(pts, part, ids, part_poses, out=xyz, frame_pose_world=frame)
         out[:, :N, 3] = mask
         out[:, N:, :3] = K.finger_points(loc, fposes, frame_pose_world=frame)
-        out[:, :N, 4] = aff
+        out[:, :N, CH_AFFORDANCE] = aff
         out[:, N:, 3:5] = 0.0
         out[:, :N, 5] = 0.0
         out[:, N:, 5] = 1.0

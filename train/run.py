@@ -295,10 +295,12 @@ def _load_pretrained(path, task: str, device: str) -> dict:
 
 
 def _stage1_obs(obs):
-    """The pretrained 'rl' policy's view of an observation: affordance channel (4) of the cloud zeroed
+    """The pretrained 'rl' policy's view of an observation: affordance channel of the cloud zeroed
     (an 'rl' policy is trained with it at zero). A copy: the env's buffers are not touched."""
+    from warp_afford.clouds import CH_AFFORDANCE
+
     obs = obs.clone()
-    obs["points"][..., 4] = 0.0
+    obs["points"][..., CH_AFFORDANCE] = 0.0
     return obs
 
 

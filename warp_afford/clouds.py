@@ -22,6 +22,17 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+CH_XYZ = slice(0, 3)
+"""Channels of ``points`` holding x, y, z in the robot frame [m]."""
+CH_MOVING = 3
+"""Channel of ``points`` holding the moving-part mask (1 on the target part, 0 elsewhere)."""
+CH_AFFORDANCE = 4
+"""Channel of ``points`` holding the affordance score (written by the learning code, 0 by default)."""
+CH_FINGER = 5
+"""Channel of ``points`` holding the finger flag (1 on finger points)."""
+NUM_CHANNELS = 6
+"""Channels per point."""
+
 
 @dataclass
 class CloudCfg:

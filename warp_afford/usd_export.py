@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .clouds import CH_AFFORDANCE, CH_FINGER
+
 NS = "warp_afford"
 ROLE_NAMES = ("other", "hand", "part", "base")
 USD_SUFFIXES = (".usda", ".usd", ".usdc")
@@ -291,8 +293,8 @@ class RolloutRecorder:
         for w in self.worlds:
             p = pts[w]
             xyz = p[:, :3] + mount[w] + self.world_offsets[w]
-            colors = affordance_colors(p[:, 4])
-            colors[p[:, 5] > 0.5] = FINGER_COLOR
+            colors = affordance_colors(p[:, CH_AFFORDANCE])
+            colors[p[:, CH_FINGER] > 0.5] = FINGER_COLOR
             add_points(self.stage, xyz, colors, f"{self.viewer._root_path}/clouds/world_{w}", time=self.frame,
                        width=self.point_width)
 

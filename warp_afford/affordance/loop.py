@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..clouds import CH_AFFORDANCE
+
 VARIANTS = ("ours", "rl", "no_mpo", "no_mpr", "two_stage", "multitask")
 
 
@@ -175,7 +177,7 @@ class AffordanceLoop:
         N = env.clouds.num_object_points
         xyz_robot = points[:, :N, :3]
         scores = self.trainer.predict((xyz_robot + env.mount_world[:, None, :]).contiguous())
-        points[:, :N, 4] = scores
+        points[:, :N, CH_AFFORDANCE] = scores
         env.affordance.copy_(scores)
         if self.cfg.uses_mpo or self.cfg.uses_mpr:
             env.mpo_robot.copy_(max_affordance_point(xyz_robot.contiguous(), scores, delta=self.cfg.mpo_delta))
