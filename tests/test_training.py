@@ -196,6 +196,33 @@ def test_two_stage_trains_cp_on_pretrained_contacts_then_fine_tunes_the_pretrain
     torch.testing.assert_close(loop.buffer.counts, counts)  # frozen: no more inserts
 
 
+def test_two_stage_stopped_in_stage_2_does_not_repeat_stage_1(tmp_path, monkeypatch, rl_checkpoint):
+    """Stage 1's end state is saved (stage1.pt); the same command again restores it instead of
+    collecting, and then continues exactly as the run that wrote it. A different run refuses it."""
+    import dataclasses
+
+    import run
+
+    from warp_afford.tasks import TASKS
+
+    monkeypatch.setitem(TASKS, "close_door", dataclasses.replace(TASKS["close_door"], success_threshold=10.0,
+                                                                 episode_length=4))
+    args = TWO_STAGE + ["--pretrained", rl_checkpoint, "--stage1-iterations", "2", "--max-iterations", "1",
+                        "--log-dir", str(tmp_path / "ts")]
+    first = run.main(args)
+    assert (tmp_path / "ts" / "stage1.pt").is_file()
+    want = {k: v.clone() for k, v in first.alg._raw_actor.state_dict().items()}
+    monkeypatch.setattr(run, "_two_stage_collect", lambda *a, **k: pytest.fail("stage 1 ran again"))
+    again = run.main(args)
+    assert again.loop.frozen and again.loop.num_cp_updates == 2
+    got = again.alg._raw_actor.state_dict()
+    assert all(torch.equal(got[k], want[k]) for k in want)
+    with pytest.raises(SystemExit, match="stage 1 of a different run \\(differs in: stage1_iterations\\)"):
+        other = list(args)
+        other[other.index("--stage1-iterations") + 1] = "3"
+        run.main(other)
+
+
 def test_two_stage_refuses_a_cp_that_was_never_trained(tmp_path, rl_checkpoint):
     import run
 

@@ -260,7 +260,10 @@ def main(argv=None):
     two_stage = args.variant == "two_stage" and args.resume is None
     if two_stage:
         pretrained = _load_pretrained(args.pretrained, args.task, info["device"])
-        _two_stage_collect(env, loop, train_cfg, args, pretrained)
+        stage1 = _stage1_path(log_dir)
+        if not _restore_stage1(stage1, env, loop, args, info):
+            _two_stage_collect(env, loop, train_cfg, args, pretrained)
+            _save_stage1(stage1, env, loop, args, info)
 
     runner = AffordRunner(env, train_cfg, loop=loop, log_dir=log_dir, device=info["device"],
                           checkpoint_every=args.checkpoint_every, run_info=info, progress=not args.no_progress,
@@ -340,6 +343,56 @@ def _two_stage_collect(env, loop, train_cfg, args, pretrained: dict):
     loop.freeze()
     env.use_mpo, env.extra_reward = use_mpo, extra_reward
     env.reset()
+
+
+def _stage1_path(log_dir: str) -> str:
+    """Where stage 1 of two_stage leaves its result (one file per process under torch.distributed)."""
+    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    return os.path.join(log_dir, "stage1.pt" if world == 1 else f"stage1_rank{rank}.pt")
+
+
+def _stage1_key(args, info: dict) -> dict:
+    """What a saved stage 1 must match to stand in for a new one."""
+    return dict(run_info=info, pretrained=os.path.abspath(args.pretrained), stage1_iterations=args.stage1_iterations)
+
+
+def _save_stage1(path: str, env, loop, args, info: dict):
+    """Stage 1's end state (frozen CP and contact buffers, env, RNG), written atomically, so that a
+    two_stage run stopped in stage 2 before its first checkpoint does not repeat stage 1."""
+    import torch
+
+    from warp_afford.runner import _rng_state, atomic_save
+
+    atomic_save(dict(key=_stage1_key(args, info), affordance=loop.state_dict(), env=env.state_dict(),
+                     rng=_rng_state(torch.device(env.device)), num_cp_updates=loop.num_cp_updates), path)
+
+
+def _restore_stage1(path: str, env, loop, args, info: dict) -> bool:
+    """Load a saved stage 1 of this very run (same settings, same --pretrained, same
+    --stage1-iterations) instead of repeating it; the run then continues exactly as the one that
+    wrote it. False when there is none; an error when it belongs to a different run."""
+    import torch
+
+    from warp_afford.runner import _set_rng_state, _to_device
+
+    if not os.path.isfile(path):
+        return False
+    d = torch.load(path, weights_only=False, map_location=str(env.device))
+    want, have = _stage1_key(args, info), d.get("key", {})
+    if have != want:
+        diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+        if "run_info" in diff:
+            ri_w, ri_h = want["run_info"], have.get("run_info") or {}
+            diff = [k for k in diff if k != "run_info"] + sorted(
+                k for k in set(ri_w) | set(ri_h) if ri_w.get(k) != ri_h.get(k))
+        raise SystemExit(f"two_stage: {path} holds the stage 1 of a different run (differs in: {', '.join(diff)}); "
+                         "pass another --log-dir, or delete that file to run stage 1 again")
+    loop.load_state_dict(_to_device(d["affordance"], env.device))
+    loop.num_cp_updates = int(d["num_cp_updates"])
+    env.load_state_dict(_to_device(d["env"], env.device))
+    _set_rng_state(d["rng"], torch.device(env.device))
+    print(f"[warp-afford] two_stage: stage 1 restored from {path} ({loop.num_cp_updates} CP updates)", flush=True)
+    return True
 
 
 def _two_stage_finetune_init(runner, env, pretrained: dict):
