@@ -778,38 +778,39 @@ class AffordEnv(VecEnv):
         return TensorDict({"policy": policy, "points": points}, batch_size=[self.num_envs], device=self.device)
 
     def policy_obs_slices(self) -> dict:
-        """Name -> slice of the ``policy`` observation's columns, in :meth:`_policy_obs`'s order
-        (``mpo``, ``object_joint`` and ``extra`` only where present)."""
-        A = self.num_actions
-        parts = [("joint_pos", A), ("joint_vel", A), ("hand_tip", 3), ("hand_quat", 4), ("prev_actions", A)]
-        if self.use_mpo:
-            parts.append(("mpo", 3))
-        if self.cfg.full_obs:
-            parts.append(("object_joint", 2))
-        if self.extra_obs is not None:
-            parts.append(("extra", int(self.extra_obs.shape[1])))
+        """Name -> slice of the ``policy`` observation's columns (``mpo``, ``object_joint`` and
+        ``extra`` only where present): read off :meth:`_policy_obs_parts`, the list that
+        :meth:`_policy_obs` concatenates."""
+        with torch.no_grad():
+            parts = self._policy_obs_parts()
         out, at = {}, 0
-        for name, n in parts:
-            out[name] = slice(at, at + n)
-            at += n
+        for name, t in parts:
+            out[name] = slice(at, at + int(t.shape[1]))
+            at += int(t.shape[1])
         return out
 
-    def _policy_obs(self) -> torch.Tensor:
-        """float32 [E, S]: joints (normalised to [-1, 1]), scaled joint speeds, hand tip (robot
-        frame), hand orientation, previous action [, MPO (robot frame)] [, object joint] [, extra]."""
+    def _policy_obs_parts(self) -> list:
+        """(name, float32 [E, n]) pairs of the ``policy`` observation, in order: joints (normalised
+        to [-1, 1]), scaled joint speeds, hand tip (robot frame), hand orientation, previous action
+        [, MPO (robot frame)] [, object joint position and speed] [, extra]."""
         q = self.robot_q
         q_norm = 2.0 * (q - self.dof_lower) / (self.dof_upper - self.dof_lower) - 1.0
         qd = self._qd[:, : self.num_actions] * self.cfg.qd_obs_scale
         hand = self.hand_pose_world
         tip_robot = self.hand_tip_world - self.mount_world
-        parts = [q_norm, qd, tip_robot, hand[:, 3:7], self.prev_actions]
+        parts = [("joint_pos", q_norm), ("joint_vel", qd), ("hand_tip", tip_robot), ("hand_quat", hand[:, 3:7]),
+                 ("prev_actions", self.prev_actions)]
         if self.use_mpo:
-            parts.append(self.mpo_robot)
+            parts.append(("mpo", self.mpo_robot))
         if self.cfg.full_obs:
-            parts += [self.part_q[:, None], self.part_qd[:, None]]
+            parts.append(("object_joint", torch.stack([self.part_q, self.part_qd], dim=1)))
         if self.extra_obs is not None:
-            parts.append(self.extra_obs)
-        return torch.cat(parts, dim=1)
+            parts.append(("extra", self.extra_obs))
+        return parts
+
+    def _policy_obs(self) -> torch.Tensor:
+        """float32 [E, S]: the parts of :meth:`_policy_obs_parts`, concatenated."""
+        return torch.cat([t for _, t in self._policy_obs_parts()], dim=1)
 
     # Checkpoints --------------------------------------------------------------------------------
     def state_dict(self) -> dict:
