@@ -12,6 +12,7 @@ runs on CPU Warp and CUDA.
 - :mod:`.pointcloud`: pre-sampled clouds moved with their parts, finger points, ray-cast clouds.
 - :mod:`.contacts`: robot-object contacts from ``newton.Contacts`` (+ the authors' proxy).
 - :mod:`.affordance_point`: max-affordance point and MPR reward.
+- :mod:`.score_transfer`: per-object canonical scores carried onto observed (ray-cast) points, part-aware.
 """
 
 from .affordance_point import max_affordance_point, mpr_reward
@@ -42,6 +43,7 @@ from .pointcloud import (
     transform_points,
     transform_points_by_part,
 )
+from .score_transfer import transfer_scores
 from .three_nn import three_nn
 
 __all__ = [
@@ -70,6 +72,7 @@ __all__ = [
     "raycast_point_cloud",
     "sample_cloud",
     "three_nn",
+    "transfer_scores",
     "transform_points",
     "transform_points_by_part",
 ]

@@ -366,13 +366,40 @@ def test_eval_select_best_checkpoint_of_a_run(tmp_path):
 
 
 def test_raycast_mode_scores_each_step_with_the_cp(tmp_path):
-    r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast", "--step-graph", "split")
-    assert r.loop.per_step_inference
+    r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast", "--raycast-scores", "per_step",
+                    "--step-graph", "split")
+    assert r.loop.per_step_inference and not r.loop.transfers_scores
     assert r.env.cfg.step_graph == "split"  # --step-graph reaches the env (a CUDA-only choice; no effect here)
     obs = r.env.get_observations()
     n = r.env.clouds.num_object_points
     aff = obs["points"][:, :n, 4]
     assert torch.isfinite(aff).all() and (aff > 0).all() and (aff < 1).all()
+    r.learn(1)
+    assert r.completed_iterations == 1
+
+
+def test_raycast_mode_carries_the_canonical_scores_onto_each_steps_points(tmp_path):
+    """The default ray-cast path: per-object scores of the canonical cloud, carried onto the observed
+    points part by part, also when the door has swung open; the MPO is the mean of the selected points."""
+    import newton
+
+    r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast")
+    env, loop = r.env, r.loop
+    assert loop.transfers_scores and not loop.per_step_inference and r.run_info["raycast_scores"] == "canonical"
+    loop.scores = env.clouds.object_part_mask.float()  # 1 on every canonical door point, 0 on the base
+    n = env.clouds.num_object_points
+    for q_door in (0.0, 1.0):
+        env._q[:, env.scene.part_dof_local] = q_door
+        newton.eval_fk(env.model, env.state.joint_q, env.state.joint_qd, env.state)
+        obs = env.get_observations()
+        pts = obs["points"][:, :n]
+        moving = pts[..., 3]
+        assert (moving > 0.5).any() and (moving < 0.5).any()
+        torch.testing.assert_close(pts[..., 4], moving)  # labels never mix: door points 1, base points 0
+        torch.testing.assert_close(env.affordance, moving)
+        sel = moving > 0.5
+        want = (pts[..., :3] * sel[..., None]).sum(1) / sel.sum(1, keepdim=True)
+        torch.testing.assert_close(env.mpo_robot, want, atol=1e-5, rtol=1e-5)
     r.learn(1)
     assert r.completed_iterations == 1
 

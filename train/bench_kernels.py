@@ -389,6 +389,38 @@ def bench_transforms(dev, E, Kn, N, iters, warmup, rows):
     rows.append(dict(case="max_affordance_point", size=f"E={E} N={N}", ms=ms2, kernel_ms=kernel_time(fn2, dev)))
 
 
+def bench_transfer(dev, E, Kn, N, iters, warmup, rows, cp_small=False):
+    """Ray-cast affordance maps: part-aware score transfer from the per-object canonical scores
+    (``--raycast-scores canonical``) vs the Contact Predictor's forward pass on every env's cloud
+    (``per_step``, what it replaces), both for one env step."""
+    from warp_afford.affordance import ContactPredictor
+
+    g = torch.Generator(device="cpu").manual_seed(5)
+    ref = torch.rand((Kn, N, 3), generator=g).to(dev)
+    ref_part = (torch.rand((Kn, N), generator=g) < 0.4).to(dev)
+    ref_scores = torch.rand((Kn, N), generator=g).to(dev)
+    ids = (torch.arange(E) % Kn).to(torch.int32).to(dev)
+    q = torch.nn.functional.normalize(torch.randn((E, 2, 4), generator=g), dim=-1)
+    poses = torch.cat([0.1 * torch.randn((E, 2, 3), generator=g), q], -1).to(dev)
+    pts = torch.rand((E, N, 3), generator=g).to(dev)
+    is_part = (torch.rand((E, N), generator=g) < 0.4).to(dev)
+    out = torch.empty((E, N), device=dev)
+    base, part = poses[:, 0].contiguous(), poses[:, 1].contiguous()
+    fn = lambda: K.transfer_scores(pts, is_part, ids, base, part, ref, ref_part, ref_scores, out=out)  # noqa: E731
+    ms = time_call(fn, dev, iters, warmup)
+    cp = (ContactPredictor.small() if cp_small else ContactPredictor()).to(dev).eval()
+    chunk = 512
+
+    @torch.no_grad()
+    def per_step():
+        for i in range(0, E, chunk):
+            cp(pts[i : i + chunk])
+
+    ms_cp = time_call(per_step, dev, max(1, iters // 10), 1)
+    rows.append(dict(case="transfer_scores", size=f"E={E} N={N} K={Kn}", ms=ms, kernel_ms=kernel_time(fn, dev),
+                     cp_forward_per_env_ms=ms_cp, speedup_vs_cp_per_step=ms_cp / ms))
+
+
 def bench_policy_cloud(dev, E, Kn, N, F, iters, warmup, rows):
     """The env's per-step cloud: one policy_cloud launch vs the composite it replaced (two
     transform kernels + per-channel strided torch writes into the [E, N + 2F, 6] tensor)."""
@@ -448,12 +480,12 @@ def main():
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--out", default=None, help="JSON output path")
     ap.add_argument("--check", action="store_true", help="also compare every kernel on --device with CPU Warp")
-    ap.add_argument("--only", default=None, help="comma list of benchmark groups: dgt,fps,three_nn,buffer,raycast,transforms,cloud")
+    ap.add_argument("--only", default=None, help="comma list of benchmark groups: dgt,fps,three_nn,buffer,raycast,transforms,transfer,cloud")
     args = ap.parse_args()
     dev = torch.device(args.device)
     wp.init()
     checks = run_checks(dev) if args.check else []
-    only = set(args.only.split(",")) if args.only else {"dgt", "fps", "three_nn", "buffer", "raycast", "transforms", "cloud"}
+    only = set(args.only.split(",")) if args.only else {"dgt", "fps", "three_nn", "buffer", "raycast", "transforms", "transfer", "cloud"}
     iters = args.iters or (3 if args.small else 50)
     rows: list[dict] = []
     w = args.warmup
@@ -475,6 +507,7 @@ def main():
         guarded("raycast", bench_raycast, dev, E=2, Kn=2, H=16, W=16, subdiv=2, cap=256, Npts=64, iters=iters,
                 warmup=w, rows=rows)
         guarded("transforms", bench_transforms, dev, E=4, Kn=2, N=256, iters=iters, warmup=w, rows=rows)
+        guarded("transfer", bench_transfer, dev, E=4, Kn=2, N=256, iters=iters, warmup=w, rows=rows, cp_small=True)
         guarded("cloud", bench_policy_cloud, dev, E=4, Kn=2, N=256, F=8, iters=iters, warmup=w, rows=rows)
     else:
         guarded("dgt", bench_dgt, dev, [(44, 8192, 512), (1024, 8192, 512), (44, 8192, 4096), (44, 8192, 16384)],
@@ -487,6 +520,7 @@ def main():
         guarded("raycast", bench_raycast, dev, E=4096, Kn=44, H=128, W=128, subdiv=5, cap=16384, Npts=2048,
                 iters=iters, warmup=w, rows=rows)
         guarded("transforms", bench_transforms, dev, E=352, Kn=44, N=8192, iters=iters, warmup=w, rows=rows)
+        guarded("transfer", bench_transfer, dev, E=4092, Kn=44, N=2048, iters=iters, warmup=w, rows=rows)
         guarded("cloud", bench_policy_cloud, dev, E=16368, Kn=44, N=2048, F=32, iters=iters, warmup=w, rows=rows)
 
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu"

@@ -19,9 +19,12 @@ objects; the one with the best train ASR is reported (its test split evaluated t
 ``selection.csv`` lists every candidate's train ASR.
 
 Clouds (``--cloud-mode``): ``raycast`` by default, i.e. true occlusion rendered every step (the
-policy of a pre-sampled-cloud run then also meets the occlusion changes it never saw; the CP
-scores each env's cloud every step), ``presampled``, or ``train`` (whatever the run trained on).
-The mode is a column of the tables.
+policy of a pre-sampled-cloud run then also meets the occlusion changes it never saw),
+``presampled``, or ``train`` (whatever the run trained on). The mode is a column of the tables.
+In ray-cast mode the affordance channel holds the CP's per-object scores of each object's
+canonical cloud carried onto the observed points (``--raycast-scores canonical``, the default:
+the maps the policy trained with), or the CP run on each env's partial cloud every step
+(``per_step``).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 
 def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
-                        num_objects: int | None = None, cloud_mode: str = "raycast"):
+                        num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "canonical"):
     """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split."""
     import torch
 
@@ -66,7 +69,8 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
                    contact_source="none")
     info = dict(info, eval_cloud_mode=cloud_mode, iteration=int(ck.get("iter", -1)))
     acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)),
-                         cp_precision=info.get("cp_precision", "fp32"), object_vocab=info.get("object_vocab"))
+                         cp_precision=info.get("cp_precision", "fp32"), object_vocab=info.get("object_vocab"),
+                         raycast_scores=raycast_scores)
     loop = AffordanceLoop(env, acfg)
     aff = ck.get("affordance") or {}
     if loop.predictor is not None and "predictor" in aff:
@@ -170,6 +174,9 @@ def main(argv=None):
     p.add_argument("--splits", nargs="+", default=["train", "test"])
     p.add_argument("--cloud-mode", default="raycast", choices=["raycast", "presampled", "train"],
                    help="point clouds during evaluation (default raycast: true occlusion every step)")
+    p.add_argument("--raycast-scores", default="canonical", choices=["canonical", "per_step"],
+                   help="ray-cast clouds: the CP's per-object canonical scores carried onto the observed points "
+                        "(default), or the CP run on every env's partial cloud every step")
     p.add_argument("--baseline", default="rl",
                    help="method the others are compared with (difference of seed means, permutation p-value): "
                         "comparison.md / .csv when its checkpoints are among the given ones")
@@ -207,7 +214,7 @@ def main(argv=None):
         table, info = [], {}
         for split in splits:
             rows, info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas, args.num_objects,
-                                             cloud_mode=args.cloud_mode)
+                                             cloud_mode=args.cloud_mode, raycast_scores=args.raycast_scores)
             table += rows
         return table, info
 

@@ -53,6 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="contact records per object (the paper's l = 512; random eviction, so the history it "
                         "spans shortens as replicas grow)")
     p.add_argument("--cloud-mode", default="presampled", choices=["presampled", "raycast"])
+    p.add_argument("--raycast-scores", default="canonical", choices=["canonical", "per_step"],
+                   help="--cloud-mode raycast: the CP's per-object scores of the canonical cloud carried onto each "
+                        "step's points (default; as cheap as the pre-sampled maps), or the CP run on every env's "
+                        "cloud every step")
     p.add_argument("--contact-source", default="physics", choices=["physics", "proxy"])
     p.add_argument("--num-points", type=int, default=None, help="object points per env (default 2048; CPU 256)")
     p.add_argument("--small-cp", action="store_true", help="narrow Contact Predictor (default on CPU)")
@@ -227,7 +231,7 @@ def build(args):
     env = make_env(args.task, num_envs, device=device, seed=args.seed + 7919 * rank, objects=objs, **overrides)
     acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu, cp_precision=args.cp_precision,
                          object_vocab=vocab if args.variant == "multitask" else None,
-                         buffer_capacity=args.buffer_capacity)
+                         buffer_capacity=args.buffer_capacity, raycast_scores=args.raycast_scores)
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     torch.manual_seed(args.seed)  # the Contact Predictor's initial weights (the same on every rank)
@@ -237,6 +241,7 @@ def build(args):
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
                 cp_precision=acfg.cp_precision, buffer_capacity=acfg.buffer_capacity,
+                raycast_scores=acfg.raycast_scores,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"])
     if args.variant == "multitask":

@@ -22,9 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..clouds import CH_AFFORDANCE
+from ..clouds import CH_AFFORDANCE, CH_MOVING
 
 VARIANTS = ("ours", "rl", "no_mpo", "no_mpr", "two_stage", "multitask")
+RAYCAST_SCORES = ("canonical", "per_step")
 
 
 @dataclass
@@ -52,6 +53,12 @@ class AffordanceCfg:
     mpo_delta: float = 0.1
     success_ema: float = 0.9
     """EMA factor of the per-object success rate used to weight the CP loss."""
+    raycast_scores: str = "canonical"
+    """Ray-cast clouds: where each step's affordance scores come from. "canonical": the CP's
+    per-object scores of the canonical cloud (computed once per update, as in the pre-sampled mode),
+    carried onto the observed points by part-aware 3-NN interpolation (``kernels.transfer_scores``):
+    the policy sees the same maps in both cloud modes. "per_step": the CP is run on every env's
+    current partial cloud every step (a PointNet++ forward pass per env and step)."""
     object_vocab: tuple | None = None
     """multitask: the object names the one-hot id indexes, in order (every object of the run, all
     processes: the same object gets the same code in training and evaluation); None: this env's objects."""
@@ -59,6 +66,8 @@ class AffordanceCfg:
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise ValueError(f"Unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+        if self.raycast_scores not in RAYCAST_SCORES:
+            raise ValueError(f"Unknown raycast_scores {self.raycast_scores!r}; choose one of {', '.join(RAYCAST_SCORES)}")
 
     @property
     def uses_affordance(self) -> bool:
@@ -136,10 +145,16 @@ class AffordanceLoop:
             env.extra_reward = self.mpr
         env.step_hooks.append(self.on_step)
         env.graph_state_objects.append(self.buffer)  # the step graph's verification restores it
-        self.per_step_inference = c.uses_affordance and env.clouds.raycast is not None
-        """Ray-cast clouds change every step: the CP then scores each env's current cloud per step."""
+        raycast = c.uses_affordance and env.clouds.raycast is not None
+        self.per_step_inference = raycast and c.raycast_scores == "per_step"
+        """Ray-cast clouds, ``raycast_scores="per_step"``: the CP scores each env's current cloud per step."""
+        self.transfers_scores = raycast and c.raycast_scores == "canonical"
+        """Ray-cast clouds, ``raycast_scores="canonical"``: the per-object scores are carried onto each
+        env's current cloud per step (``kernels.transfer_scores``)."""
         if self.per_step_inference:
             env.points_hooks.append(self.on_points)
+        elif self.transfers_scores:
+            env.points_hooks.append(self.on_points_transfer)
         elif c.uses_affordance and c.uses_mpo:
             env.points_hooks.append(self.on_points_presampled)
         self._update_env_maps()
@@ -182,6 +197,22 @@ class AffordanceLoop:
         if self.cfg.uses_mpo or self.cfg.uses_mpr:
             env.mpo_robot.copy_(max_affordance_point(xyz_robot.contiguous(), scores, delta=self.cfg.mpo_delta))
 
+    @torch.no_grad()
+    def on_points_transfer(self, env, points: torch.Tensor):
+        """Ray-cast mode, ``raycast_scores="canonical"``: the per-object CP scores carried onto every
+        env's current object points (part-aware 3-NN in each part's frame) -> affordance channel and MPO."""
+        from ..kernels import max_affordance_point, transfer_scores
+
+        N = env.clouds.num_object_points
+        xyz_robot = points[:, :N, :3]
+        poses = env.object_poses_world  # [E, >=2, 7]: base, moving part -> world
+        transfer_scores((xyz_robot + env.mount_world[:, None, :]).contiguous(), points[:, :N, CH_MOVING] > 0.5,
+                        env.object_id32, poses[:, 0], poses[:, 1], env.clouds.object_points,
+                        env.clouds.object_part_mask, self.scores, out=env.affordance)
+        points[:, :N, CH_AFFORDANCE] = env.affordance
+        if self.cfg.uses_mpo or self.cfg.uses_mpr:
+            env.mpo_robot.copy_(max_affordance_point(xyz_robot.contiguous(), env.affordance, delta=self.cfg.mpo_delta))
+
     def on_points_presampled(self, env, points: torch.Tensor):
         """Pre-sampled mode, at the observation (after the step's resets): the MPO again, from the
         poses the cloud was moved with (``on_step`` computed it before the resets, for the MPR)."""
@@ -189,7 +220,7 @@ class AffordanceLoop:
 
     def _update_env_maps(self):
         """Gather the per-object scores into every env's affordance map, then refresh the MPO."""
-        if not self.cfg.uses_affordance or self.per_step_inference:
+        if not self.cfg.uses_affordance or self.per_step_inference or self.transfers_scores:
             return
         self.env.affordance.copy_(self.scores[self.env.object_id])
         # The max-affordance selection (score >= max - delta) depends only on the per-object scores:
@@ -208,7 +239,8 @@ class AffordanceLoop:
         from ..tmath import inverse_transform_point, quat_rotate
 
         env = self.env
-        if not self.cfg.uses_affordance or self.per_step_inference or not (self.cfg.uses_mpo or self.cfg.uses_mpr):
+        if (not self.cfg.uses_affordance or self.per_step_inference or self.transfers_scores
+                or not (self.cfg.uses_mpo or self.cfg.uses_mpr)):
             return
         poses = env.object_poses_world[:, :2]  # [E, 2, 7]: base, moving part -> world
         s, c = self._mpo_sums[env.object_id], self._mpo_counts[env.object_id]  # [E, 2, 3], [E, 2]
