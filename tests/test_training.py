@@ -386,7 +386,8 @@ def test_raycast_mode_carries_the_canonical_scores_onto_each_steps_points(tmp_pa
     r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast")
     env, loop = r.env, r.loop
     assert loop.transfers_scores and not loop.per_step_inference and r.run_info["raycast_scores"] == "canonical"
-    loop.scores = env.clouds.object_part_mask.float()  # 1 on every canonical door point, 0 on the base
+    scores = loop.scores
+    loop.scores.copy_(env.clouds.object_part_mask.float())  # 1 on every canonical door point, 0 on the base
     n = env.clouds.num_object_points
     for q_door in (0.0, 1.0):
         env._q[:, env.scene.part_dof_local] = q_door
@@ -401,7 +402,8 @@ def test_raycast_mode_carries_the_canonical_scores_onto_each_steps_points(tmp_pa
         want = (pts[..., :3] * sel[..., None]).sum(1) / sel.sum(1, keepdim=True)
         torch.testing.assert_close(env.mpo_robot, want, atol=1e-5, rtol=1e-5)
     r.learn(1)
-    assert r.completed_iterations == 1
+    assert r.completed_iterations == 1 and "Affordance/cp_loss" in r.last_stats
+    assert loop.scores is scores and not torch.equal(scores, env.clouds.object_part_mask.float())  # updated in place
 
 
 def test_wall_clock_budget_stops_after_the_iteration_that_passes_it(tmp_path):

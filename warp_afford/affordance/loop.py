@@ -112,7 +112,8 @@ class AffordanceLoop:
                                                                  else o.moving.surface_mesh().bounds.mean(0), 1.0])[:3]
                       for o in env.scene.objects]), dtype=torch.float32, device=dev)
         self.scores = torch.zeros(K, pts.shape[1], device=dev)
-        """float32 [K, N]: current CP scores per object point."""
+        """float32 [K, N]: current CP scores per object point (updated in place: a captured step
+        graph of the ray-cast transfer path reads this very tensor)."""
         self._mpo_sums = torch.zeros(K, 2, 3, device=dev)
         """float32 [K, 2, 3]: sums of the max-affordance-selected canonical points of each object, base
         (object frame) and moving part (part frame) apart (updated in place with the scores)."""
@@ -258,7 +259,7 @@ class AffordanceLoop:
     # ---------------------------------------------------------------- between iterations
     def _refresh_scores(self):
         if self.trainer is not None:
-            self.scores = self.trainer.predict(self.points_obj0).float().contiguous()
+            self.scores.copy_(self.trainer.predict(self.points_obj0))  # in place: step graphs read this tensor
 
     def dgt(self) -> torch.Tensor:
         """float32 [K, N]: the dynamic ground truth of every object from its buffer."""
@@ -327,7 +328,7 @@ class AffordanceLoop:
         if d.get("variant") != self.cfg.variant:
             raise ValueError(f"checkpoint variant {d.get('variant')!r} differs from this run's {self.cfg.variant!r}")
         self.buffer.load_state_dict(d["buffer"])
-        self.scores = d["scores"].to(self.env.device)
+        self.scores.copy_(d["scores"])
         self.success_rate = d["success_rate"].to(self.env.device)
         self._ep_success = d["ep_success"].to(self.env.device)
         self._ep_count = d["ep_count"].to(self.env.device)
