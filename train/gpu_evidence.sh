@@ -5,6 +5,7 @@
 #   bash train/gpu_evidence.sh ab      OUT_DIR            # session-7 A/Bs: env compiled stages, step-graph test, CP bf16, three-NN
 #   bash train/gpu_evidence.sh ratio   OUT_DIR            # env vs physics at 4k (+kernels, stage A/B), 1k, 16k, 4k with the loop, in alternating rounds; cloud layouts
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
+#   bash train/gpu_evidence.sh raycast OUT_DIR            # ray-cast maps: score transfer vs per-env CP forward; env vs physics with the loop
 #   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags)
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
@@ -98,6 +99,15 @@ case "$stage" in
       timeout 200 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 100 --rounds 3 --loop ours \
         --cloud-threads $tpp --out "$out/bench_env.jsonl" > "$out/bench_loop.log" 2>&1 || echo "loop failed: $?" >> "$out/failures.txt"
     fi
+    ;;
+  raycast)
+    # Ray-cast clouds with the training's loop: the transferred per-object maps (the default) against
+    # the CP forward per env they replace (kernel bench), then the env step with the loop attached.
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
+    timeout 150 python train/bench_kernels.py --only transfer --out "$out/bench_transfer.json" > "$out/bench_transfer.log" 2>&1 \
+      || echo "transfer failed: $?" >> "$out/failures.txt"
+    timeout 300 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 60 --cloud-mode raycast --loop ours \
+      --out "$out/bench_env.jsonl" > "$out/bench_raycast.log" 2>&1 || echo "raycast env failed: $?" >> "$out/failures.txt"
     ;;
   memory)
     timeout 200 python train/bench_env.py --task open_door --distinct 1024 --num-envs 4096 --steps 20 \
