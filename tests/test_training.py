@@ -406,6 +406,15 @@ def test_raycast_mode_carries_the_canonical_scores_onto_each_steps_points(tmp_pa
     assert loop.scores is scores and not torch.equal(scores, env.clouds.object_part_mask.float())  # updated in place
 
 
+def test_eval_uses_the_affordance_maps_the_run_trained_with():
+    import eval as eval_cmd
+
+    assert eval_cmd.train_raycast_scores({"cloud_mode": "raycast", "raycast_scores": "canonical"}) == "canonical"
+    assert eval_cmd.train_raycast_scores({"cloud_mode": "raycast"}) == "per_step"  # runs from before the setting
+    assert eval_cmd.train_raycast_scores({"cloud_mode": "presampled"}) == "canonical"
+    assert eval_cmd.build_parser().parse_args(["--checkpoint", "x"]).raycast_scores == "train"
+
+
 def test_wall_clock_budget_stops_after_the_iteration_that_passes_it(tmp_path):
     r = make_runner(tmp_path, "--task", "pull_drawer", "--variant", "rl")
     r.max_seconds = 0.0

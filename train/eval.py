@@ -22,9 +22,9 @@ Clouds (``--cloud-mode``): ``raycast`` by default, i.e. true occlusion rendered 
 policy of a pre-sampled-cloud run then also meets the occlusion changes it never saw),
 ``presampled``, or ``train`` (whatever the run trained on). The mode is a column of the tables.
 In ray-cast mode the affordance channel holds the CP's per-object scores of each object's
-canonical cloud carried onto the observed points (``--raycast-scores canonical``, the default:
-the maps the policy trained with), or the CP run on each env's partial cloud every step
-(``per_step``).
+canonical cloud carried onto the observed points (``--raycast-scores canonical``), or the CP run
+on each env's partial cloud every step (``per_step``); the default ``train`` takes the maps the
+policy trained with (``canonical`` for a pre-sampled run, whose maps are the canonical ones).
 """
 
 from __future__ import annotations
@@ -37,8 +37,16 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 
+def train_raycast_scores(info: dict) -> str:
+    """The affordance maps a run's policy trained with: its ``raycast_scores`` (a ray-cast run before
+    that setting existed scored every step with the CP; a pre-sampled run's maps are canonical)."""
+    if "raycast_scores" in info:
+        return info["raycast_scores"]
+    return "per_step" if info.get("cloud_mode") == "raycast" else "canonical"
+
+
 def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
-                        num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "canonical"):
+                        num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "train"):
     """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split."""
     import torch
 
@@ -67,7 +75,9 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     env = make_env(info["task"], k * replicas, device=device, seed=int(info.get("seed", 0)) + 1000, objects=objs,
                    cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=cloud_mode,
                    contact_source="none")
-    info = dict(info, eval_cloud_mode=cloud_mode, iteration=int(ck.get("iter", -1)))
+    if raycast_scores == "train":
+        raycast_scores = train_raycast_scores(info)
+    info = dict(info, eval_cloud_mode=cloud_mode, eval_raycast_scores=raycast_scores, iteration=int(ck.get("iter", -1)))
     acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)),
                          cp_precision=info.get("cp_precision", "fp32"), object_vocab=info.get("object_vocab"),
                          raycast_scores=raycast_scores)
@@ -160,7 +170,7 @@ def read_per_object_tables(paths) -> dict:
     return out
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", nargs="+")
@@ -174,9 +184,9 @@ def main(argv=None):
     p.add_argument("--splits", nargs="+", default=["train", "test"])
     p.add_argument("--cloud-mode", default="raycast", choices=["raycast", "presampled", "train"],
                    help="point clouds during evaluation (default raycast: true occlusion every step)")
-    p.add_argument("--raycast-scores", default="canonical", choices=["canonical", "per_step"],
-                   help="ray-cast clouds: the CP's per-object canonical scores carried onto the observed points "
-                        "(default), or the CP run on every env's partial cloud every step")
+    p.add_argument("--raycast-scores", default="train", choices=["train", "canonical", "per_step"],
+                   help="ray-cast clouds: the CP's per-object canonical scores carried onto the observed points, "
+                        "or the CP run on every env's partial cloud every step; default: the maps the run trained with")
     p.add_argument("--baseline", default="rl",
                    help="method the others are compared with (difference of seed means, permutation p-value): "
                         "comparison.md / .csv when its checkpoints are among the given ones")
@@ -186,7 +196,11 @@ def main(argv=None):
     p.add_argument("--select-every", type=int, default=1,
                    help="--select-best: consider every N-th checkpoint of a run directory (and always its last)")
     p.add_argument("--out", default="runs/eval")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
     if args.select_best and "train" not in args.splits:
         raise SystemExit("--select-best chooses on the train ASR: keep 'train' in --splits")
 
