@@ -386,6 +386,7 @@ def test_raycast_mode_carries_the_canonical_scores_onto_each_steps_points(tmp_pa
     r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast")
     env, loop = r.env, r.loop
     assert loop.transfers_scores and not loop.per_step_inference and r.run_info["raycast_scores"] == "canonical"
+    assert loop._transfer_ref.shape[1] == min(512, env.clouds.num_object_points)  # an FPS prefix of each cloud
     scores = loop.scores
     loop.scores.copy_(env.clouds.object_part_mask.float())  # 1 on every canonical door point, 0 on the base
     n = env.clouds.num_object_points

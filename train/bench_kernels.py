@@ -389,16 +389,17 @@ def bench_transforms(dev, E, Kn, N, iters, warmup, rows):
     rows.append(dict(case="max_affordance_point", size=f"E={E} N={N}", ms=ms2, kernel_ms=kernel_time(fn2, dev)))
 
 
-def bench_transfer(dev, E, Kn, N, iters, warmup, rows, cp_small=False):
+def bench_transfer(dev, E, Kn, N, iters, warmup, rows, cp_small=False, M=512):
     """Ray-cast affordance maps: part-aware score transfer from the per-object canonical scores
     (``--raycast-scores canonical``) vs the Contact Predictor's forward pass on every env's cloud
-    (``per_step``, what it replaces), both for one env step."""
+    (``per_step``, what it replaces), both for one env step. ``M`` canonical points per object
+    (``AffordanceCfg.transfer_points``)."""
     from warp_afford.affordance import ContactPredictor
 
     g = torch.Generator(device="cpu").manual_seed(5)
-    ref = torch.rand((Kn, N, 3), generator=g).to(dev)
-    ref_part = (torch.rand((Kn, N), generator=g) < 0.4).to(dev)
-    ref_scores = torch.rand((Kn, N), generator=g).to(dev)
+    ref = torch.rand((Kn, M, 3), generator=g).to(dev)
+    ref_part = (torch.rand((Kn, M), generator=g) < 0.4).to(dev)
+    ref_scores = torch.rand((Kn, M), generator=g).to(dev)
     ids = (torch.arange(E) % Kn).to(torch.int32).to(dev)
     q = torch.nn.functional.normalize(torch.randn((E, 2, 4), generator=g), dim=-1)
     poses = torch.cat([0.1 * torch.randn((E, 2, 3), generator=g), q], -1).to(dev)
@@ -417,7 +418,7 @@ def bench_transfer(dev, E, Kn, N, iters, warmup, rows, cp_small=False):
             cp(pts[i : i + chunk])
 
     ms_cp = time_call(per_step, dev, max(1, iters // 10), 1)
-    rows.append(dict(case="transfer_scores", size=f"E={E} N={N} K={Kn}", ms=ms, kernel_ms=kernel_time(fn, dev),
+    rows.append(dict(case="transfer_scores", size=f"E={E} N={N} K={Kn} M={M}", ms=ms, kernel_ms=kernel_time(fn, dev),
                      cp_forward_per_env_ms=ms_cp, speedup_vs_cp_per_step=ms_cp / ms))
 
 
@@ -507,7 +508,7 @@ def main():
         guarded("raycast", bench_raycast, dev, E=2, Kn=2, H=16, W=16, subdiv=2, cap=256, Npts=64, iters=iters,
                 warmup=w, rows=rows)
         guarded("transforms", bench_transforms, dev, E=4, Kn=2, N=256, iters=iters, warmup=w, rows=rows)
-        guarded("transfer", bench_transfer, dev, E=4, Kn=2, N=256, iters=iters, warmup=w, rows=rows, cp_small=True)
+        guarded("transfer", bench_transfer, dev, E=4, Kn=2, N=256, iters=iters, warmup=w, rows=rows, cp_small=True, M=64)
         guarded("cloud", bench_policy_cloud, dev, E=4, Kn=2, N=256, F=8, iters=iters, warmup=w, rows=rows)
     else:
         guarded("dgt", bench_dgt, dev, [(44, 8192, 512), (1024, 8192, 512), (44, 8192, 4096), (44, 8192, 16384)],
@@ -520,7 +521,8 @@ def main():
         guarded("raycast", bench_raycast, dev, E=4096, Kn=44, H=128, W=128, subdiv=5, cap=16384, Npts=2048,
                 iters=iters, warmup=w, rows=rows)
         guarded("transforms", bench_transforms, dev, E=352, Kn=44, N=8192, iters=iters, warmup=w, rows=rows)
-        guarded("transfer", bench_transfer, dev, E=4092, Kn=44, N=2048, iters=iters, warmup=w, rows=rows)
+        for m in (512, 2048):
+            guarded("transfer", bench_transfer, dev, E=4092, Kn=44, N=2048, iters=iters, warmup=w, rows=rows, M=m)
         guarded("cloud", bench_policy_cloud, dev, E=16368, Kn=44, N=2048, F=32, iters=iters, warmup=w, rows=rows)
 
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu"

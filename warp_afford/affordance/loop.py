@@ -59,6 +59,10 @@ class AffordanceCfg:
     carried onto the observed points by part-aware 3-NN interpolation (``kernels.transfer_scores``):
     the policy sees the same maps in both cloud modes. "per_step": the CP is run on every env's
     current partial cloud every step (a PointNet++ forward pass per env and step)."""
+    transfer_points: int = 512
+    """"canonical" ray-cast maps: canonical points each observed point's neighbours are searched
+    among, the first ones of each object's canonical cloud (its farthest-point order: an evenly
+    spread subset, ~3 cm apart on a 1 m cabinet at 512; the cost per step is proportional)."""
     object_vocab: tuple | None = None
     """multitask: the object names the one-hot id indexes, in order (every object of the run, all
     processes: the same object gets the same code in training and evaluation); None: this env's objects."""
@@ -155,6 +159,13 @@ class AffordanceLoop:
         if self.per_step_inference:
             env.points_hooks.append(self.on_points)
         elif self.transfers_scores:
+            if c.transfer_points < 1:
+                raise ValueError(f"transfer_points must be at least 1, got {c.transfer_points}")
+            m = min(int(c.transfer_points), env.clouds.num_object_points)
+            self._transfer_ref = env.clouds.object_points[:, :m].contiguous()
+            """float32 [K, M, 3]: the canonical points the ray-cast maps are interpolated from."""
+            self._transfer_ref_part = env.clouds.object_part_mask[:, :m].contiguous()
+            """bool [K, M]: which of them lie on the moving part."""
             env.points_hooks.append(self.on_points_transfer)
         elif c.uses_affordance and c.uses_mpo:
             env.points_hooks.append(self.on_points_presampled)
@@ -208,8 +219,8 @@ class AffordanceLoop:
         xyz_robot = points[:, :N, :3]
         poses = env.object_poses_world  # [E, >=2, 7]: base, moving part -> world
         transfer_scores((xyz_robot + env.mount_world[:, None, :]).contiguous(), points[:, :N, CH_MOVING] > 0.5,
-                        env.object_id32, poses[:, 0], poses[:, 1], env.clouds.object_points,
-                        env.clouds.object_part_mask, self.scores, out=env.affordance)
+                        env.object_id32, poses[:, 0], poses[:, 1], self._transfer_ref, self._transfer_ref_part,
+                        self.scores[:, : self._transfer_ref.shape[1]], out=env.affordance)
         points[:, :N, CH_AFFORDANCE] = env.affordance
         if self.cfg.uses_mpo or self.cfg.uses_mpr:
             env.mpo_robot.copy_(max_affordance_point(xyz_robot.contiguous(), env.affordance, delta=self.cfg.mpo_delta))
