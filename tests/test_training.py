@@ -274,6 +274,10 @@ def test_unknown_variant():
 
     with pytest.raises(ValueError, match="Unknown variant 'fancy'"):
         AffordanceCfg(variant="fancy")
+    with pytest.raises(ValueError, match="Unknown raycast_scores 'cp'; choose one of canonical, per_step"):
+        AffordanceCfg(raycast_scores="cp")
+    with pytest.raises(ValueError, match="transfer_points must be at least 1, got 0"):
+        AffordanceCfg(transfer_points=0)
 
 
 def test_eval_maps_and_export_commands(tmp_path):

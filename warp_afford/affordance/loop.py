@@ -72,6 +72,8 @@ class AffordanceCfg:
             raise ValueError(f"Unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
         if self.raycast_scores not in RAYCAST_SCORES:
             raise ValueError(f"Unknown raycast_scores {self.raycast_scores!r}; choose one of {', '.join(RAYCAST_SCORES)}")
+        if int(self.transfer_points) < 1:
+            raise ValueError(f"transfer_points must be at least 1, got {self.transfer_points}")
 
     @property
     def uses_affordance(self) -> bool:
@@ -159,8 +161,6 @@ class AffordanceLoop:
         if self.per_step_inference:
             env.points_hooks.append(self.on_points)
         elif self.transfers_scores:
-            if c.transfer_points < 1:
-                raise ValueError(f"transfer_points must be at least 1, got {c.transfer_points}")
             m = min(int(c.transfer_points), env.clouds.num_object_points)
             self._transfer_ref = env.clouds.object_points[:, :m].contiguous()
             """float32 [K, M, 3]: the canonical points the ray-cast maps are interpolated from."""
