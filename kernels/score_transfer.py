@@ -103,7 +103,8 @@ def transfer_scores(points, point_is_part, object_ids, base_pose, part_pose, ref
     Args:
         points: float32 [E, N, 3] observed points in a frame F (e.g. world).
         point_is_part: bool [E, N], True on the moving part.
-        object_ids: int32 [E], object of each env (row of the ``ref_*`` tensors).
+        object_ids: int32 [E], object of each env (row of the ``ref_*`` tensors; must be < K: values
+            are not checked, which would need a host synchronisation).
         base_pose: float32 [E, 7] (p, q xyzw) object base frame -> F.
         part_pose: float32 [E, 7] moving-part frame -> F.
         ref_points: float32 [K, S, 3] canonical clouds: base points in the object frame, part

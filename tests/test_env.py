@@ -218,7 +218,7 @@ def test_mpo_equals_max_affordance_point_of_the_moved_cloud():
     env = small_env("open_door", [0, 1])
     loop = AffordanceLoop(env, AffordanceCfg(variant="ours", cp_small=True))
     g = torch.Generator().manual_seed(3)
-    loop.scores = torch.rand(loop.scores.shape, generator=g)
+    loop.scores.copy_(torch.rand(loop.scores.shape, generator=g))
     loop.scores[0, :40] = 0.95 + 0.05 * torch.rand(40, generator=g)  # a band of many selected points
     loop._update_env_maps()
     import newton

@@ -107,3 +107,21 @@ def test_bad_inputs_name_the_argument():
     bad[3] = torch.zeros(2, 7)
     with pytest.raises(ValueError, match=r"base_pose: expected shape \[1, 7\]"):
         transfer_scores(*bad)
+
+
+def test_out_argument_strided_inputs_and_ties():
+    """The env's call: scores a column slice of a wider tensor, poses views of [E, 2, 7], out= given;
+    equidistant neighbours: the smaller index first (k=1), equal weights (k=2)."""
+    ref = torch.tensor([[[1.0, 0, 0], [-1.0, 0, 0], [0.0, 3, 0], [9.0, 9, 9]]])
+    ref_part = torch.zeros(1, 4, dtype=torch.bool)
+    wide = torch.tensor([[0.1, 0.3, 0.7, 0.9, 0.5, 0.5]])  # only the first 4 columns are the refs' scores
+    poses = torch.tensor([[[0.0, 0, 0, 0, 0, 0, 1], [5.0, 5, 5, 0, 0, 0, 1]]])  # [E, 2, 7]
+    pts = torch.zeros(1, 1, 3)
+    out = torch.full((1, 1), -1.0)
+    for k, want in ((1, 0.1), (2, 0.2)):
+        got = transfer_scores(pts, torch.zeros(1, 1, dtype=torch.bool), torch.zeros(1, dtype=torch.int32),
+                              poses[:, 0], poses[:, 1], ref, ref_part, wide[:, :4], k=k, out=out)
+        assert got is out and out[0, 0].item() == pytest.approx(want, abs=1e-6)
+    with pytest.raises(ValueError, match="out must be a contiguous float32 tensor"):
+        transfer_scores(pts, torch.zeros(1, 1, dtype=torch.bool), torch.zeros(1, dtype=torch.int32), poses[:, 0],
+                        poses[:, 1], ref, ref_part, wide[:, :4], out=torch.zeros(1, 1, dtype=torch.float64))

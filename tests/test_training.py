@@ -121,7 +121,7 @@ def test_observed_mpo_follows_the_reset_pose(tmp_path, monkeypatch):
     monkeypatch.setitem(TASKS, "close_door", dataclasses.replace(TASKS["close_door"], episode_length=2))
     r = make_runner(tmp_path, "--task", "close_door", "--variant", "ours")
     env, loop = r.env, r.loop
-    loop.scores = env.clouds.object_part_mask.float()  # the max-affordance points lie on the door
+    loop.scores.copy_(env.clouds.object_part_mask.float())  # the max-affordance points lie on the door
     loop._update_env_maps()
     zeros = torch.zeros(env.num_envs, env.num_actions)
     env.reset()
@@ -294,7 +294,8 @@ def test_eval_maps_and_export_commands(tmp_path):
     assert len(rows) == 1 and rows[0]["seeds"] == 2 and rows[0]["train_asr"] is not None
     assert (tmp_path / "eval" / "results.md").read_text().startswith("| task")
     assert "close_door" in (tmp_path / "eval" / "results.csv").read_text()
-    assert rows[0]["clouds"] == "raycast"  # the default: true occlusion, CP scores every step
+    assert rows[0]["clouds"] == "raycast"  # the default: true occlusion every step
+    assert rows[0]["maps"] == "canonical"  # the maps this pre-sampled run trained with, carried onto the points
     rows = eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
                           "--splits", "test", "--cloud-mode", "train", "--out", str(tmp_path / "eval2")])
     assert rows[0]["clouds"] == "presampled" and "presampled" in (tmp_path / "eval2" / "per_object.csv").read_text()
@@ -411,12 +412,31 @@ def test_raycast_mode_carries_the_canonical_scores_onto_each_steps_points(tmp_pa
     assert loop.scores is scores and not torch.equal(scores, env.clouds.object_part_mask.float())  # updated in place
 
 
+def test_resume_keeps_the_runs_raycast_maps_unless_asked(tmp_path):
+    """A resumed ray-cast run keeps the affordance maps its policy trained with; the flag overrides."""
+    import run
+
+    r = make_runner(tmp_path / "a", "--task", "open_door", "--cloud-mode", "raycast", "--raycast-scores", "per_step")
+    r.learn(1)
+    ck = str(tmp_path / "a" / "latest.pt")
+    env, loop, cfg, info = run.build(args_for(tmp_path / "b", "--task", "open_door", "--cloud-mode", "raycast",
+                                              "--resume", ck))
+    assert loop.per_step_inference and info["raycast_scores"] == "per_step"
+    env, loop, cfg, info = run.build(args_for(tmp_path / "c", "--task", "open_door", "--cloud-mode", "raycast",
+                                              "--resume", ck, "--raycast-scores", "canonical"))
+    assert loop.transfers_scores and info["raycast_scores"] == "canonical"
+    env, loop, cfg, info = run.build(args_for(tmp_path / "d", "--task", "open_door", "--cloud-mode", "raycast"))
+    assert loop.transfers_scores  # a new run: canonical
+
+
 def test_eval_uses_the_affordance_maps_the_run_trained_with():
     import eval as eval_cmd
 
-    assert eval_cmd.train_raycast_scores({"cloud_mode": "raycast", "raycast_scores": "canonical"}) == "canonical"
-    assert eval_cmd.train_raycast_scores({"cloud_mode": "raycast"}) == "per_step"  # runs from before the setting
-    assert eval_cmd.train_raycast_scores({"cloud_mode": "presampled"}) == "canonical"
+    from warp_afford.affordance.loop import trained_raycast_scores
+
+    assert trained_raycast_scores({"cloud_mode": "raycast", "raycast_scores": "canonical"}) == "canonical"
+    assert trained_raycast_scores({"cloud_mode": "raycast"}) == "per_step"  # runs from before the setting
+    assert trained_raycast_scores({"cloud_mode": "presampled"}) == "canonical"
     assert eval_cmd.build_parser().parse_args(["--checkpoint", "x"]).raycast_scores == "train"
 
 

@@ -37,21 +37,13 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 
-def train_raycast_scores(info: dict) -> str:
-    """The affordance maps a run's policy trained with: its ``raycast_scores`` (a ray-cast run before
-    that setting existed scored every step with the CP; a pre-sampled run's maps are canonical)."""
-    if "raycast_scores" in info:
-        return info["raycast_scores"]
-    return "per_step" if info.get("cloud_mode") == "raycast" else "canonical"
-
-
 def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
                         num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "train"):
     """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split."""
     import torch
 
     from warp_afford import make_env, resolve_device
-    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
+    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop, trained_raycast_scores
     from warp_afford.assets import shipped_split
     from warp_afford.metrics import episode_success_table
     from warp_afford.models import default_train_cfg
@@ -76,11 +68,13 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
                    cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=cloud_mode,
                    contact_source="none")
     if raycast_scores == "train":
-        raycast_scores = train_raycast_scores(info)
-    info = dict(info, eval_cloud_mode=cloud_mode, eval_raycast_scores=raycast_scores, iteration=int(ck.get("iter", -1)))
+        raycast_scores = trained_raycast_scores(info)
     acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)),
                          cp_precision=info.get("cp_precision", "fp32"), object_vocab=info.get("object_vocab"),
                          raycast_scores=raycast_scores)
+    # the affordance maps the policy was shown: none, the canonical per-object ones, or the CP per step
+    maps = "none" if not acfg.uses_affordance else raycast_scores if cloud_mode == "raycast" else "canonical"
+    info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, iteration=int(ck.get("iter", -1)))
     loop = AffordanceLoop(env, acfg)
     aff = ck.get("affordance") or {}
     if loop.predictor is not None and "predictor" in aff:
@@ -150,7 +144,8 @@ def pick_best(scores: list) -> int:
 
 def read_per_object_tables(paths) -> dict:
     """``{checkpoint: (ObjectSuccess rows, info)}`` from ``per_object.csv`` files written by this
-    command (columns object, split, episodes, successes, checkpoint, clouds, task, variant)."""
+    command (columns object, split, episodes, successes, checkpoint, clouds, task, variant; maps where
+    present: tables from before that column leave it empty)."""
     import csv
 
     from warp_afford.metrics import ObjectSuccess
@@ -165,7 +160,8 @@ def read_per_object_tables(paths) -> dict:
                 raise SystemExit(f"{path}: not a per_object.csv of train/eval.py (missing columns {sorted(missing)})")
             for r in reader:
                 table, info = out.setdefault(r["checkpoint"], ([], {"task": r["task"], "variant": r["variant"],
-                                                                   "eval_cloud_mode": r["clouds"]}))
+                                                                   "eval_cloud_mode": r["clouds"],
+                                                                   "eval_maps": r.get("maps") or ""}))
                 table.append(ObjectSuccess(r["object"], r["split"], int(r["episodes"]), int(r["successes"])))
     return out
 
@@ -210,14 +206,16 @@ def main(argv=None):
     results: dict = {}
     per_object = []
     modes: set = set()
+    maps: set = set()
 
     def add(ck, table, info):
         m = seed_metrics(table)
         print(f"{ck}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items() if not k.endswith("objects")), flush=True)
         results.setdefault(info["task"], {}).setdefault(info["variant"], []).append(m)
-        per_object.extend(dict(r, checkpoint=ck, clouds=info["eval_cloud_mode"], task=info["task"],
-                               variant=info["variant"]) for r in object_rows(table))
+        per_object.extend(dict(r, checkpoint=ck, clouds=info["eval_cloud_mode"], maps=info.get("eval_maps", ""),
+                               task=info["task"], variant=info["variant"]) for r in object_rows(table))
         modes.add(info["eval_cloud_mode"])
+        maps.add(info.get("eval_maps", ""))
 
     if args.from_tables:
         for ck, (table, info) in read_per_object_tables(args.from_tables).items():
@@ -251,7 +249,8 @@ def main(argv=None):
             table = table + more
         add(c, table, info)
     metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
-    rows = [dict(r, clouds="/".join(sorted(modes))) for r in summary_rows(results, metrics=metrics)]
+    rows = [dict(r, clouds="/".join(sorted(modes)), maps="/".join(sorted(m for m in maps if m)))
+            for r in summary_rows(results, metrics=metrics)]
     os.makedirs(args.out, exist_ok=True)
     md = write_markdown_table(os.path.join(args.out, "results.md"), rows)
     write_csv_table(os.path.join(args.out, "results.csv"), rows)

@@ -53,10 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="contact records per object (the paper's l = 512; random eviction, so the history it "
                         "spans shortens as replicas grow)")
     p.add_argument("--cloud-mode", default="presampled", choices=["presampled", "raycast"])
-    p.add_argument("--raycast-scores", default="canonical", choices=["canonical", "per_step"],
+    p.add_argument("--raycast-scores", default=None, choices=["canonical", "per_step"],
                    help="--cloud-mode raycast: the CP's per-object scores of the canonical cloud carried onto each "
-                        "step's points (default; as cheap as the pre-sampled maps), or the CP run on every env's "
-                        "cloud every step")
+                        "step's points (default for a new run; as cheap as the pre-sampled maps), or the CP run on "
+                        "every env's cloud every step. --resume keeps the run's own unless this is given")
     p.add_argument("--contact-source", default="physics", choices=["physics", "proxy"])
     p.add_argument("--num-points", type=int, default=None, help="object points per env (default 2048; CPU 256)")
     p.add_argument("--small-cp", action="store_true", help="narrow Contact Predictor (default on CPU)")
@@ -229,9 +229,10 @@ def build(args):
     if cpu:
         overrides["cloud__num_surface"] = 4 * num_points
     env = make_env(args.task, num_envs, device=device, seed=args.seed + 7919 * rank, objects=objs, **overrides)
+    raycast_scores = args.raycast_scores or _resumed_raycast_scores(args.resume) or "canonical"
     acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu, cp_precision=args.cp_precision,
                          object_vocab=vocab if args.variant == "multitask" else None,
-                         buffer_capacity=args.buffer_capacity, raycast_scores=args.raycast_scores)
+                         buffer_capacity=args.buffer_capacity, raycast_scores=raycast_scores)
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     torch.manual_seed(args.seed)  # the Contact Predictor's initial weights (the same on every rank)
@@ -247,6 +248,17 @@ def build(args):
     if args.variant == "multitask":
         info["object_vocab"] = list(vocab)
     return env, loop, train_cfg, info
+
+
+def _resumed_raycast_scores(path) -> str | None:
+    """The affordance maps of the run ``--resume`` continues (its policy trained with them), or None."""
+    if not path or not os.path.isfile(path):
+        return None  # no resume, or runner.load names the missing file
+    import torch
+
+    from warp_afford.affordance.loop import trained_raycast_scores
+
+    return trained_raycast_scores(torch.load(path, weights_only=False, map_location="cpu").get("run_info") or {})
 
 
 def main(argv=None):
@@ -266,9 +278,9 @@ def main(argv=None):
     if two_stage:
         pretrained = _load_pretrained(args.pretrained, args.task, info["device"])
         stage1 = _stage1_path(log_dir)
-        if not _restore_stage1(stage1, env, loop, args, info):
+        if not _restore_stage1(stage1, env, loop, args, info, train_cfg):
             _two_stage_collect(env, loop, train_cfg, args, pretrained)
-            _save_stage1(stage1, env, loop, args, info)
+            _save_stage1(stage1, env, loop, args, info, train_cfg)
 
     runner = AffordRunner(env, train_cfg, loop=loop, log_dir=log_dir, device=info["device"],
                           checkpoint_every=args.checkpoint_every, run_info=info, progress=not args.no_progress,
@@ -356,34 +368,43 @@ def _stage1_path(log_dir: str) -> str:
     return os.path.join(log_dir, "stage1.pt" if world == 1 else f"stage1_rank{rank}.pt")
 
 
-def _stage1_key(args, info: dict) -> dict:
-    """What a saved stage 1 must match to stand in for a new one."""
-    return dict(run_info=info, pretrained=os.path.abspath(args.pretrained), stage1_iterations=args.stage1_iterations)
+def _stage1_key(args, info: dict, train_cfg: dict) -> dict:
+    """What a saved stage 1 must match to stand in for a new one: the run's settings, its rollout
+    length, the stage-1 iterations and the pretrained checkpoint (path and content)."""
+    import hashlib
+
+    with open(args.pretrained, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()
+    return dict(run_info=info, pretrained=os.path.abspath(args.pretrained), pretrained_sha256=digest,
+                stage1_iterations=args.stage1_iterations, num_steps_per_env=int(train_cfg["num_steps_per_env"]))
 
 
-def _save_stage1(path: str, env, loop, args, info: dict):
+def _save_stage1(path: str, env, loop, args, info: dict, train_cfg: dict):
     """Stage 1's end state (frozen CP and contact buffers, env, RNG), written atomically, so that a
     two_stage run stopped in stage 2 before its first checkpoint does not repeat stage 1."""
     import torch
 
     from warp_afford.runner import _rng_state, atomic_save
 
-    atomic_save(dict(key=_stage1_key(args, info), affordance=loop.state_dict(), env=env.state_dict(),
+    atomic_save(dict(key=_stage1_key(args, info, train_cfg), affordance=loop.state_dict(), env=env.state_dict(),
                      rng=_rng_state(torch.device(env.device)), num_cp_updates=loop.num_cp_updates), path)
 
 
-def _restore_stage1(path: str, env, loop, args, info: dict) -> bool:
+def _restore_stage1(path: str, env, loop, args, info: dict, train_cfg: dict) -> bool:
     """Load a saved stage 1 of this very run (same settings, same --pretrained, same
     --stage1-iterations) instead of repeating it; the run then continues exactly as the one that
-    wrote it. False when there is none; an error when it belongs to a different run."""
+    wrote it. False when there is none (under torch.distributed: when any process's file is
+    missing, so that every process decides alike); an error when it belongs to a different run."""
     import torch
 
     from warp_afford.runner import _set_rng_state, _to_device
 
-    if not os.path.isfile(path):
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    files = [path] if world == 1 else [os.path.join(os.path.dirname(path), f"stage1_rank{r}.pt") for r in range(world)]
+    if not all(os.path.isfile(f) for f in files):
         return False
     d = torch.load(path, weights_only=False, map_location=str(env.device))
-    want, have = _stage1_key(args, info), d.get("key", {})
+    want, have = _stage1_key(args, info, train_cfg), d.get("key", {})
     if have != want:
         diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
         if "run_info" in diff:

@@ -28,6 +28,15 @@ VARIANTS = ("ours", "rl", "no_mpo", "no_mpr", "two_stage", "multitask")
 RAYCAST_SCORES = ("canonical", "per_step")
 
 
+def trained_raycast_scores(run_info: dict) -> str:
+    """The affordance maps a run's policy trained with (``AffordanceCfg.raycast_scores``): its
+    recorded value; a ray-cast run from before that setting existed scored every step with the CP
+    ("per_step"); a pre-sampled run's maps are the canonical ones."""
+    if "raycast_scores" in run_info:
+        return run_info["raycast_scores"]
+    return "per_step" if run_info.get("cloud_mode") == "raycast" else "canonical"
+
+
 @dataclass
 class AffordanceCfg:
     variant: str = "ours"
@@ -212,7 +221,9 @@ class AffordanceLoop:
     @torch.no_grad()
     def on_points_transfer(self, env, points: torch.Tensor):
         """Ray-cast mode, ``raycast_scores="canonical"``: the per-object CP scores carried onto every
-        env's current object points (part-aware 3-NN in each part's frame) -> affordance channel and MPO."""
+        env's current object points (part-aware 3-NN in each part's frame) -> affordance channel and MPO.
+        As with ``per_step``, the MPO comes from the observed cloud, so the MPR of step t uses the MPO
+        the policy observed before it (the pre-sampled mode recomputes it from step t's poses)."""
         from ..kernels import max_affordance_point, transfer_scores
 
         N = env.clouds.num_object_points
@@ -339,6 +350,9 @@ class AffordanceLoop:
         if d.get("variant") != self.cfg.variant:
             raise ValueError(f"checkpoint variant {d.get('variant')!r} differs from this run's {self.cfg.variant!r}")
         self.buffer.load_state_dict(d["buffer"])
+        if tuple(d["scores"].shape) != tuple(self.scores.shape):
+            raise ValueError(f"checkpoint scores have shape {list(d['scores'].shape)}, this run's objects "
+                             f"{list(self.scores.shape)} (objects x points): not a checkpoint of these objects")
         self.scores.copy_(d["scores"])
         self.success_rate = d["success_rate"].to(self.env.device)
         self._ep_success = d["ep_success"].to(self.env.device)
