@@ -20,6 +20,7 @@ import torch
 import warp as wp
 
 from . import _util as U
+from .three_nn import keep_best3
 
 __all__ = ["transfer_scores"]
 
@@ -50,45 +51,29 @@ def _transfer_scores_kernel(
     d0 = float(1.0e30)
     d1 = float(1.0e30)
     d2 = float(1.0e30)
-    s0 = float(0.0)
-    s1 = float(0.0)
-    s2 = float(0.0)
+    i0 = int(-1)
+    i1 = int(-1)
+    i2 = int(-1)
     found = int(0)
     for s in range(ref_points.shape[1]):
         if ref_is_part[o, s] == on_part:
             found += 1
             v = ref_points[o, s] - q
-            d = wp.dot(v, v)
-            if d < d2:  # strict: an equal distance keeps the earlier (smaller) index ahead
-                sc = ref_scores[o, s]
-                if d < d1:
-                    d2 = d1
-                    s2 = s1
-                    if d < d0:
-                        d1 = d0
-                        s1 = s0
-                        d0 = d
-                        s0 = sc
-                    else:
-                        d1 = d
-                        s1 = sc
-                else:
-                    d2 = d
-                    s2 = sc
+            d0, d1, d2, i0, i1, i2 = keep_best3(wp.dot(v, v), s, d0, d1, d2, i0, i1, i2)
     m = wp.min(found, k)
     num = float(0.0)
     den = float(0.0)
     if m > 0:
         w = 1.0 / (wp.sqrt(d0) + eps)
-        num += w * s0
+        num += w * ref_scores[o, i0]
         den += w
     if m > 1:
         w = 1.0 / (wp.sqrt(d1) + eps)
-        num += w * s1
+        num += w * ref_scores[o, i1]
         den += w
     if m > 2:
         w = 1.0 / (wp.sqrt(d2) + eps)
-        num += w * s2
+        num += w * ref_scores[o, i2]
         den += w
     if m > 0:
         out[e, n] = num / den

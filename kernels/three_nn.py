@@ -20,6 +20,29 @@ from . import _util as U
 __all__ = ["three_nn"]
 
 
+@wp.func
+def keep_best3(d: float, i: int, d0: float, d1: float, d2: float, i0: int, i1: int, i2: int):
+    """Insert candidate ``(d, i)`` into the ascending best three ``(d0, d1, d2)`` / ``(i0, i1, i2)``;
+    strict comparisons: a candidate at an equal distance stays behind the ones already kept (scanned
+    in index order, the smaller index first)."""
+    if d < d2:
+        if d < d1:
+            d2 = d1
+            i2 = i1
+            if d < d0:
+                d1 = d0
+                i1 = i0
+                d0 = d
+                i0 = i
+            else:
+                d1 = d
+                i1 = i
+        else:
+            d2 = d
+            i2 = i
+    return d0, d1, d2, i0, i1, i2
+
+
 @wp.kernel
 def _three_nn_kernel(
     query: wp.array2d(dtype=wp.vec3),  # [B, N] fine points
@@ -39,22 +62,7 @@ def _three_nn_kernel(
     i2 = int(-1)
     for s in range(ref.shape[1]):
         v = ref[b, s] - q
-        d = wp.dot(v, v)
-        if d < d2:  # strict: an equal distance keeps the earlier (smaller) index ahead
-            if d < d1:
-                d2 = d1
-                i2 = i1
-                if d < d0:
-                    d1 = d0
-                    i1 = i0
-                    d0 = d
-                    i0 = s
-                else:
-                    d1 = d
-                    i1 = s
-            else:
-                d2 = d
-                i2 = s
+        d0, d1, d2, i0, i1, i2 = keep_best3(wp.dot(v, v), s, d0, d1, d2, i0, i1, i2)
     dist2[b, n, 0] = d0
     index[b, n, 0] = i0
     if k > 1:
