@@ -162,6 +162,9 @@ class AffordanceLoop:
         env.step_hooks.append(self.on_step)
         env.graph_state_objects.append(self.buffer)  # the step graph's verification restores it
         raycast = c.uses_affordance and env.clouds.raycast is not None
+        self._maps_per_step = raycast
+        """Ray-cast clouds: the maps and the MPO come from each observation's cloud (a points hook),
+        not from the per-object gather and sums of the pre-sampled mode."""
         self.per_step_inference = raycast and c.raycast_scores == "per_step"
         """Ray-cast clouds, ``raycast_scores="per_step"``: the CP scores each env's current cloud per step."""
         self.transfers_scores = raycast and c.raycast_scores == "canonical"
@@ -207,16 +210,11 @@ class AffordanceLoop:
 
     @torch.no_grad()
     def on_points(self, env, points: torch.Tensor):
-        """Ray-cast mode: CP scores of every env's current object points -> affordance channel and MPO."""
-        from ..kernels import max_affordance_point
-
-        N = env.clouds.num_object_points
-        xyz_robot = points[:, :N, :3]
-        scores = self.trainer.predict((xyz_robot + env.mount_world[:, None, :]).contiguous())
-        points[:, :N, CH_AFFORDANCE] = scores
-        env.affordance.copy_(scores)
-        if self.cfg.uses_mpo or self.cfg.uses_mpr:
-            env.mpo_robot.copy_(max_affordance_point(xyz_robot.contiguous(), scores, delta=self.cfg.mpo_delta))
+        """Ray-cast mode, ``raycast_scores="per_step"``: CP scores of every env's current object
+        points -> affordance channel and MPO."""
+        p_world = self._object_points_world(env, points)
+        env.affordance.copy_(self.trainer.predict(p_world))
+        self._observe_maps(env, points, p_world)
 
     @torch.no_grad()
     def on_points_transfer(self, env, points: torch.Tensor):
@@ -224,17 +222,29 @@ class AffordanceLoop:
         env's current object points (part-aware 3-NN in each part's frame) -> affordance channel and MPO.
         As with ``per_step``, the MPO comes from the observed cloud, so the MPR of step t uses the MPO
         the policy observed before it (the pre-sampled mode recomputes it from step t's poses)."""
-        from ..kernels import max_affordance_point, transfer_scores
+        from ..kernels import transfer_scores
 
         N = env.clouds.num_object_points
-        xyz_robot = points[:, :N, :3]
+        p_world = self._object_points_world(env, points)
         poses = env.object_poses_world  # [E, >=2, 7]: base, moving part -> world
-        transfer_scores((xyz_robot + env.mount_world[:, None, :]).contiguous(), points[:, :N, CH_MOVING] > 0.5,
-                        env.object_id32, poses[:, 0], poses[:, 1], self._transfer_ref, self._transfer_ref_part,
-                        self.scores[:, : self._transfer_ref.shape[1]], out=env.affordance)
-        points[:, :N, CH_AFFORDANCE] = env.affordance
+        transfer_scores(p_world, points[:, :N, CH_MOVING] > 0.5, env.object_id32, poses[:, 0], poses[:, 1],
+                        self._transfer_ref, self._transfer_ref_part, self.scores[:, : self._transfer_ref.shape[1]],
+                        out=env.affordance)
+        self._observe_maps(env, points, p_world)
+
+    @staticmethod
+    def _object_points_world(env, points: torch.Tensor) -> torch.Tensor:
+        """float32 [E, N, 3] (contiguous): the object points of ``points`` (robot frame) in the world frame."""
+        return (points[:, : env.clouds.num_object_points, :3] + env.mount_world[:, None, :]).contiguous()
+
+    def _observe_maps(self, env, points: torch.Tensor, p_world: torch.Tensor):
+        """``env.affordance`` into the cloud's affordance channel; the MPO (robot frame) from it."""
+        from ..kernels import max_affordance_point
+
+        points[:, : env.clouds.num_object_points, CH_AFFORDANCE] = env.affordance
         if self.cfg.uses_mpo or self.cfg.uses_mpr:
-            env.mpo_robot.copy_(max_affordance_point(xyz_robot.contiguous(), env.affordance, delta=self.cfg.mpo_delta))
+            mpo_world = max_affordance_point(p_world, env.affordance, delta=self.cfg.mpo_delta)
+            env.mpo_robot.copy_(mpo_world - env.mount_world)
 
     def on_points_presampled(self, env, points: torch.Tensor):
         """Pre-sampled mode, at the observation (after the step's resets): the MPO again, from the
@@ -243,7 +253,7 @@ class AffordanceLoop:
 
     def _update_env_maps(self):
         """Gather the per-object scores into every env's affordance map, then refresh the MPO."""
-        if not self.cfg.uses_affordance or self.per_step_inference or self.transfers_scores:
+        if not self.cfg.uses_affordance or self._maps_per_step:
             return
         self.env.affordance.copy_(self.scores[self.env.object_id])
         # The max-affordance selection (score >= max - delta) depends only on the per-object scores:
@@ -262,8 +272,7 @@ class AffordanceLoop:
         from ..tmath import inverse_transform_point, quat_rotate
 
         env = self.env
-        if (not self.cfg.uses_affordance or self.per_step_inference or self.transfers_scores
-                or not (self.cfg.uses_mpo or self.cfg.uses_mpr)):
+        if not self.cfg.uses_affordance or self._maps_per_step or not (self.cfg.uses_mpo or self.cfg.uses_mpr):
             return
         poses = env.object_poses_world[:, :2]  # [E, 2, 7]: base, moving part -> world
         s, c = self._mpo_sums[env.object_id], self._mpo_counts[env.object_id]  # [E, 2, 3], [E, 2]

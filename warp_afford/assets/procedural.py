@@ -66,7 +66,6 @@ HANDLE_TYPES = ("bar", "loop", "knob")
 # --------------------------------------------------------------------------------------------
 
 
-
 def _as_bool(v) -> bool:
     """An override of a yes/no parameter: a bool, 0 / 1 or 'true' / 'false' (bool('False') would be True)."""
     if isinstance(v, (bool, np.bool_)) or v in (0, 1):
@@ -74,6 +73,7 @@ def _as_bool(v) -> bool:
     if isinstance(v, str) and v.strip().lower() in ("true", "false", "1", "0", "yes", "no"):
         return v.strip().lower() in ("true", "1", "yes")
     raise ValueError(f"override {v!r} is not a yes/no value (true / false)")
+
 
 class Sampler:
     """Named random draws with optional overrides; records every value in ``values``.
