@@ -481,8 +481,9 @@ def pinhole_rays(width: int, height: int, fx: float, fy: float, cx: float, cy: f
     return torch.from_numpy(rays).to(device)
 
 
-def look_at_pose(eye, target, up=(0.0, 0.0, 1.0), convention: str = "opengl") -> np.ndarray:
-    """Camera pose [7] (camera -> world) at ``eye`` looking at ``target`` (host-side helper)."""
+def look_at_rotation(eye, target, up=(0.0, 0.0, 1.0), convention: str = "opengl") -> np.ndarray:
+    """float64 [3, 3]: the rotation (camera -> world; columns: camera x, y, z) of a camera at ``eye``
+    looking at ``target`` (host-side helper)."""
     eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
     f = target - eye
     f /= np.linalg.norm(f)
@@ -492,12 +493,16 @@ def look_at_pose(eye, target, up=(0.0, 0.0, 1.0), convention: str = "opengl") ->
     r /= np.linalg.norm(r)
     u = np.cross(r, f)
     if convention == "opengl":
-        R = np.stack([r, u, -f], axis=1)  # columns: camera x, y, z in world
-    elif convention == "opencv":
-        R = np.stack([r, -u, f], axis=1)
-    else:
-        raise ValueError(f"convention must be 'opengl' or 'opencv', got {convention!r}")
-    return np.concatenate([eye, _matrix_to_quat_xyzw(R)]).astype(np.float32)
+        return np.stack([r, u, -f], axis=1)
+    if convention == "opencv":
+        return np.stack([r, -u, f], axis=1)
+    raise ValueError(f"convention must be 'opengl' or 'opencv', got {convention!r}")
+
+
+def look_at_pose(eye, target, up=(0.0, 0.0, 1.0), convention: str = "opengl") -> np.ndarray:
+    """Camera pose [7] (camera -> world) at ``eye`` looking at ``target`` (host-side helper)."""
+    R = look_at_rotation(eye, target, up, convention)
+    return np.concatenate([np.asarray(eye, dtype=np.float64), _matrix_to_quat_xyzw(R)]).astype(np.float32)
 
 
 def _matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:

@@ -357,6 +357,68 @@ def test_raycast_clouds_see_inside_only_when_the_door_opens():
     assert interior_points() > 50
 
 
+def _swept_vertices(obj):
+    base = np.asarray(obj.base.surface_mesh().vertices, dtype=np.float64)
+    part = obj.moving.surface_mesh()
+    pv = np.c_[np.asarray(part.vertices, dtype=np.float64), np.ones(len(part.vertices))]
+    return np.vstack([base] + [(pv @ obj.part_pose_at(q).T)[:, :3] for q in np.linspace(*obj.joint_limits, 9)])
+
+
+@pytest.mark.parametrize("category,index", [("door", 0), ("door", 7), ("drawer", 3)])
+def test_fit_framing_keeps_the_swept_object_inside_the_view_and_is_tight(category, index):
+    """'fit' framing: every vertex of the object, posed from closed to fully open, projects inside the
+    central 1/margin of each view's image, and some vertex touches that bound (no closer camera would do)."""
+    from warp_afford.clouds import CloudCfg
+    from warp_afford.kernels import look_at_pose
+    from warp_afford.raycast import camera_placement
+    from warp_afford.assets.spec import pose_to_matrix
+
+    obj = shipped(category)[index]
+    cfg = CloudCfg(raycast_framing="fit", raycast_fov_deg=40.0, raycast_margin=1.05)
+    centre, dist = camera_placement(obj, cfg)
+    v = _swept_vertices(obj)
+    t = np.tan(np.radians(20.0)) / 1.05
+    for d, r in zip(cfg.views, dist):
+        u = np.asarray(d) / np.linalg.norm(d)
+        T = pose_to_matrix(look_at_pose(centre + r * u, centre).astype(np.float64))  # camera -> object
+        pc = (np.c_[v, np.ones(len(v))] @ np.linalg.inv(T).T)[:, :3]  # OpenGL camera: looks along -z
+        z = -pc[:, 2]
+        assert z.min() > 0
+        ratio = np.maximum(np.abs(pc[:, 0]), np.abs(pc[:, 1])) / z
+        assert ratio.max() == pytest.approx(t, rel=1e-4)
+    fixed_centre, fixed = camera_placement(obj, CloudCfg(raycast_framing="fixed"))
+    assert np.all(fixed == 2.5)
+
+
+def test_fit_framing_gives_distinct_raycast_points_at_the_default_resolution():
+    """At the default 64 x 64 pixels x 3 views, 'fit' framing hits more than the 2048 points the cloud
+    keeps (no repeats), closed and open; 'fixed' at 2.5 m hits fewer on the same objects."""
+    import newton
+
+    counts = {}
+    for framing in ("fit", "fixed"):
+        env = small_env("pull_drawer", [0, 12], cloud__mode="raycast", cloud__num_points=2048,
+                        cloud__raycast_framing=framing)
+        assert env.clouds.cfg.raycast_resolution == 64
+        seen = []
+        for opened in (False, True):
+            if opened:
+                env._q[:, env.scene.part_dof_local] = 0.2
+                newton.eval_fk(env.model, env.state.joint_q, env.state.joint_qd, env.state)
+            env.get_observations()
+            seen.append(env.clouds.raycast.valid_counts.cpu().numpy().ravel())
+        counts[framing] = np.concatenate(seen)
+    assert counts["fit"].min() > 2048
+    assert counts["fixed"].min() < 2048
+
+
+def test_raycast_framing_bad_values_are_named():
+    with pytest.raises(ValueError, match="cloud__raycast_framing 'tight'"):
+        small_env("pull_drawer", [0], cloud__mode="raycast", cloud__raycast_framing="tight")
+    with pytest.raises(ValueError, match="cloud__raycast_margin=0.9"):
+        small_env("pull_drawer", [0], cloud__mode="raycast", cloud__raycast_margin=0.9)
+
+
 def test_solver_iteration_limits_are_counted_not_reset(monkeypatch):
     """MuJoCo Warp flags line-search iteration limits in OVERFLOW too: logged, but not a capacity overflow."""
     import mujoco_warp as mjw

@@ -52,6 +52,11 @@ class CloudCfg:
     """Ray-cast mode: pixels per side of each camera."""
     raycast_fov_deg: float = 40.0
     """Ray-cast mode: field of view of each camera [deg]."""
+    raycast_framing: str = "fit"
+    """Ray-cast mode: 'fit' (per object and view, the least camera distance that keeps the object,
+    posed anywhere in its joint range, inside the image) or 'fixed' (``view_distance``)."""
+    raycast_margin: float = 1.05
+    """Ray-cast mode, 'fit': the object stays inside the central 1 / margin of the image (>= 1)."""
     seed: int = 0
 
 
