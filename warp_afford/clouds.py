@@ -45,9 +45,11 @@ class CloudCfg:
     finger_points: int = 32
     """Points per finger."""
     views: tuple = ((-1.0, -0.6, 0.8), (-1.0, 0.0, 0.6), (-1.0, 0.6, 0.8))
-    """Camera directions (object frame, pointing from the object towards the camera) for visibility."""
+    """Camera directions (object frame, pointing from the object towards the camera): the pre-sampled
+    visibility's viewpoints and the ray-cast cameras."""
     view_distance: float = 2.5
-    """Camera distance from the object centre [m]."""
+    """Camera distance from the object centre [m] of the pre-sampled visibility and of ray-cast
+    cameras with ``raycast_framing='fixed'``."""
     raycast_resolution: int = 64
     """Ray-cast mode: pixels per side of each camera."""
     raycast_fov_deg: float = 40.0
