@@ -21,7 +21,7 @@ def _run(script, *args, timeout=600):
 def test_bench_env_runs_and_reports_rounds(tmp_path):
     out = tmp_path / "env.jsonl"
     proc = _run("bench_env.py", "--num-envs", "4", "--objects", "2", "--steps", "2", "--rounds", "2",
-                "--cloud-threads", "2", "--out", str(out))
+                "--cloud-threads", "2", "--set", "scene__nconmax=64", "--out", str(out))
     assert "[bench_env] round 1:" in proc.stdout  # progress lines, one per round
     (row,) = [json.loads(line) for line in out.read_text().splitlines()]
     assert row["num_envs"] == 4 and row["rounds"] == 2 and row["cloud_threads_per_point"] == 2
@@ -31,6 +31,25 @@ def test_bench_env_runs_and_reports_rounds(tmp_path):
     # CUDA-only diagnostics are absent on the CPU, not made up
     assert row["physics_torch_graph_sps"] is None and row["leave_one_out_ratio"] is None
     assert row["nonfinite_resets"] == 0
+    assert row["overrides"] == {"scene__nconmax": 64}
+
+
+def test_bench_env_overrides_parse_and_bad_ones_are_named(capsys):
+    import argparse
+    import importlib.util
+
+    import pytest
+
+    spec = importlib.util.spec_from_file_location("bench_env", os.path.join(ROOT, "train", "bench_env.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    p = argparse.ArgumentParser()
+    assert mod.parse_overrides(["cloud__raycast_framing=fixed", "scene__nconmax=64", "full_obs=True"], p) == {
+        "cloud__raycast_framing": "fixed", "scene__nconmax": 64, "full_obs": True}
+    for bad in ("nconmax", "=3", "cloud__mode=raycast"):
+        with pytest.raises(SystemExit):
+            mod.parse_overrides([bad], p)
+        assert bad.split("=")[0] in capsys.readouterr().err or "cloud__mode" in bad
 
 
 def test_bench_kernels_cloud_layouts_agree(tmp_path):

@@ -41,6 +41,25 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 
+def parse_overrides(items: list[str], parser: argparse.ArgumentParser) -> dict:
+    """``["a__b=1", "c=fixed"]`` -> ``{"a__b": 1, "c": "fixed"}`` (values as Python literals where
+    they parse as one); a malformed item is a parser error naming it."""
+    import ast
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            parser.error(f"--set {item!r}: expected KEY=VALUE, e.g. --set cloud__raycast_framing=fixed")
+        try:
+            out[key.strip()] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key.strip()] = value
+    if "cloud__mode" in out:
+        parser.error("--set cloud__mode: use --cloud-mode")
+    return out
+
+
 def kernel_table(fn, steps: int, cuda: bool, rows: int = 25) -> tuple[str, float | None]:
     """torch.profiler's table of the ``rows`` most expensive kernels (device time) of ``fn(steps)``,
     and the summed self device time of all kernels per step [ms] (None on the CPU)."""
@@ -116,8 +135,12 @@ def main(argv=None):
                         "(leave_one_out_ratio: which stage's compiled kernels help or hurt)")
     p.add_argument("--kernels", action="store_true",
                    help="list the most expensive GPU kernels of eager env steps vs bare physics steps (torch.profiler)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="an env override passed to make_env, e.g. --set cloud__raycast_framing=fixed "
+                        "(repeatable; VALUE read as a Python literal where it is one, else as a string)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    overrides = parse_overrides(args.overrides, p)
 
     import torch
     import warp as wp
@@ -148,7 +171,7 @@ def main(argv=None):
         torch.cuda.synchronize()
         free0, total = torch.cuda.mem_get_info()
     t0 = time.perf_counter()
-    env = make_env(args.task, E, device=device, objects=objs, cloud__mode=args.cloud_mode)
+    env = make_env(args.task, E, device=device, objects=objs, cloud__mode=args.cloud_mode, **overrides)
     if args.loop:
         from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
 
@@ -255,7 +278,7 @@ def main(argv=None):
     env.enable_profile(False)
     res = dict(
         task=args.task, loop=args.loop, device=device, card=torch.cuda.get_device_name() if cuda else "cpu",
-        num_envs=E, objects=k, replicas=n, cloud_mode=args.cloud_mode, steps=args.steps,
+        num_envs=E, objects=k, replicas=n, cloud_mode=args.cloud_mode, overrides=overrides, steps=args.steps,
         build_s=t_build, gpu_mem_gib=mem_used,
         env_sps=E * args.steps / t_env, physics_sps=E * args.steps / t_phys,
         ratio=t_env / t_phys, step_graph=graph_active, step_graph_verify_diff=env.step_graph_verify_diff,
