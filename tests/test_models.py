@@ -258,8 +258,9 @@ def test_export_onnx_matches(tmp_path):
 
     policy = _actor().eval()
     obs = _obs(seed=4)
-    path = export_policy(policy, str(tmp_path / "policy.onnx"), obs, format="onnx")
-    obs_1d, points = policy.export_inputs(obs)
+    path = export_policy(policy, str(tmp_path / "policy.onnx"), obs[:1], format="onnx")  # traced at batch 1
+    obs_1d, points = policy.export_inputs(obs)  # run at the full batch: the batch axis is dynamic
+    assert obs_1d.shape[0] > 1
     out = ReferenceEvaluator(path).run(None, {"obs": obs_1d.numpy(), "points": points[0].numpy()})[0]
     with torch.no_grad():
         assert torch.allclose(torch.from_numpy(out), policy(obs), atol=1e-5)

@@ -313,6 +313,32 @@ def test_affordance_concentration():
     assert conc.shape == (2,)
     assert conc[0].item() == pytest.approx(0.8)
     assert conc[1].item() == 0.0
+    # a handle box: points within 5 cm of the box count, along a long bar too
+    bar = torch.tensor([[[0.15, 0, 0], [0.18, 0.0, 0.04], [0.0, 0.0, 0.07], [0.26, 0, 0]]])
+    s = torch.ones(1, 4)
+    half = torch.tensor([[0.15, 0.01, 0.01]])
+    conc = affordance_concentration(bar, s, torch.zeros(1, 3), half, radius=0.05)
+    assert conc.item() == pytest.approx(2 / 4)  # in the box; gap (0.03, 0, 0.03) = 4.2 cm; not 6 and 11 cm
+    assert affordance_concentration(bar, s, torch.zeros(1, 3), radius=0.05).item() == 0.0  # centre only
+
+
+def test_loop_concentration_is_one_for_a_map_on_the_handle():
+    """A map that scores exactly the canonical points inside each object's handle box has
+    concentration 1, also on long bars (the centre-distance measure gave 0.17 on drawer 0)."""
+    from conftest import small_env
+
+    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
+
+    env = small_env("pull_drawer", [0, 1], cloud__num_points=1024, cloud__num_surface=4096)
+    loop = AffordanceLoop(env, AffordanceCfg(variant="ours", cp_small=True))
+    inside = ((loop.points_part0 - loop.handle_center_p[:, None]).abs() <= loop.handle_half_extents_p[:, None]).all(-1)
+    assert bool(inside.any(1).all())  # every object has cloud points on its handle
+    assert float(loop.handle_half_extents_p[0].max()) > 0.1  # a long bar
+    loop.scores.copy_(inside.float())
+    torch.testing.assert_close(loop.concentration(), torch.ones(2))
+    far = (loop.points_part0 - loop.handle_center_p[:, None]).norm(dim=-1) > 0.5
+    loop.scores.copy_(far.float())
+    assert float(loop.concentration().max()) == 0.0
 
 
 def test_warp_three_nn_gives_the_torch_interpolation():

@@ -289,9 +289,23 @@ def test_eval_maps_and_export_commands(tmp_path):
     r = make_runner(tmp_path / "run", "--task", "close_door", "--variant", "ours")
     r.learn(1)
     ck = str(tmp_path / "run" / "latest.pt")
-    rows = eval_cmd.main(["--checkpoint", ck, ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
+    with pytest.raises(SystemExit, match="is given twice: each checkpoint counts as one seed"):
+        eval_cmd.main(["--checkpoint", ck, ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
+                       "--out", str(tmp_path / "eval0")])
+    with pytest.raises(SystemExit, match="is a run directory: pass one of its checkpoints"):
+        eval_cmd.main(["--checkpoint", str(tmp_path / "run"), "--device", "cpu", "--out", str(tmp_path / "eval0")])
+    with pytest.raises(SystemExit):
+        eval_cmd.main(["--checkpoint", ck, "--episodes", "0", "--out", str(tmp_path / "eval0")])
+    rows = eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--episodes", "1", "--splits", "train",
+                          "--cloud-mode", "train", "--out", str(tmp_path / "eval")])
+    assert len(rows) == 1 and rows[0]["seeds"] == 1 and rows[0]["train_asr"] is not None
+    # the train split is the run's own objects (2 on this CPU run), not the whole shipped split
+    trained = r.run_info["run_objects"]
+    assert len(trained) == 2 and rows[0]["train_asr"] is not None
+    per_obj = (tmp_path / "eval" / "per_object.csv").read_text().splitlines()
+    assert sorted(line.split(",")[0] for line in per_obj[1:]) == sorted(trained)
+    rows = eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
                           "--out", str(tmp_path / "eval")])
-    assert len(rows) == 1 and rows[0]["seeds"] == 2 and rows[0]["train_asr"] is not None
     assert (tmp_path / "eval" / "results.md").read_text().startswith("| task")
     assert "close_door" in (tmp_path / "eval" / "results.csv").read_text()
     assert rows[0]["clouds"] == "raycast"  # the default: true occlusion every step
@@ -317,8 +331,10 @@ def test_eval_maps_and_export_commands(tmp_path):
 
 def test_multitask_one_hot_is_over_the_run_objects_in_training_and_evaluation(tmp_path):
     """The one-hot id indexes the run's object list (run_info['object_vocab']), so evaluating on a
-    subset of them keeps the width and the codes; an object outside it is refused by name."""
+    subset of them keeps the width and the codes; an object outside it is refused by name; the
+    exported policy takes the same observation."""
     import eval as eval_cmd
+    import export_policy
 
     from warp_afford.affordance.loop import AffordanceLoop
 
@@ -336,6 +352,12 @@ def test_multitask_one_hot_is_over_the_run_objects_in_training_and_evaluation(tm
     rows = eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
                           "--splits", "train", "--cloud-mode", "train", "--out", str(tmp_path / "eval")])
     assert rows[0]["method"] == "multitask" and rows[0]["train_asr"] is not None  # width 2 from 1 object
+    export_policy.main(["--checkpoint", ck, "--out", str(tmp_path / "mt.pt")])  # the one-hot keeps its width
+    m = torch.jit.load(str(tmp_path / "mt.pt"))
+    obs = r.env.get_observations()
+    obs_1d, points = r.alg.get_policy().export_inputs(obs)
+    with torch.no_grad():
+        torch.testing.assert_close(m(obs_1d, points), r.alg.get_policy()(obs), rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="not among the 2 objects the one-hot id was trained on"):
         eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
                        "--splits", "test", "--cloud-mode", "train", "--out", str(tmp_path / "eval2")])
@@ -675,6 +697,39 @@ def test_eval_writes_the_comparison_with_the_baseline(tmp_path, monkeypatch):
     (tmp_path / "bad.csv").write_text("object,split\nx,train\n")
     with pytest.raises(SystemExit, match="not a per_object.csv of train/eval.py"):
         eval_cmd.main(["--from-tables", str(tmp_path / "bad.csv"), "--out", str(tmp_path / "bad")])
+
+
+def test_eval_refuses_to_pool_what_is_not_independent_or_alike(tmp_path, monkeypatch, capsys):
+    """Seeds of one method pool only when they are distinct runs evaluated alike: two checkpoints of
+    one seed, or one method on two kinds of clouds, are refused by name; the table's clouds and maps
+    columns are each method's own; a method on other clouds than the baseline is not compared."""
+    import eval as eval_cmd
+
+    from warp_afford.metrics import ObjectSuccess
+
+    how = {"ours_s0": ("raycast", "canonical"), "ours_s0_late": ("raycast", "canonical"),
+           "ours_s1": ("presampled", "canonical"), "ours_s2": ("raycast", "canonical"),
+           "rl_s0": ("raycast", "none"), "rl_s1": ("raycast", "none"), "no_mpo_s0": ("presampled", "canonical")}
+
+    def fake(path, split, *a, **k):
+        variant, seed = path.rsplit("_s", 1)
+        clouds, maps = how[path]
+        return [ObjectSuccess(0, split, 4, 2)], {"task": "pull_drawer", "variant": variant, "seed": int(seed[0]),
+                                                 "eval_cloud_mode": clouds, "eval_maps": maps}
+
+    monkeypatch.setattr(eval_cmd, "evaluate_checkpoint", fake)
+    with pytest.raises(SystemExit, match="ours_s0_late and ours_s0 are both pull_drawer/ours seed 0"):
+        eval_cmd.main(["--checkpoint", "ours_s0", "ours_s0_late", "--out", str(tmp_path / "a")])
+    with pytest.raises(SystemExit, match="pull_drawer/ours: checkpoints evaluated with different clouds/maps"):
+        eval_cmd.main(["--checkpoint", "ours_s0", "ours_s1", "--out", str(tmp_path / "b")])
+    rows = eval_cmd.main(["--checkpoint", "ours_s0", "ours_s2", "rl_s0", "rl_s1", "no_mpo_s0", "--out", str(tmp_path / "c")])
+    by = {r["method"]: r for r in rows}
+    assert (by["ours"]["clouds"], by["ours"]["maps"], by["ours"]["seeds"]) == ("raycast", "canonical", 2)
+    assert (by["rl"]["clouds"], by["rl"]["maps"]) == ("raycast", "none")
+    assert by["no_mpo"]["clouds"] == "presampled"
+    assert "pull_drawer/no_mpo is not compared with rl: evaluated on presampled clouds" in capsys.readouterr().out
+    comparison = (tmp_path / "c" / "comparison.csv").read_text()
+    assert ",ours," in comparison and "no_mpo" not in comparison
 
 
 def test_broken_transitions_never_train(tmp_path):

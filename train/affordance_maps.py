@@ -29,7 +29,6 @@ def main(argv=None):
     import torch
 
     from warp_afford import make_env, resolve_device
-    from warp_afford.affordance import affordance_concentration
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
     from warp_afford.affordance.maps import render_png
     from warp_afford.assets import shipped_split
@@ -53,7 +52,7 @@ def main(argv=None):
     loop._refresh_scores()
     pts = loop.points_obj0.cpu().numpy()
     scores = loop.scores.cpu().numpy()
-    conc = affordance_concentration(loop.points_obj0, loop.scores, loop.handle_obj0).cpu().numpy()
+    conc = loop.concentration().cpu().numpy()
     os.makedirs(args.out, exist_ok=True)
     usd = os.path.join(args.out, "maps.usda")
     if os.path.exists(usd):

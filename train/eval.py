@@ -37,44 +37,42 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 
-def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
-                        num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "train"):
-    """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split."""
+def load_checkpoint(path: str, device: str = "cpu") -> tuple[dict, dict]:
+    """(checkpoint, its run_info) of a warp-afford checkpoint file; a clear error otherwise."""
     import torch
 
-    from warp_afford import make_env, resolve_device
-    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop, trained_raycast_scores
-    from warp_afford.assets import shipped_split
-    from warp_afford.metrics import episode_success_table
-    from warp_afford.models import default_train_cfg
-    from warp_afford.runner import AffordRunner
-    from warp_afford.tasks import get_task
-
+    if os.path.isdir(path):
+        raise SystemExit(f"{path} is a run directory: pass one of its checkpoints (e.g. {os.path.join(path, 'latest.pt')}), "
+                         "or --select-best to choose among them")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    device = resolve_device(device)
     ck = torch.load(path, weights_only=False, map_location=device)
-    info = ck.get("run_info") or {}
-    if "task" not in info:
-        raise ValueError(f"{path} has no run_info: not a warp-afford checkpoint")
-    task = get_task(info["task"])
-    objs = shipped_split(task.category, split)
-    if num_objects:
-        objs = objs[:num_objects]
-    k = len(objs)
-    if cloud_mode == "train":
-        cloud_mode = info.get("cloud_mode", "presampled")
-    env = make_env(info["task"], k * replicas, device=device, seed=int(info.get("seed", 0)) + 1000, objects=objs,
-                   cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=cloud_mode,
+    info = ck.get("run_info") if isinstance(ck, dict) else None
+    if not isinstance(info, dict) or "task" not in info or "variant" not in info:
+        raise SystemExit(f"{path} has no run_info: not a checkpoint of train/run.py")
+    return ck, info
+
+
+def build_policy_env(ck: dict, info: dict, objs: list, replicas: int, device: str, cloud_mode: str,
+                     raycast_scores: str = "train"):
+    """(env, runner with the checkpoint's policy, maps) for ``objs`` x ``replicas`` envs: the env as the
+    run observed it (points, extra observations such as the multitask one-hot over the run's object
+    vocabulary), the checkpoint's Contact Predictor scoring these objects, frozen. ``maps``: the
+    affordance maps the policy is shown (none, canonical, per_step)."""
+    from warp_afford import make_env
+    from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop, trained_raycast_scores
+    from warp_afford.models import default_train_cfg
+    from warp_afford.runner import AffordRunner
+
+    env = make_env(info["task"], len(objs) * replicas, device=device, seed=int(info.get("seed", 0)) + 1000,
+                   objects=objs, cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=cloud_mode,
                    contact_source="none")
     if raycast_scores == "train":
         raycast_scores = trained_raycast_scores(info)
     acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)),
                          cp_precision=info.get("cp_precision", "fp32"), object_vocab=info.get("object_vocab"),
                          raycast_scores=raycast_scores)
-    # the affordance maps the policy was shown: none, the canonical per-object ones, or the CP per step
     maps = "none" if not acfg.uses_affordance else raycast_scores if cloud_mode == "raycast" else "canonical"
-    info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, iteration=int(ck.get("iter", -1)))
     loop = AffordanceLoop(env, acfg)
     aff = ck.get("affordance") or {}
     if loop.predictor is not None and "predictor" in aff:
@@ -88,6 +86,28 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
             cfg[part]["pointnet_cfg"]["compile"] = False
     runner = AffordRunner(env, cfg, loop=None, log_dir=None, device=device, progress=False)
     runner.alg.load(ck, {"actor": True}, strict=True)
+    return env, runner, maps
+
+
+def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
+                        num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "train"):
+    """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split."""
+    import torch
+
+    from warp_afford import resolve_device
+    from warp_afford.metrics import episode_success_table
+    from warp_afford.tasks import get_task
+
+    device = resolve_device(device)
+    ck, info = load_checkpoint(path, device)
+    task = get_task(info["task"])
+    objs = split_objects(info, task.category, split, path)
+    if num_objects:
+        objs = objs[:num_objects]
+    if cloud_mode == "train":
+        cloud_mode = info.get("cloud_mode", "presampled")
+    env, runner, maps = build_policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores)
+    info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, iteration=int(ck.get("iter", -1)))
     policy = runner.get_inference_policy(device)
     env.reset()
     obs = env.get_observations()
@@ -102,6 +122,37 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
                 succ += extras["success"][d].tolist()
             done_count += dones.long()
     return episode_success_table(ids, succ, split=split), info
+
+
+def split_objects(info: dict, category: str, split: str, path: str = "checkpoint") -> list:
+    """The objects of ``split`` for the run of ``info`` (its ``run_info``).
+
+    'train': the objects the run trained on (``run_info["run_objects"]``, every process's, in order),
+    loaded from the run's ``--objects`` when it had them (``objects_source``), else from the shipped
+    train split: a run on a subset (``--num-objects``, the small CPU default) is evaluated on that
+    subset, and the multitask oracle (trained on train and test objects) on the train ones.
+    Checkpoints from before that record are evaluated on the whole shipped train split, with a
+    warning. 'test': the shipped test split of ``category``.
+    """
+    from warp_afford.assets import load_objects, shipped_split
+
+    if split == "test":
+        return shipped_split(category, "test")
+    if split != "train":
+        raise SystemExit(f"Unknown split {split!r}: use train or test")
+    source = info.get("objects_source")
+    objs = load_objects(source, category=category) if source else shipped_split(category, "train")
+    trained = info.get("run_objects")
+    if trained is None:
+        print(f"[eval] warning: {path} does not record the objects it trained on (older checkpoint): "
+              f"evaluating all {len(objs)} shipped train objects as its train split", flush=True)
+        return objs
+    names = set(trained)
+    kept = [o for o in objs if o.name in names]
+    if not kept:
+        raise SystemExit(f"{path}: none of the {len(trained)} objects it trained on ({', '.join(trained[:3])}, ...) "
+                         f"is among the {'--objects of the run' if source else 'shipped train objects'}")
+    return kept
 
 
 def run_candidates(path: str, every: int = 1) -> list:
@@ -144,8 +195,8 @@ def pick_best(scores: list) -> int:
 
 def read_per_object_tables(paths) -> dict:
     """``{checkpoint: (ObjectSuccess rows, info)}`` from ``per_object.csv`` files written by this
-    command (columns object, split, episodes, successes, checkpoint, clouds, task, variant; maps where
-    present: tables from before that column leave it empty)."""
+    command (columns object, split, episodes, successes, checkpoint, clouds, task, variant; maps and
+    seed where present: tables from before those columns leave them empty)."""
     import csv
 
     from warp_afford.metrics import ObjectSuccess
@@ -161,7 +212,13 @@ def read_per_object_tables(paths) -> dict:
             for r in reader:
                 table, info = out.setdefault(r["checkpoint"], ([], {"task": r["task"], "variant": r["variant"],
                                                                    "eval_cloud_mode": r["clouds"],
-                                                                   "eval_maps": r.get("maps") or ""}))
+                                                                   "eval_maps": r.get("maps") or "",
+                                                                   "seed": r.get("seed") or None}))
+                if (info["task"], info["variant"], info["eval_cloud_mode"]) != (r["task"], r["variant"], r["clouds"]):
+                    raise SystemExit(f"{path}: checkpoint {r['checkpoint']} appears with different task/variant/clouds")
+                if any(x.object_id == r["object"] and x.split == r["split"] for x in table):
+                    raise SystemExit(f"{path}: object {r['object']} ({r['split']}) of {r['checkpoint']} appears twice "
+                                     "(the same evaluation given twice?)")
                 table.append(ObjectSuccess(r["object"], r["split"], int(r["episodes"]), int(r["successes"])))
     return out
 
@@ -196,7 +253,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for name in ("episodes", "replicas", "num_objects", "select_every"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            parser.error(f"--{name.replace('_', '-')} must be at least 1, got {v}")
+    bad = [sp for sp in args.splits if sp not in ("train", "test")]
+    if bad:
+        parser.error(f"--splits: unknown split {bad[0]!r}; use train and/or test")
     if args.select_best and "train" not in args.splits:
         raise SystemExit("--select-best chooses on the train ASR: keep 'train' in --splits")
 
@@ -205,17 +270,29 @@ def main(argv=None):
 
     results: dict = {}
     per_object = []
-    modes: set = set()
-    maps: set = set()
+    groups: dict = {}  # (task, variant) -> how its checkpoints were evaluated, and which runs they are
 
     def add(ck, table, info):
+        key = (info["task"], info["variant"])
+        how = (info["eval_cloud_mode"], info.get("eval_maps", ""))
+        g = groups.setdefault(key, {"how": how, "checkpoints": [], "seeds": {}})
+        if g["how"] != how:
+            raise SystemExit(f"{key[0]}/{key[1]}: checkpoints evaluated with different clouds/maps ({g['how']} vs "
+                             f"{how} for {ck}): their seeds cannot be pooled; evaluate them in separate calls")
+        if ck in g["checkpoints"]:
+            raise SystemExit(f"{ck} is given twice: each checkpoint counts as one seed")
+        seed = info.get("seed")
+        if seed not in (None, "") and str(seed) in g["seeds"]:
+            raise SystemExit(f"{ck} and {g['seeds'][str(seed)]} are both {key[0]}/{key[1]} seed {seed}: "
+                             "seeds must be independent runs (use --select-best to choose among one run's checkpoints)")
+        g["checkpoints"].append(ck)
+        if seed not in (None, ""):
+            g["seeds"][str(seed)] = ck
         m = seed_metrics(table)
         print(f"{ck}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items() if not k.endswith("objects")), flush=True)
         results.setdefault(info["task"], {}).setdefault(info["variant"], []).append(m)
-        per_object.extend(dict(r, checkpoint=ck, clouds=info["eval_cloud_mode"], maps=info.get("eval_maps", ""),
-                               task=info["task"], variant=info["variant"]) for r in object_rows(table))
-        modes.add(info["eval_cloud_mode"])
-        maps.add(info.get("eval_maps", ""))
+        per_object.extend(dict(r, checkpoint=ck, clouds=how[0], maps=how[1], task=info["task"],
+                               variant=info["variant"], seed="" if seed is None else seed) for r in object_rows(table))
 
     if args.from_tables:
         for ck, (table, info) in read_per_object_tables(args.from_tables).items():
@@ -249,7 +326,7 @@ def main(argv=None):
             table = table + more
         add(c, table, info)
     metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
-    rows = [dict(r, clouds="/".join(sorted(modes)), maps="/".join(sorted(m for m in maps if m)))
+    rows = [dict(r, clouds=groups[(r["task"], r["method"])]["how"][0], maps=groups[(r["task"], r["method"])]["how"][1])
             for r in summary_rows(results, metrics=metrics)]
     os.makedirs(args.out, exist_ok=True)
     md = write_markdown_table(os.path.join(args.out, "results.md"), rows)
@@ -258,7 +335,16 @@ def main(argv=None):
     if selection:
         write_csv_table(os.path.join(args.out, "selection.csv"), selection)
     print(md)
-    comps = compare_methods(results, baseline=args.baseline, metrics=metrics)
+    comparable = {}  # a method is compared with the baseline only on the same clouds
+    for task, methods in results.items():
+        if args.baseline not in methods:
+            continue
+        clouds = groups[(task, args.baseline)]["how"][0]
+        comparable[task] = {v: m for v, m in methods.items() if groups[(task, v)]["how"][0] == clouds}
+        for v in sorted(set(methods) - set(comparable[task])):
+            print(f"[eval] {task}/{v} is not compared with {args.baseline}: evaluated on {groups[(task, v)]['how'][0]} "
+                  f"clouds, {args.baseline} on {clouds}", flush=True)
+    comps = compare_methods(comparable, baseline=args.baseline, metrics=metrics)
     if comps:
         write_csv_table(os.path.join(args.out, "comparison.csv"), comps)
         # percent points for the difference; the p-value as it is

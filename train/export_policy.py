@@ -13,6 +13,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def main(argv=None):
@@ -22,26 +23,16 @@ def main(argv=None):
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
 
-    import torch
+    from eval import build_policy_env, load_checkpoint, split_objects
 
     from warp_afford.models.actor_critic import export_policy
+    from warp_afford.tasks import get_task
 
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    import run
-
-    from warp_afford.runner import AffordRunner
-
-    if not os.path.isfile(args.checkpoint):
-        raise SystemExit(f"checkpoint not found: {args.checkpoint}")
-    ck = torch.load(args.checkpoint, weights_only=False, map_location="cpu")
-    info = ck.get("run_info") or {}
-    rargs = run.build_parser().parse_args([
-        "--device", "cpu", "--task", info["task"], "--variant", info["variant"],
-        "--num-points", str(info.get("num_points", 2048)), "--num-objects", "1", "--replicas", "1",
-    ] + (["--small-cp"] if info.get("cp_small") else []))
-    env, loop, _, _ = run.build(rargs)
-    runner = AffordRunner(env, ck["train_cfg"], loop=loop, log_dir=None, device="cpu", progress=False)
-    runner.alg.load(ck, {"actor": True}, strict=True)
+    ck, info = load_checkpoint(args.checkpoint, "cpu")
+    # one env of one of the run's own objects: the observation layout the policy was trained on
+    # (a multitask run's one-hot spans its object vocabulary, whatever the env holds)
+    objs = split_objects(info, get_task(info["task"]).category, "train", args.checkpoint)[:1]
+    env, runner, _ = build_policy_env(ck, info, objs, 1, "cpu", "presampled")
     out = args.out or os.path.splitext(args.checkpoint)[0] + (".jit.pt" if args.format == "jit" else ".onnx")
     export_policy(runner.alg.get_policy(), out, env.get_observations(), format=args.format)
     print(f"exported {args.format} policy to {out}")

@@ -245,6 +245,8 @@ def build(args):
                 raycast_scores=acfg.raycast_scores,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"])
+    info["run_objects"] = list(vocab)  # every process's objects: eval.py's train split
+    info["objects_source"] = [os.path.abspath(x) for x in args.objects] if args.objects else None
     if args.variant == "multitask":
         info["object_vocab"] = list(vocab)
     return env, loop, train_cfg, info

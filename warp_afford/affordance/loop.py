@@ -122,10 +122,18 @@ class AffordanceLoop:
         self.points_obj0 = torch.where(mask[..., None], p_obj0, pts).contiguous()
         """float32 [K, N, 3]: canonical clouds, object frame, closed pose (CP input)."""
         self.dgt_mask = mask if c.dgt_moving_only else None
-        self.handle_obj0 = torch.as_tensor(
-            np.stack([(o.part_pose_at(o.joint_limits[0]) @ np.r_[o.handle_center_p if o.handle_center_p is not None
-                                                                 else o.moving.surface_mesh().bounds.mean(0), 1.0])[:3]
-                      for o in env.scene.objects]), dtype=torch.float32, device=dev)
+        T0_inv = torch.linalg.inv(T0)
+        p_part0 = torch.einsum("kij,knj->kni", T0_inv[:, :3, :3], pts) + T0_inv[:, None, :3, 3]
+        self.points_part0 = torch.where(mask[..., None], pts, p_part0).contiguous()
+        """float32 [K, N, 3]: canonical clouds in the moving part's frame at the closed pose (the
+        frame of the handle annotation)."""
+        handles = [(o.handle_center_p, o.handle_half_extents) if o.handle_center_p is not None
+                   else (o.moving.surface_mesh().bounds.mean(0), None) for o in env.scene.objects]
+        self.handle_center_p = torch.as_tensor(np.stack([c for c, _ in handles]), dtype=torch.float32, device=dev)
+        """float32 [K, 3]: the handle box centre, part frame (no handle: the part's bounding-box centre)."""
+        self.handle_half_extents_p = torch.as_tensor(
+            np.stack([np.zeros(3) if h is None else h for _, h in handles]), dtype=torch.float32, device=dev)
+        """float32 [K, 3]: the handle box half extents, part frame axes (0 without a box)."""
         self.scores = torch.zeros(K, pts.shape[1], device=dev)
         """float32 [K, N]: current CP scores per object point (updated in place: a captured step
         graph of the ray-cast transfer path reads this very tensor)."""
@@ -292,6 +300,12 @@ class AffordanceLoop:
         if self.trainer is not None:
             self.scores.copy_(self.trainer.predict(self.points_obj0))  # in place: step graphs read this tensor
 
+    def concentration(self) -> torch.Tensor:
+        """float32 [K]: each object's share of affordance mass within 5 cm of its handle box."""
+        from . import affordance_concentration
+
+        return affordance_concentration(self.points_part0, self.scores, self.handle_center_p, self.handle_half_extents_p)
+
     def dgt(self) -> torch.Tensor:
         """float32 [K, N]: the dynamic ground truth of every object from its buffer."""
         from ..kernels import dynamic_ground_truth
@@ -308,8 +322,6 @@ class AffordanceLoop:
         ``cumulative_success``: the success rate is the mean over every episode since the first such
         call instead of the EMA (a fixed policy's rate is stationary: the two-stage variant's stage 1).
         """
-        from . import affordance_concentration
-
         if cumulative_success:
             if self._cum_count is None:
                 self._cum_success, self._cum_count = torch.zeros_like(self._ep_success), torch.zeros_like(self._ep_count)
@@ -335,7 +347,7 @@ class AffordanceLoop:
             stats["Affordance/cp_loss"] = float(out.get("loss") or 0.0)
             stats["Affordance/cp_updated"] = float(bool(out.get("updated")))
         if self.predictor is not None:
-            conc = affordance_concentration(self.points_obj0, self.scores, self.handle_obj0)
+            conc = self.concentration()
             stats["Affordance/concentration"] = float(conc.mean())
         self.last_stats = stats
         return stats

@@ -346,20 +346,27 @@ class ContactPredictorTrainer:
 
 
 def affordance_concentration(
-    points: torch.Tensor, scores: torch.Tensor, handle_center: torch.Tensor, radius: float = 0.05
+    points: torch.Tensor, scores: torch.Tensor, handle_center: torch.Tensor,
+    handle_half_extents: torch.Tensor | None = None, radius: float = 0.05,
 ) -> torch.Tensor:
-    """Share of the affordance mass within ``radius`` of the annotated handle.
+    """Share of the affordance mass within ``radius`` of the annotated handle (of its box).
 
     Args:
-        points: ``[K, N, 3]``.
+        points: ``[K, N, 3]``, in the frame of the handle box (the part frame).
         scores: ``[K, N]`` non-negative scores.
-        handle_center: ``[K, 3]``.
+        handle_center: ``[K, 3]``: the box centre.
+        handle_half_extents: ``[K, 3]``: the box half extents along the frame's axes (None or 0: the
+            centre point only).
         radius: 0.05 m.
 
     Returns:
-        ``[K]`` in [0, 1]: ``sum(scores[|p - c| <= r]) / sum(scores)`` (0 where all scores are 0).
+        ``[K]`` in [0, 1]: ``sum(scores[dist(p, box) <= r]) / sum(scores)`` (0 where all scores are
+        0), ``dist(p, box) = |max(|p - c| - h, 0)|`` (0 inside the box).
     """
-    near = (points - handle_center.unsqueeze(1)).norm(dim=-1) <= radius
+    gap = (points - handle_center.unsqueeze(1)).abs()
+    if handle_half_extents is not None:
+        gap = (gap - handle_half_extents.unsqueeze(1)).clamp_min(0)
+    near = gap.norm(dim=-1) <= radius
     s = scores.clamp_min(0)
     total = s.sum(-1)
     inside = (s * near).sum(-1)

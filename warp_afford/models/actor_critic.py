@@ -254,7 +254,7 @@ def export_policy(model: PointNetModel, path: str, example_obs: TensorDict, form
         path: output file.
         example_obs: observations used to check the export (jit) or to trace it (onnx).
         format: ``"jit"`` (TorchScript, ``torch.jit.script``; call as ``m(obs_1d, [points, ...])``) or
-            ``"onnx"`` (opset 18; inputs ``obs``, one per point-cloud group).
+            ``"onnx"`` (opset 18; inputs ``obs``, one per point-cloud group; any batch size).
 
     Returns:
         ``path``. Inputs for a call: ``model.export_inputs(obs)``.
@@ -282,7 +282,21 @@ def export_policy(model: PointNetModel, path: str, example_obs: TensorDict, form
             opset_version=18,
             input_names=module.input_names,
             output_names=module.output_names,
+            dynamo=True,
+            dynamic_shapes=({0: torch.export.Dim("batch")}, tuple({0: torch.export.Dim("batch")} for _ in points)),
         )
+        try:  # check the file against the model where the onnx package has its reference evaluator
+            from onnx.reference import ReferenceEvaluator
+        except ImportError:
+            ReferenceEvaluator = None
+        if ReferenceEvaluator is not None:
+            feeds = dict(zip(module.input_names, (obs_1d.numpy(), *(p.numpy() for p in points))))
+            out = torch.from_numpy(ReferenceEvaluator(path).run(None, feeds)[0])
+            with torch.no_grad():
+                ref = module(obs_1d, *points)
+            if not torch.allclose(ref, out, atol=1e-4, rtol=1e-4):
+                raise RuntimeError(f"ONNX export does not reproduce the model output (max error "
+                                   f"{float((ref - out).abs().max()):.2e})")
     else:
         raise ValueError(f"unknown export format '{format}'")
     return path
