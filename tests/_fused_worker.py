@@ -104,17 +104,21 @@ def main() -> None:
     # the encoder's fused path equals its eager path (same weights; float32 dots on the CPU)
     from warp_afford.models.pointnet import PointNetEncoder
 
+    import warnings
+
     enc = PointNetEncoder(6, point_dims=(64, 64), max_channels=32, global_dims=(32,), output_dim=16, fused=True)
     pts = torch.randn(4, 60, 6)
-    a = enc(pts)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        a = enc(pts)
+    if not enc.fused or any("disagree" in str(w.message) for w in caught):
+        sys.exit("encoder: the fused path disagreed with the eager one at its first call and was turned off")
     enc.fused = False
     b = enc(pts)
     if (a - b).abs().max() > 1e-5:
         sys.exit(f"encoder: fused and eager outputs differ by {(a - b).abs().max().item()}")
     print("encoder: fused == eager")
     # a fused path that disagrees with the eager one at its first call is turned off, loudly
-    import warnings
-
     enc = PointNetEncoder(6, point_dims=(64, 64), max_channels=32, global_dims=(32,), output_dim=16, fused=True)
     enc._pooled_fused_impl = lambda p, widest=64: torch.full((p.shape[0], 64), float("nan"))
     with warnings.catch_warnings(record=True) as caught:

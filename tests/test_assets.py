@@ -341,6 +341,15 @@ def test_shipped_regeneration_bit_identical(tmp_path):
             assert committed == sorted(Path(e["file"]).name for e in entries)
     assert n == 116
     assert sum(p.stat().st_size for p in ASSETS.rglob("*")) < 5e6
+    # `build_shipped --check`: clean on a fresh build, and names the one file changed by one byte
+    assert build_shipped.check(tmp_path) == []
+    victim = tmp_path / manifest["splits"]["door"]["test"][3]["file"]
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 1
+    victim.write_bytes(bytes(data))
+    assert build_shipped.check(tmp_path) == [f"{victim}: sha256 differs from a fresh build"]
+    victim.unlink()
+    assert build_shipped.check(tmp_path) == [f"{victim}: missing"]
 
 
 def test_shipped_split_sizes_and_identity(shipped_mem):

@@ -419,6 +419,35 @@ def test_raycast_framing_bad_values_are_named():
         small_env("pull_drawer", [0], cloud__mode="raycast", cloud__raycast_margin=0.9)
 
 
+def test_proxy_contact_source_records_the_tip_near_the_moving_part():
+    """contact_source='proxy' (the public implementation's proxy): while a scripted hand opens a door,
+    the step's contacts are the hand tip in the part frame, valid only when the tip is within 5 cm
+    of a moving-part point and the part moves."""
+    from warp_afford.scripted import ScriptedPolicy
+
+    env = small_env("open_door", [0], replicas=2, contact_source="proxy")
+    seen = []
+    extract = env._extract_contacts
+
+    def spy(broken):
+        out = extract(broken)
+        seen.append({k: v.clone() for k, v in out.items()})
+        return out
+
+    env._extract_contacts = spy
+    pol = ScriptedPolicy(env)
+    env.reset()
+    for _ in range(80):
+        env.step(pol())
+    assert seen and all(c["points"].shape == (2, 1, 3) for c in seen)
+    valid = torch.cat([c["valid"] for c in seen])
+    assert bool(valid.any()) and not bool(valid.all())  # the hand touches the door only for part of the motion
+    pts = torch.cat([c["points"] for c in seen])[valid]  # [M, 3] part frame
+    part_pts = env.clouds.object_points[0][env.clouds.object_part_mask[0]]
+    assert float(torch.cdist(pts, part_pts).min(1).values.max()) < 0.05
+    assert (torch.cat([c["object_ids"] for c in seen])[valid] == 0).all()
+
+
 def test_solver_iteration_limits_are_counted_not_reset(monkeypatch):
     """MuJoCo Warp flags line-search iteration limits in OVERFLOW too: logged, but not a capacity overflow."""
     import mujoco_warp as mjw

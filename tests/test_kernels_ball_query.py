@@ -53,3 +53,10 @@ def test_bad_input():
         ball_query(0.1, 0, torch.rand(1, 4, 3), torch.rand(1, 2, 3))
     with pytest.raises(ValueError, match="no points"):
         ball_query(0.1, 2, torch.rand(1, 0, 3), torch.rand(1, 2, 3))
+
+
+def test_ball_query_radius_is_inclusive():
+    from warp_afford.kernels import ball_query
+    xyz = torch.tensor([[[0.0, 0, 0], [0.5, 0, 0], [0.25, 0, 0]]])
+    got = ball_query(0.5, 3, xyz, xyz[:, :1])  # 0.5^2 == r^2 exactly (binary exact)
+    assert got[0, 0].tolist() == [0, 1, 2]

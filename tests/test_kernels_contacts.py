@@ -210,3 +210,16 @@ def test_newton_finger_pushes_hinged_panel():
     # forces were what made these contacts "real": with a huge threshold none is left
     none = extract_contacts(*args, capacity=8, contact_force=obs.contact_f, force_threshold=1e6)
     assert int(none["counts"][0]) == 0
+
+
+def test_proxy_tip_in_rotated_part_frame():
+    from warp_afford.kernels import proxy_contacts
+    pts = np.array([[[0.3, 0.1, 0.0], [5.0, 5.0, 5.0]]], np.float32)
+    a = 0.9
+    pose = np.array([[0.2, -0.1, 0.3, 0, 0, np.sin(a / 2), np.cos(a / 2)]], np.float32)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    tip = (R @ pts[0, 0] + pose[0, :3]).astype(np.float32)[None]
+    out = proxy_contacts(torch.from_numpy(tip), torch.from_numpy(pose), torch.tensor([0.5]),
+                         torch.zeros(1, dtype=torch.int32), torch.from_numpy(pts), near=0.01)
+    assert out["valid"][0, 0]
+    np.testing.assert_allclose(out["points"][0, 0].numpy(), pts[0, 0], atol=1e-5)

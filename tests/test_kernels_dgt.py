@@ -130,3 +130,23 @@ def test_mpr_reward_doubles_at_threshold():
     d = np.linalg.norm(tip.astype(np.float64), axis=1)
     base = (1.0 / (1.0 + d * d)) ** 2
     np.testing.assert_allclose(got, base * np.array([2, 1, 2, 1]), rtol=1e-6)
+
+
+def test_dgt_ragged_tail_n_not_multiple_of_4():
+    from warp_afford.kernels import dynamic_ground_truth
+    rng = np.random.default_rng(0)
+    for N in (1, 2, 3, 5, 7, 301):
+        pts = rng.uniform(0.5, 0.8, (2, N, 3)).astype(np.float32)  # points away from the origin
+        buf = rng.normal(0, 0.02, (2, 30, 3)).astype(np.float32)  # records around the origin
+        buf[:, :5] = pts[:, :1] + 0.01  # and a few near point 0
+        counts = np.array([30, 30], np.int32)
+        got = dynamic_ground_truth(*(torch.from_numpy(x) for x in (pts, buf, counts)), 0.1).numpy()
+        np.testing.assert_allclose(got, dgt_numpy(pts, buf, counts, 0.1), rtol=1e-6, atol=1e-7)
+
+
+def test_dgt_empty_shapes():
+    from warp_afford.kernels import dynamic_ground_truth
+    assert dynamic_ground_truth(torch.zeros(0, 5, 3), torch.zeros(0, 4, 3), torch.zeros(0, dtype=torch.int32), 0.1).shape == (0, 5)
+    assert dynamic_ground_truth(torch.zeros(2, 0, 3), torch.zeros(2, 4, 3), torch.zeros(2, dtype=torch.int32), 0.1).shape == (2, 0)
+    z = dynamic_ground_truth(torch.rand(2, 6, 3), torch.zeros(2, 0, 3), torch.tensor([3, 0], dtype=torch.int32), 0.1)
+    assert (z == 0).all()

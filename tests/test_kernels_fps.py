@@ -68,3 +68,15 @@ def test_gather_points(clouds):
     got = gather_points(torch.from_numpy(clouds), idx)
     ref = np.take_along_axis(clouds, idx.numpy().astype(np.int64)[..., None], axis=1)
     np.testing.assert_array_equal(got.numpy(), ref)
+
+
+def test_fps_start_beyond_valid_count_starts_at_zero():
+    from warp_afford.kernels import farthest_point_sample
+    pts = torch.rand(2, 10, 3)
+    idx, m = farthest_point_sample(pts, 5, start=6, valid_counts=torch.tensor([3, 10], dtype=torch.int32),
+                                   return_mask=True)
+    assert idx[0, 0] == 0 and (idx[0] < 3).all() and idx[1, 0] == 6
+    # N == 0 and B == 0 paths
+    i0, m0 = farthest_point_sample(torch.zeros(2, 0, 3), 4, return_mask=True)
+    assert (i0 == 0).all() and not m0.any()
+    assert farthest_point_sample(torch.zeros(0, 5, 3), 4).shape == (0, 4)

@@ -290,6 +290,8 @@ def test_raycast_against_numpy_twin(scene):
         ref_d, ref_l = raycast_numpy(parts[e], cams[e, 0], rays.numpy())
         same = labels[e, 0].numpy() == ref_l
         assert same.mean() > 0.98  # grazing edge pixels may differ
+        # the moving part is a few pixels: count them exactly (the 2 % above would hide them all)
+        assert int((labels[e, 0].numpy() == 2).sum()) == int((ref_l == 2).sum())
         both = same & (ref_l > 0)
         np.testing.assert_allclose(depth[e, 0].numpy()[both], ref_d[both], atol=1e-4)
     assert not np.any(labels[0].numpy() == 2)  # hidden behind the base
@@ -412,3 +414,43 @@ def test_batched_object_clouds_equal_one_call_per_object():
         p, m = sample_object_cloud(o, cfg, rng)
         assert np.array_equal(p, pts[k]) and np.array_equal(m, masks[k])
     assert pts.shape == (9, 128, 3) and masks.any(1).all() and (~masks).any(1).all()
+
+
+def test_uniform_seed_offset_changes_samples_like_seed():
+    from warp_afford.kernels import sample_cloud
+    pts = torch.rand(2, 300, 3)
+    counts = torch.tensor([300, 200], dtype=torch.int32)
+    a = sample_cloud(pts, counts, 64, seed=3, seed_offset=torch.tensor([0], dtype=torch.int32))["indices"]
+    b = sample_cloud(pts, counts, 64, seed=3, seed_offset=torch.tensor([5], dtype=torch.int32))["indices"]
+    c = sample_cloud(pts, counts, 64, seed=8)["indices"]
+    assert not torch.equal(a, b) and torch.equal(b, c)
+
+
+def test_transform_points_out_holds_the_values():
+    from warp_afford.kernels import transform_points
+    rng = np.random.default_rng(0)
+    pts = torch.from_numpy(rng.normal(size=(2, 7, 3)).astype(np.float32))
+    ids = torch.tensor([1, 0, 1], dtype=torch.int32)
+    q = rng.normal(size=(3, 4)); q /= np.linalg.norm(q, axis=1, keepdims=True)
+    pose = torch.from_numpy(np.c_[rng.normal(size=(3, 3)), q].astype(np.float32))
+    out = torch.zeros(3, 7, 3)
+    ret = transform_points(pts, ids, pose, out=out)
+    assert ret is out and torch.equal(out, transform_points(pts, ids, pose))
+
+
+def test_raycast_rotated_part_and_max_dist():
+    from warp_afford.kernels import PartMeshes, look_at_pose, pinhole_rays, raycast_depth_labels
+    import trimesh
+    box = trimesh.creation.box(extents=(0.2, 0.2, 0.2))
+    box.apply_translation((0.0, 0.5, 0.0))  # part frame: box centred at y = 0.5
+    meshes = PartMeshes([[None, box]])
+    rays = pinhole_rays(1, 1, 1.0, 1.0, 0.5, 0.5)  # one central ray
+    cam = torch.from_numpy(look_at_pose((-2.0, 0.0, 0.0), (0.0, 0.0, 0.0))[None, None])
+    ident = [0, 0, 0, 0, 0, 0, 1.0]
+    a = np.pi / 2  # rotate the part by -90 deg about z: the box moves to x = +0.5, on the camera's axis
+    rot = [0, 0, 0, 0, 0, np.sin(-a / 2), np.cos(-a / 2)]
+    parts = torch.tensor([[ident, rot]], dtype=torch.float32)
+    d, lab = raycast_depth_labels(meshes, torch.zeros(1, dtype=torch.int32), parts, cam, rays)
+    assert lab.item() == 2 and abs(d.item() - 2.4) < 1e-4
+    d, lab = raycast_depth_labels(meshes, torch.zeros(1, dtype=torch.int32), parts, cam, rays, max_dist=2.0)
+    assert lab.item() == 0 and d.item() == 0.0

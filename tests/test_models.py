@@ -91,9 +91,15 @@ def test_encoder_shapes_and_permutation_invariance():
     y = enc(x)
     assert y.shape == (4, 128)
     assert torch.allclose(enc(x[:, torch.randperm(50)]), y, atol=1e-5)
-    # max part and mean part are both used
-    plain_max = PointNetEncoder(C, max_channels=256)
-    assert plain_max(x).shape == (4, 128)
+    # the pooling, written out: channels [:128] max-pooled, [128:] mean-pooled over the points
+    xyz = x[..., :3]
+    centred = torch.cat([xyz - xyz.mean(1, keepdim=True), x[..., 3:], xyz.mean(1, keepdim=True).expand_as(xyz)], -1)
+    h = enc.point_mlp(centred)
+    want = enc.global_mlp(torch.cat([h[..., :128].amax(1), h[..., 128:].mean(1)], -1))
+    torch.testing.assert_close(y, want, rtol=1e-5, atol=1e-6)
+    plain_max = PointNetEncoder(C, max_channels=256)  # every channel max-pooled
+    torch.testing.assert_close(plain_max(x), plain_max.global_mlp(plain_max.point_mlp(centred).amax(1)),
+                               rtol=1e-5, atol=1e-6)
 
 
 def test_model_shapes_and_latent():
