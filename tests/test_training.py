@@ -485,10 +485,10 @@ def test_scripted_contacts_fill_the_buffer_and_dgt_peaks_at_the_handle():
     assert (counts > 0).all(), counts
     dgt = loop.dgt()
     assert torch.isfinite(dgt).all() and torch.allclose(dgt.amax(1), torch.ones(2), atol=1e-4)
-    # Points with the highest DGT lie close to the annotated handle (object frame, closed pose).
+    # Points with the highest DGT lie close to the annotated handle (part frame, closed pose).
     for k in range(2):
-        top = loop.points_obj0[k][dgt[k] > 0.9]
-        d = torch.linalg.norm(top - loop.handle_obj0[k], dim=1)
+        top = loop.points_part0[k][dgt[k] > 0.9]
+        d = torch.linalg.norm(top - loop.handle_center_p[k], dim=1)
         assert d.mean() < 0.12, (k, d.mean())
 
 
