@@ -108,6 +108,11 @@ case "$stage" in
       || echo "transfer failed: $?" >> "$out/failures.txt"
     timeout 300 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 60 --cloud-mode raycast --loop ours \
       --out "$out/bench_env.jsonl" > "$out/bench_raycast.log" 2>&1 || echo "raycast env failed: $?" >> "$out/failures.txt"
+    if [ "${FRAMING_AB:-1}" = 1 ]; then  # the cameras at the fixed 2.5 m of earlier versions: fewer hits, same rays
+      timeout 200 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 60 --cloud-mode raycast --loop ours \
+        --set cloud__raycast_framing=fixed --out "$out/bench_env.jsonl" > "$out/bench_raycast_fixed.log" 2>&1 \
+        || echo "raycast fixed-framing env failed: $?" >> "$out/failures.txt"
+    fi
     ;;
   memory)
     timeout 200 python train/bench_env.py --task open_door --distinct 1024 --num-envs 4096 --steps 20 \
