@@ -26,7 +26,8 @@ def camera_placement(obj, cfg) -> tuple[np.ndarray, np.ndarray]:
     joint values from closed to fully open), and per view the least distance at which every vertex
     of those poses projects inside the central ``1 / cfg.raycast_margin`` of the image. A vertex p
     (relative to the centre; view direction u, image axes e1, e2 of ``look_at_pose``) lies at depth
-    ``d - p.u`` and needs ``max(|p.e1|, |p.e2|) <= t (d - p.u)``, ``t = tan(fov / 2) / margin``.
+    ``d - p.u`` and needs ``max(|p.e1|, |p.e2|) <= t (d - p.u)``, ``t = tan(fov / 2) / margin``;
+    the camera also stays 10 cm in front of every vertex.
     """
     from .kernels import look_at_rotation
 
@@ -49,7 +50,9 @@ def camera_placement(obj, cfg) -> tuple[np.ndarray, np.ndarray]:
         u = u / np.linalg.norm(u)
         R = look_at_rotation(centre + u, centre)  # columns: camera x, y, z in the object frame
         lateral = np.abs(p @ R[:, :2]).max(1)  # the camera's x and y axes
-        dist.append(float((p @ u + lateral / t).max()))
+        depth_along = p @ u
+        # ... and at least 10 cm in front of the nearest vertex (a vertex on the view axis needs no depth)
+        dist.append(float(max((depth_along + lateral / t).max(), depth_along.max() + 0.1)))
     return centre, np.asarray(dist)
 
 
