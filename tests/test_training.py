@@ -358,9 +358,14 @@ def test_multitask_one_hot_is_over_the_run_objects_in_training_and_evaluation(tm
     obs_1d, points = r.alg.get_policy().export_inputs(obs)
     with torch.no_grad():
         torch.testing.assert_close(m(obs_1d, points), r.alg.get_policy()(obs), rtol=1e-4, atol=1e-5)
-    with pytest.raises(ValueError, match="not among the 2 objects the one-hot id was trained on"):
-        eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
-                       "--splits", "test", "--cloud-mode", "train", "--out", str(tmp_path / "eval2")])
+    # the oracle trains on train and test objects (here 1 + 1); its test split is the test objects it coded
+    from warp_afford.assets import shipped_split
+
+    assert vocab[0] == shipped_split("door", "train")[0].name and vocab[1] == shipped_split("door", "test")[0].name
+    eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--episodes", "1", "--splits", "test",
+                   "--cloud-mode", "train", "--out", str(tmp_path / "eval2")])
+    per_obj = (tmp_path / "eval2" / "per_object.csv").read_text().splitlines()[1:]
+    assert [line.split(",")[0] for line in per_obj] == [vocab[1]]
 
 
 def test_eval_select_best_checkpoint_of_a_run(tmp_path):
@@ -449,6 +454,31 @@ def test_resume_keeps_the_runs_raycast_maps_unless_asked(tmp_path):
     assert loop.transfers_scores and info["raycast_scores"] == "canonical"
     env, loop, cfg, info = run.build(args_for(tmp_path / "d", "--task", "open_door", "--cloud-mode", "raycast"))
     assert loop.transfers_scores  # a new run: canonical
+
+
+def test_resume_takes_the_runs_settings_and_log_dir_and_refuses_contradictions(tmp_path, capsys):
+    """--resume alone continues the run as it was (task, variant, objects, envs, points, log dir from
+    its checkpoint); a flag that contradicts the run is refused by name before any env is built; a
+    fresh run never overwrites a log dir that holds one."""
+    import run
+
+    first = run.main(["--device", "cpu", "--task", "open_door", "--variant", "rl", "--num-objects", "2",
+                      "--replicas", "1", "--num-points", "128", "--steps-per-env", "4", "--max-iterations", "1",
+                      "--no-progress", "--log-dir", str(tmp_path / "od")])
+    ck = str(tmp_path / "od" / "latest.pt")
+    resumed = run.main(["--resume", ck, "--device", "cpu", "--max-iterations", "1", "--no-progress"])
+    assert resumed.completed_iterations == 2 and resumed.save_dir == str(tmp_path / "od")
+    info = resumed.run_info
+    assert (info["task"], info["variant"], info["num_envs"], info["num_points"]) == ("open_door", "rl", 2, 128)
+    assert info["run_objects"] == first.run_info["run_objects"]
+    with pytest.raises(SystemExit, match=r"--task pull_drawer \(the run: open_door\); --num-points 256 \(the run: 128\)"):
+        run.main(["--resume", ck, "--device", "cpu", "--task", "pull_drawer", "--num-points", "256"])
+    with pytest.raises(SystemExit, match="no such checkpoint file"):
+        run.main(["--resume", str(tmp_path / "nope.pt"), "--device", "cpu"])
+    with pytest.raises(SystemExit, match="--num-envs 4 and --replicas 1: give one of them"):
+        run.main(["--device", "cpu", "--num-envs", "4", "--replicas", "1"])
+    with pytest.raises(SystemExit, match="already holds a run .latest.pt.: continue it with --resume"):
+        run.main(["--device", "cpu", "--task", "open_door", "--variant", "rl", "--log-dir", str(tmp_path / "od")])
 
 
 def test_eval_uses_the_affordance_maps_the_run_trained_with():

@@ -132,12 +132,23 @@ def split_objects(info: dict, category: str, split: str, path: str = "checkpoint
     train split: a run on a subset (``--num-objects``, the small CPU default) is evaluated on that
     subset, and the multitask oracle (trained on train and test objects) on the train ones.
     Checkpoints from before that record are evaluated on the whole shipped train split, with a
-    warning. 'test': the shipped test split of ``category``.
+    warning. 'test': the shipped test split of ``category`` (multitask: those of its objects that the
+    run's one-hot codes).
     """
     from warp_afford.assets import load_objects, shipped_split
 
     if split == "test":
-        return shipped_split(category, "test")
+        objs = shipped_split(category, "test")
+        vocab = info.get("object_vocab")
+        if vocab is not None:  # multitask: the one-hot has codes for the run's objects only
+            kept = [o for o in objs if o.name in set(vocab)]
+            if len(kept) < len(objs):
+                print(f"[eval] {path}: multitask trained on {len(kept)} of the {len(objs)} test objects; "
+                      "evaluating those (the one-hot has no code for the others)", flush=True)
+            if not kept:
+                raise SystemExit(f"{path}: the multitask run trained on none of the test objects: evaluate --splits train")
+            objs = kept
+        return objs
     if split != "train":
         raise SystemExit(f"Unknown split {split!r}: use train or test")
     source = info.get("objects_source")

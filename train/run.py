@@ -45,8 +45,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall-clock budget: stop after the iteration that passes it (for equal-budget comparisons)")
     p.add_argument("--log-dir", default=None, help="default runs/<task>_<variant>_s<seed>")
     p.add_argument("--checkpoint-every", type=int, default=50)
-    p.add_argument("--resume", default=None, help="checkpoint to continue from")
+    p.add_argument("--resume", default=None,
+                   help="checkpoint to continue from: the run's task, variant, seed, objects, envs, points, clouds and "
+                        "log dir come from it (a flag that contradicts it is an error)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start a fresh run in a log dir that already holds one (default: refused)")
     p.add_argument("--pretrained", default=None, help="two_stage: checkpoint of a trained 'rl' policy")
+    p.add_argument("--success-gate", type=float, default=0.1,
+                   help="mean success above which the Contact Predictor trains (the paper's 0.1)")
     p.add_argument("--stage1-iterations", type=int, default=50,
                    help="two_stage: iterations of stage 1 (the fixed pretrained policy's contacts train the CP)")
     p.add_argument("--buffer-capacity", type=int, default=512,
@@ -174,6 +180,75 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     return train_cfg, precision, kernel + ("+fused-act" if fused_act else "")
 
 
+# run_info key -> argparse dest: the settings a resumed run takes from its checkpoint
+RESUMED = {"task": "task", "variant": "variant", "seed": "seed", "num_points": "num_points", "cloud_mode": "cloud_mode",
+           "contact_source": "contact_source", "buffer_capacity": "buffer_capacity", "cp_precision": "cp_precision"}
+
+
+def check_args(args) -> None:
+    """Checks that need no env (before a build of many seconds): conflicting or missing inputs, and
+    ``--resume``'s settings taken from its checkpoint (:func:`apply_resume`)."""
+    if args.num_envs is not None and args.replicas is not None:
+        raise SystemExit(f"--num-envs {args.num_envs} and --replicas {args.replicas}: give one of them "
+                         "(num_envs = objects x replicas)")
+    if args.variant == "two_stage" and args.resume is None and getattr(args, "pretrained", None) is None:
+        raise SystemExit("--variant two_stage needs --pretrained CHECKPOINT (a policy trained with --variant rl "
+                         "on the same task)")
+    for flag, path in (("--resume", args.resume), ("--pretrained", getattr(args, "pretrained", None))):
+        if path is not None and not os.path.isfile(path):
+            raise SystemExit(f"{flag} {path}: no such checkpoint file")
+    if args.resume is not None and not getattr(args, "resume_applied", False):
+        apply_resume(args)
+
+
+def apply_resume(args) -> None:
+    """Take a resumed run's settings from its checkpoint's run_info: task, variant, seed, points, clouds,
+    contact source, buffer, CP size and precision, rollout length, its objects and env count, and its
+    log dir (unless ``--log-dir`` is given). A flag given with another value than the run's is an error
+    naming both (a flag left at its default takes the run's value)."""
+    import torch
+
+    ck = torch.load(args.resume, weights_only=False, map_location="cpu")
+    info = ck.get("run_info") if isinstance(ck, dict) else None
+    if not isinstance(info, dict) or "task" not in info:
+        raise SystemExit(f"--resume {args.resume}: not a checkpoint of train/run.py (no run_info)")
+    defaults = build_parser().parse_args([])
+    wanted = {dest: info[key] for key, dest in RESUMED.items() if key in info}
+    steps = (ck.get("train_cfg") or {}).get("num_steps_per_env")
+    if steps is not None:
+        wanted["steps_per_env"] = int(steps)
+    if info.get("cp_small"):
+        wanted["small_cp"] = True
+    if int(info.get("world_size", 1)) == 1 and "num_envs" in info:
+        wanted["num_envs"] = int(info["num_envs"])
+    explicit = getattr(args, "explicit", None)  # None: args not from parse_args; a non-default value counts as given
+    given = (lambda d: d in explicit) if explicit is not None else (lambda d: getattr(args, d) != getattr(defaults, d))
+    conflicts = [f"--{d.replace('_', '-')} {getattr(args, d)} (the run: {v})" for d, v in wanted.items()
+                 if given(d) and getattr(args, d) != v]
+    n_obj = len(info.get("run_objects") or []) or None
+    if args.replicas is not None and "num_envs" in wanted and (n_obj is None or n_obj * args.replicas != wanted["num_envs"]):
+        conflicts.append(f"--replicas {args.replicas} (the run: {wanted['num_envs']} envs of {n_obj} objects)")
+    if args.num_objects is not None and info.get("run_objects") and args.num_objects != len(info["run_objects"]):
+        conflicts.append(f"--num-objects {args.num_objects} (the run: {len(info['run_objects'])})")
+    source = info.get("objects_source")
+    if args.objects and source and [os.path.abspath(x) for x in args.objects] != source:
+        conflicts.append(f"--objects {' '.join(args.objects)} (the run: {' '.join(source)})")
+    if conflicts:
+        raise SystemExit(f"--resume {args.resume}: " + "; ".join(conflicts) + ". Leave these flags out to continue "
+                         "the run as it was, or start a new run")
+    for d, v in wanted.items():
+        setattr(args, d, v)
+    if "num_envs" in wanted:
+        args.replicas = None
+    if source and not args.objects:
+        args.objects = list(source)
+    if info.get("run_objects"):
+        args.resume_objects = list(info["run_objects"])
+    if args.log_dir is None:
+        args.log_dir = os.path.dirname(os.path.abspath(args.resume))
+    args.resume_applied = True
+
+
 def build(args):
     """Env, affordance loop and runner cfg from parsed args (shared with eval.py and the tests)."""
     import torch
@@ -183,6 +258,7 @@ def build(args):
     from warp_afford.assets import load_objects, shipped_split
     from warp_afford.tasks import get_task
 
+    check_args(args)
     rank, local_rank, world = distributed_rank(args)
     if world > 1 and (args.device is None or str(args.device).startswith("cuda")):
         import warp as wp
@@ -199,10 +275,23 @@ def build(args):
         objs = shipped_split(task.category, "train") + shipped_split(task.category, "test")
     else:
         objs = shipped_split(task.category, "train")
-    if args.num_objects:
-        objs = objs[: args.num_objects]
+    resumed = getattr(args, "resume_objects", None)
+    if resumed is not None:  # --resume: the very objects the run trained on, in its order
+        pool = {o.name: o for o in objs + ([] if args.objects else shipped_split(task.category, "test"))}
+        missing = [n for n in resumed if n not in pool]
+        if missing:
+            raise SystemExit(f"--resume: the run trained on objects not found now: {missing[:3]} "
+                             f"({'its --objects ' + ' '.join(args.objects) if args.objects else 'shipped set'})")
+        objs = [pool[n] for n in resumed]
+    elif args.num_objects:
+        if args.variant == "multitask" and not args.objects:  # the oracle: a share of train and of test objects
+            train, test = shipped_split(task.category, "train"), shipped_split(task.category, "test")
+            n_test = min(len(test), args.num_objects * len(test) // (len(train) + len(test)) or (args.num_objects > 1))
+            objs = train[: args.num_objects - n_test] + test[:n_test]
+        else:
+            objs = objs[: args.num_objects]
     elif cpu and not args.objects:
-        objs = objs[:2]
+        objs = objs[:1] + shipped_split(task.category, "test")[:1] if args.variant == "multitask" else objs[:2]
     vocab = tuple(o.name for o in objs)  # every object of the run (before sharding over processes)
     if world > 1:
         # Objects are sharded across ranks: each rank owns the envs and contact buffers of its objects,
@@ -233,6 +322,7 @@ def build(args):
     acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu, cp_precision=args.cp_precision,
                          object_vocab=vocab if args.variant == "multitask" else None,
                          buffer_capacity=args.buffer_capacity, raycast_scores=raycast_scores)
+    acfg.success_gate = args.success_gate
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     torch.manual_seed(args.seed)  # the Contact Predictor's initial weights (the same on every rank)
@@ -263,14 +353,31 @@ def _resumed_raycast_scores(path) -> str | None:
     return trained_raycast_scores(torch.load(path, weights_only=False, map_location="cpu").get("run_info") or {})
 
 
+def parse_args(argv=None) -> argparse.Namespace:
+    """Parsed args with ``explicit``: the dests given on the command line (a resumed run keeps its
+    own settings for every flag not given)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    probe = build_parser()
+    for action in probe._actions:
+        action.default = argparse.SUPPRESS
+    args.explicit = set(vars(probe.parse_args(argv)))
+    return args
+
+
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    args = parse_args(argv)
     from warp_afford.runner import AffordRunner
 
+    check_args(args)  # before the env build: a resumed run's settings, conflicting flags, missing files
+    log_dir = args.log_dir or os.path.join("runs", f"{args.task}_{args.variant}_s{args.seed}")
+    restage = args.variant == "two_stage" and os.path.isfile(_stage1_path(log_dir))  # stage 2 again from stage1.pt
+    if args.resume is None and not args.overwrite and not restage and os.path.isfile(os.path.join(log_dir, "latest.pt")):
+        raise SystemExit(f"{log_dir} already holds a run (latest.pt): continue it with --resume "
+                         f"{os.path.join(log_dir, 'latest.pt')}, pick another --log-dir, or pass --overwrite")
     env, loop, train_cfg, info = build(args)
     cpu = info["device"] == "cpu"
     iters = args.max_iterations if args.max_iterations is not None else (3 if cpu else 1500)
-    log_dir = args.log_dir or os.path.join("runs", f"{args.task}_{args.variant}_s{args.seed}")
     os.makedirs(log_dir, exist_ok=True)
     if int(os.environ.get("RANK", "0")) == 0:
         with open(os.path.join(log_dir, "run_info.json"), "w") as f:
