@@ -330,6 +330,8 @@ def test_malformed_or_missing_urdf(tmp_path):
 
 
 def test_unknown_env_option():
+    with pytest.raises(ValueError, match="Unknown option 'sucess_fraction' \\(did you mean 'success_fraction'\\?\\)"):
+        small_env("open_door", [0], sucess_fraction=0.75)
     with pytest.raises(ValueError, match="Unknown env option 'scene__ncon'"):
         small_env("open_door", [0], scene__ncon=3)
     with pytest.raises(ValueError, match="step_graph must be True, False or 'split', got 'whole'"):

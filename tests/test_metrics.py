@@ -93,7 +93,9 @@ def test_seed_metrics_and_aggregation():
     assert agg["train_asr"].std == pytest.approx(0.1)  # sample std, ddof=1
     assert agg["test_asr"].std == pytest.approx(0.0, abs=1e-15)
     assert aggregate_seeds(seeds, ddof=0)["train_asr"].std == pytest.approx(math.sqrt(0.02 / 3))
-    assert aggregate_seeds(seeds[:1])["train_asr"] == MeanStd(0.4, 0.0, 1)
+    one = aggregate_seeds(seeds[:1])["train_asr"]
+    assert (one.mean, one.n) == (0.4, 1) and math.isnan(one.std)  # one seed: no spread, not a spread of 0
+    assert one.format() == "40.0 (n=1)"
     assert agg["train_asr"].format() == "50.0 ± 10.0"
 
 
@@ -111,7 +113,7 @@ def test_markdown_and_csv_tables(tmp_path):
         "| task | method | seeds | train_asr | test_asr |\n"
         "| --- | --- | --- | --- | --- |\n"
         f"| open_door | ours | 2 | 50.0 ± {sq:.1f} | 30.0 ± {sq:.1f} |\n"
-        "| pull_drawer | ours | 1 | 50.0 ± 0.0 | 50.0 ± 0.0 |\n"
+        "| pull_drawer | ours | 1 | 50.0 (n=1) | 50.0 (n=1) |\n"
     )
     text = write_markdown_table(str(tmp_path / "t.md"), rows, title="ASR (%)")
     assert (tmp_path / "t.md").read_text() == text and text.startswith("## ASR (%)\n\n| task")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import pytest
 import torch
@@ -265,6 +266,7 @@ def test_export_onnx_matches(tmp_path):
     policy = _actor().eval()
     obs = _obs(seed=4)
     path = export_policy(policy, str(tmp_path / "policy.onnx"), obs[:1], format="onnx")  # traced at batch 1
+    assert sorted(os.listdir(tmp_path)) == ["policy.onnx"]  # self-contained: no .data file beside it
     obs_1d, points = policy.export_inputs(obs)  # run at the full batch: the batch axis is dynamic
     assert obs_1d.shape[0] > 1
     out = ReferenceEvaluator(path).run(None, {"obs": obs_1d.numpy(), "points": points[0].numpy()})[0]

@@ -820,3 +820,21 @@ def test_broken_episode_is_not_a_finished_episode(tmp_path):
     assert bool(dones[0]) and bool(extras["broken"][0])
     assert float(extras["log"]["nonfinite_resets"]) == 1.0  # counted in this step's log, not the next one's
     assert float(env._done_window) == 0.0  # the broken episode is not in the success window
+
+
+def test_commands_print_input_errors_as_one_line(tmp_path):
+    """A bad input to a train/ command is one line on stderr naming it (exit status 2), not a traceback."""
+    import subprocess
+    import sys
+
+    root = os.path.join(os.path.dirname(__file__), "..")
+    for script, argv, want in (
+        ("run.py", ["--task", "open_drawer", "--device", "cpu"], "run.py: error: Unknown task 'open_drawer'"),
+        ("eval.py", ["--checkpoint", str(tmp_path / "nope.pt"), "--device", "cpu"],
+         f"eval.py: error: checkpoint not found: {tmp_path / 'nope.pt'}"),
+    ):
+        proc = subprocess.run([sys.executable, os.path.join(root, "train", script), *argv], capture_output=True,
+                              text=True, timeout=300, cwd=str(tmp_path))
+        assert proc.returncode == 2, proc.stderr[-2000:]
+        lines = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("Warp ")]
+        assert lines[-1].startswith(want) and "Traceback" not in proc.stderr, proc.stderr[-2000:]

@@ -70,4 +70,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from warp_afford.cli import run_cli
+
+    run_cli(main)

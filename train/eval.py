@@ -346,6 +346,7 @@ def main(argv=None):
     if selection:
         write_csv_table(os.path.join(args.out, "selection.csv"), selection)
     print(md)
+    print(f"[eval] wrote results.md, results.csv and per_object.csv to {os.path.abspath(args.out)}", flush=True)
     comparable = {}  # a method is compared with the baseline only on the same clouds
     for task, methods in results.items():
         if args.baseline not in methods:
@@ -367,4 +368,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from warp_afford.cli import run_cli
+
+    run_cli(main)

@@ -544,4 +544,6 @@ def _two_stage_finetune_init(runner, env, pretrained: dict):
 
 
 if __name__ == "__main__":
-    main()
+    from warp_afford.cli import run_cli
+
+    run_cli(main)

@@ -26,9 +26,11 @@ def resolve_device(device: str | None) -> str:
     device = str(device)
     if device.startswith("cuda"):
         if not (wp.is_cuda_available() and torch.cuda.is_available()):
-            raise RuntimeError(
+            from .cli import NoGPUError
+
+            raise NoGPUError(
                 f"device={device!r} was asked for, but this machine has no CUDA GPU visible to Warp and torch; "
-                "use device='cpu' (small env counts) or run on a GPU machine"
+                "use device='cpu' (commands: --device cpu; small env counts) or run on a GPU machine"
             )
         if device == "cuda":
             device = "cuda:0"
@@ -89,6 +91,15 @@ def make_env(task: str, num_envs: int, *, device: str | None = None, seed: int =
             )
     cfg = EnvCfg()
     cfg.cloud = CloudCfg(seed=seed)
+    env_fields = {f.name for f in dataclasses.fields(EnvCfg)} | {"robot"}  # robot__x: scene.robot's field x
+    for key in env_over:
+        if key.split("__")[0] not in env_fields:
+            import difflib
+
+            close = difflib.get_close_matches(key, sorted(task_fields | env_fields), n=1)
+            raise ValueError(f"Unknown option {key!r}" + (f" (did you mean {close[0]!r}?)" if close else "")
+                             + f"; task options: {sorted(task_fields)}; env options: {sorted(env_fields)} "
+                             "(nested ones as cloud__mode, scene__nconmax, robot__slider_base)")
     cfg = apply_overrides(cfg, env_over)
     return AffordEnv(t, objs, num_envs, device, seed=seed, cfg=cfg)
 

@@ -63,6 +63,8 @@ class MeanStd:
     n: int
 
     def format(self, scale: float = 100.0, digits: int = 1) -> str:
+        if math.isnan(self.std):  # one seed: no spread to show
+            return f"{self.mean * scale:.{digits}f} (n={self.n})"
         return f"{self.mean * scale:.{digits}f} ± {self.std * scale:.{digits}f}"
 
 
@@ -161,7 +163,7 @@ def aggregate_seeds(per_seed: Sequence[Mapping[str, float]], ddof: int = 1) -> d
     out: dict[str, MeanStd] = {}
     for k in keys:
         v = np.asarray([float(d[k]) for d in per_seed], dtype=np.float64)
-        std = float(v.std(ddof=ddof)) if v.size > ddof else 0.0
+        std = float(v.std(ddof=ddof)) if v.size > ddof else float("nan")  # no spread from one seed
         out[k] = MeanStd(float(v.mean()), std, int(v.size))
     return out
 

@@ -283,6 +283,7 @@ def export_policy(model: PointNetModel, path: str, example_obs: TensorDict, form
             input_names=module.input_names,
             output_names=module.output_names,
             dynamo=True,
+            external_data=False,  # one self-contained file (the weights inside, not in a .data file beside it)
             dynamic_shapes=({0: torch.export.Dim("batch")}, tuple({0: torch.export.Dim("batch")} for _ in points)),
         )
         try:  # check the file against the model where the onnx package has its reference evaluator
