@@ -568,6 +568,7 @@ def test_bench_policy_smoke():
 
     res = bench_policy.main(["--batch", "2", "--points", "16", "--modes", "fp32", "bf16", "--iters", "1"])
     assert [r["mode"] for r in res["rows"]] == ["fp32", "bf16"]
+    assert [r["ran"] for r in res["rows"]] == ["fp32 eager (CPU)"] * 2  # not labelled as what did not run
     assert all(r["train_ms"] > 0 and r["infer_ms"] > 0 for r in res["rows"])
 
 

@@ -125,8 +125,11 @@ def main(argv=None):
     spec.loader.exec_module(fp)
     fused_point_mlp_pool, reference_point_mlp_pool = fp.fused_point_mlp_pool, fp.reference_point_mlp_pool
 
-    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    cuda = dev.type == "cuda"
+    if not torch.cuda.is_available():
+        raise SystemExit("bench_fused.py times Triton GPU kernels: it needs a CUDA GPU (tests/_fused_worker.py "
+                         "checks the same kernels on the CPU under Triton's interpreter)")
+    dev = torch.device("cuda")
+    cuda = True
     B, P, C, D, K = args.batch, args.points, 9, 256, 128
     torch.manual_seed(0)
     x = torch.rand(B, P, C, device=dev)

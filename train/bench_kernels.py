@@ -486,7 +486,13 @@ def main():
     dev = torch.device(args.device)
     wp.init()
     checks = run_checks(dev) if args.check else []
-    only = set(args.only.split(",")) if args.only else {"dgt", "fps", "three_nn", "buffer", "raycast", "transforms", "transfer", "cloud"}
+    groups = {"dgt", "fps", "three_nn", "buffer", "raycast", "transforms", "transfer", "cloud"}
+    only = set(args.only.split(",")) if args.only else groups
+    if only - groups:
+        ap.error(f"--only: unknown group(s) {sorted(only - groups)}; choose from {','.join(sorted(groups))}")
+    if dev.type == "cpu" and not args.small:
+        print("[bench_kernels] no GPU in use: running the --small sizes (CPU Warp; the figures mean nothing)", flush=True)
+        args.small = True
     iters = args.iters or (3 if args.small else 50)
     rows: list[dict] = []
     w = args.warmup

@@ -46,6 +46,9 @@ def main(argv=None):
     cuda = dev.type == "cuda"
     if cuda:
         torch.backends.cuda.matmul.allow_tf32 = True
+    else:
+        print("[bench_policy] no GPU in use: every mode runs as the fp32 eager encoder (bf16 autocast, "
+              "torch.compile and the fused kernels are CUDA paths); rows say so in 'ran'", flush=True)
     B, P, C = args.batch, args.points, args.channels
     gen = torch.Generator(device=dev).manual_seed(0)
     x = torch.rand(B, P, C, device=dev, generator=gen)
@@ -83,6 +86,8 @@ def main(argv=None):
             head(fwd(x)).square().mean().backward()
             opt.step()
 
+        # what actually ran: bf16 autocast, torch.compile and the fused kernels are CUDA paths
+        ran = mode if cuda else "fp32 eager (CPU)"
         try:
             agree = agreement(*out_and_grad(enc), ref_out, ref_grad)
             if cuda:
@@ -91,8 +96,10 @@ def main(argv=None):
             ms_train = timed_ms(train_step, args.iters, cuda)
             peak = torch.cuda.max_memory_allocated(dev) / 2**30 if cuda else None
         except Exception as exc:
-            rows.append(dict(mode=mode, error=repr(exc)[:300]))
+            rows.append(dict(mode=mode, ran=ran, error=repr(exc)[:300]))
             continue
+        if cuda and mode.endswith("_fused") and not enc.fused:
+            ran = mode.replace("_fused", "") + " eager (the fused kernels turned themselves off)"
         elem = 2 if precision == "bf16" else 4
         act_bytes = B * P * 256 * elem  # one [B, P, 256] activation
         # Forward: write h1, relu, read h1 / write h2, relu, read for pooling: ~8 activation passes;
@@ -100,7 +107,7 @@ def main(argv=None):
         bound_inf = 8 * act_bytes / (args.bandwidth_gbs * 1e9) * 1e3
         bound_train = 25 * act_bytes / (args.bandwidth_gbs * 1e9) * 1e3
         flops = 2 * B * P * ((C + 3) * 256 + 256 * 256)
-        rows.append(dict(mode=mode, batch=B, points=P, infer_ms=ms_inf, train_ms=ms_train,
+        rows.append(dict(mode=mode, ran=ran, batch=B, points=P, infer_ms=ms_inf, train_ms=ms_train,
                          infer_tflops=flops / ms_inf / 1e9, train_tflops=3 * flops / ms_train / 1e9,
                          traffic_bound_infer_ms=bound_inf, traffic_bound_train_ms=bound_train, peak_gib=peak,
                          **agree))

@@ -260,12 +260,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--select-every", type=int, default=1,
                    help="--select-best: consider every N-th checkpoint of a run directory (and always its last)")
     p.add_argument("--out", default="runs/eval")
+    p.add_argument("--verbose", action="store_true", help="keep Warp's module-load messages")
     return p
 
 
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
+    import warp as wp
+
+    wp.config.quiet = not args.verbose
     for name in ("episodes", "replicas", "num_objects", "select_every"):
         v = getattr(args, name)
         if v is not None and v < 1:

@@ -103,6 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
                         "per 1000 samples of 2112 points in bf16); two runs sharing an 80 GB card: 4096")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--verbose", action="store_true", help="keep Warp's module-load messages")
     p.add_argument("--sync-episodes", action="store_true",
                    help="start every env's first episode at step 0 (default: random first-episode lengths, so "
                         "that a rollout holds all phases of an episode)")
@@ -367,6 +368,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None):
     args = parse_args(argv)
+    import warp as wp
+
+    wp.config.quiet = not args.verbose
     from warp_afford.runner import AffordRunner
 
     check_args(args)  # before the env build: a resumed run's settings, conflicting flags, missing files

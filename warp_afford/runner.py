@@ -278,6 +278,8 @@ class AffordRunner(OnPolicyRunner):
             acc = self.perf["sum"]
             out["ms_per_iteration"] = {k: v / n for k, v in acc.items() if k not in ("wall_s", "env_steps")}
             out["env_steps_per_s"] = acc["env_steps"] / acc["wall_s"]
+        else:
+            out["note"] = "the first iteration (captures, module loads) is not timed: run 2 or more iterations"
         if "first" in self.perf:
             out["first_iteration_s"] = self.perf["first"]["wall_s"]
         return out
