@@ -46,10 +46,11 @@ def test_bench_env_overrides_parse_and_bad_ones_are_named(capsys):
     p = argparse.ArgumentParser()
     assert mod.parse_overrides(["cloud__raycast_framing=fixed", "scene__nconmax=64", "full_obs=True"], p) == {
         "cloud__raycast_framing": "fixed", "scene__nconmax": 64, "full_obs": True}
-    for bad in ("nconmax", "=3", "cloud__mode=raycast"):
+    for bad, want in (("nconmax", "--set 'nconmax': expected KEY=VALUE"), ("=3", "--set '=3': expected KEY=VALUE"),
+                      ("cloud__mode=raycast", "--set cloud__mode: use --cloud-mode")):
         with pytest.raises(SystemExit):
             mod.parse_overrides([bad], p)
-        assert bad.split("=")[0] in capsys.readouterr().err or "cloud__mode" in bad
+        assert want in capsys.readouterr().err
 
 
 def test_bench_kernels_cloud_layouts_agree(tmp_path):

@@ -274,6 +274,24 @@ def test_export_onnx_matches(tmp_path):
         assert torch.allclose(torch.from_numpy(out), policy(obs), atol=1e-5)
 
 
+@_quiet_export
+def test_export_onnx_falls_back_to_the_torchscript_exporter(tmp_path, monkeypatch):
+    """A torch whose torch.onnx.export lacks the dynamo arguments gets the TorchScript-based exporter,
+    batch axis dynamic all the same (checked at two batch sizes inside export_policy)."""
+    pytest.importorskip("onnx")
+    real = torch.onnx.export
+
+    def old_export(*args, **kwargs):
+        if "dynamo" in kwargs or "dynamic_shapes" in kwargs:
+            raise TypeError("export() got an unexpected keyword argument 'dynamo'")
+        return real(*args, dynamo=False, **kwargs)
+
+    monkeypatch.setattr(torch.onnx, "export", old_export)
+    policy = _actor().eval()
+    path = export_policy(policy, str(tmp_path / "old.onnx"), _obs(seed=5)[:1], format="onnx")
+    assert os.path.isfile(path)
+
+
 def test_shared_encoder_encodes_once_for_actor_then_critic_and_never_reuses_stale_output():
     from warp_afford.models.pointnet import PointNetEncoder as Enc
 

@@ -213,12 +213,17 @@ def test_two_stage_stopped_in_stage_2_does_not_repeat_stage_1(tmp_path, monkeypa
     assert (tmp_path / "ts" / "stage1.pt").is_file()
     want = {k: v.clone() for k, v in first.alg._raw_actor.state_dict().items()}
     monkeypatch.setattr(run, "_two_stage_collect", lambda *a, **k: pytest.fail("stage 1 ran again"))
+    with pytest.raises(SystemExit, match="already holds a run"):  # stage-2 checkpoints exist: --resume them
+        run.main(args)
+    for f in (tmp_path / "ts").glob("*.pt"):  # as if stopped before stage 2's first checkpoint
+        if f.name != "stage1.pt":
+            f.unlink()
     again = run.main(args)
     assert again.loop.frozen and again.loop.num_cp_updates == 2
     got = again.alg._raw_actor.state_dict()
     assert all(torch.equal(got[k], want[k]) for k in want)
     with pytest.raises(SystemExit, match="stage 1 of a different run \\(differs in: stage1_iterations\\)"):
-        other = list(args)
+        other = list(args) + ["--overwrite"]  # a fresh run in the same dir: its stage1.pt is kept, and refused
         other[other.index("--stage1-iterations") + 1] = "3"
         run.main(other)
 
@@ -479,6 +484,15 @@ def test_resume_takes_the_runs_settings_and_log_dir_and_refuses_contradictions(t
         run.main(["--device", "cpu", "--num-envs", "4", "--replicas", "1"])
     with pytest.raises(SystemExit, match="already holds a run .latest.pt.: continue it with --resume"):
         run.main(["--device", "cpu", "--task", "open_door", "--variant", "rl", "--log-dir", str(tmp_path / "od")])
+    with pytest.raises(SystemExit, match="your --objects .* \\(the run: the shipped objects\\)"):
+        run.main(["--resume", ck, "--device", "cpu", "--objects", str(tmp_path)])
+    assert sorted(p.name for p in (tmp_path / "od").glob("model_*.pt")) == ["model_1.pt", "model_2.pt"]
+    fresh = run.main(["--device", "cpu", "--task", "open_door", "--variant", "rl", "--num-objects", "2", "--replicas", "1",
+                      "--num-points", "128", "--steps-per-env", "4", "--max-iterations", "1", "--no-progress",
+                      "--log-dir", str(tmp_path / "od"), "--overwrite"])
+    assert fresh.completed_iterations == 1  # the old run's checkpoints are gone, not mixed in
+    assert sorted(p.name for p in (tmp_path / "od").glob("model_*.pt")) == ["model_1.pt"]
+    assert len(list((tmp_path / "od").glob("events.out.tfevents.*"))) == 1
 
 
 def test_eval_uses_the_affordance_maps_the_run_trained_with():

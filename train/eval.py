@@ -49,7 +49,7 @@ def load_checkpoint(path: str, device: str = "cpu") -> tuple[dict, dict]:
     ck = torch.load(path, weights_only=False, map_location=device)
     info = ck.get("run_info") if isinstance(ck, dict) else None
     if not isinstance(info, dict) or "task" not in info or "variant" not in info:
-        raise SystemExit(f"{path} has no run_info: not a checkpoint of train/run.py")
+        raise SystemExit(f"{path}: no run_info with task and variant: not a checkpoint of train/run.py")
     return ck, info
 
 
@@ -104,6 +104,10 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     objs = split_objects(info, task.category, split, path)
     if num_objects:
         objs = objs[:num_objects]
+    if not objs:
+        print(f"[eval] {path}: no {split} objects to evaluate: split skipped", flush=True)
+        return [], dict(info, eval_cloud_mode=info.get("cloud_mode", "presampled") if cloud_mode == "train"
+                        else cloud_mode, eval_maps="", iteration=int(ck.get("iter", -1)))
     if cloud_mode == "train":
         cloud_mode = info.get("cloud_mode", "presampled")
     env, runner, maps = build_policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores)
@@ -145,15 +149,15 @@ def split_objects(info: dict, category: str, split: str, path: str = "checkpoint
             if len(kept) < len(objs):
                 print(f"[eval] {path}: multitask trained on {len(kept)} of the {len(objs)} test objects; "
                       "evaluating those (the one-hot has no code for the others)", flush=True)
-            if not kept:
-                raise SystemExit(f"{path}: the multitask run trained on none of the test objects: evaluate --splits train")
-            objs = kept
+            objs = kept  # may be empty: the split is then skipped
         return objs
     if split != "train":
         raise SystemExit(f"Unknown split {split!r}: use train or test")
     source = info.get("objects_source")
     objs = load_objects(source, category=category) if source else shipped_split(category, "train")
-    trained = info.get("run_objects")
+    # recorded since session 14; older checkpoints: the multitask vocabulary, or one process's objects
+    trained = info.get("run_objects") or info.get("object_vocab") or (
+        info.get("objects") if int(info.get("world_size", 1)) == 1 else None)
     if trained is None:
         print(f"[eval] warning: {path} does not record the objects it trained on (older checkpoint): "
               f"evaluating all {len(objs)} shipped train objects as its train split", flush=True)
@@ -314,12 +318,17 @@ def main(argv=None):
             add(ck, table, info)
         args.splits = [s for s in args.splits if any(f"{s}_asr" in m for v in results.values()
                                                       for seeds in v.values() for m in seeds)]
-    def evaluate(ck, splits):
+    def evaluate(ck, splits, required=True):
         table, info = [], {}
         for split in splits:
-            rows, info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas, args.num_objects,
-                                             cloud_mode=args.cloud_mode, raycast_scores=args.raycast_scores)
+            rows, split_info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas,
+                                                   args.num_objects, cloud_mode=args.cloud_mode,
+                                                   raycast_scores=args.raycast_scores)
+            if rows or not info:  # a skipped (empty) split does not say how the others were evaluated
+                info = split_info
             table += rows
+        if not table and required:
+            raise SystemExit(f"{ck}: nothing to evaluate on the splits {', '.join(splits)}")
         return table, info
 
     selection = []
@@ -337,8 +346,9 @@ def main(argv=None):
         c, _, _, table, info = cands[best]
         rest = [sp for sp in args.splits if sp != "train"]
         if rest:
-            more, info = evaluate(c, rest)
-            table = table + more
+            more, more_info = evaluate(c, rest, required=False)
+            if more:
+                table, info = table + more, more_info
         add(c, table, info)
     metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
     rows = [dict(r, clouds=groups[(r["task"], r["method"])]["how"][0], maps=groups[(r["task"], r["method"])]["how"][1])

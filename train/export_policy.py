@@ -31,7 +31,18 @@ def main(argv=None):
     ck, info = load_checkpoint(args.checkpoint, "cpu")
     # one env of one of the run's own objects: the observation layout the policy was trained on
     # (a multitask run's one-hot spans its object vocabulary, whatever the env holds)
-    objs = split_objects(info, get_task(info["task"]).category, "train", args.checkpoint)[:1]
+    category = get_task(info["task"]).category
+    try:
+        objs = split_objects(info, category, "train", args.checkpoint)[:1]
+    except (FileNotFoundError, ValueError) as exc:
+        if info.get("object_vocab"):  # multitask: the env's object must be one the one-hot codes
+            raise
+        from warp_afford.assets import shipped_split
+
+        # the observation layout does not depend on the object's geometry: any object of the category
+        print(f"[export] the run's objects are not loadable here ({exc}); using a shipped {category} for the "
+              "observation layout", flush=True)
+        objs = shipped_split(category, "train")[:1]
     env, runner, _ = build_policy_env(ck, info, objs, 1, "cpu", "presampled")
     out = args.out or os.path.splitext(args.checkpoint)[0] + (".jit.pt" if args.format == "jit" else ".onnx")
     export_policy(runner.alg.get_policy(), out, env.get_observations(), format=args.format)

@@ -121,7 +121,7 @@ case "$stage" in
   smoke)
     for v in ours rl; do
       timeout $([ $v = ours ] && echo 210 || echo 120) python train/run.py --task pull_drawer --variant $v --seed 0 --num-envs 4092 --max-iterations 3 \
-        --no-progress --profile --checkpoint-every 100 ${FLAGS:-} --log-dir /tmp/smoke_$v > "$out/smoke_$v.log" 2>&1 \
+        --no-progress --profile --checkpoint-every 100 ${FLAGS:-} --overwrite --log-dir /tmp/smoke_$v > "$out/smoke_$v.log" 2>&1 \
         || echo "smoke $v failed: $?" >> "$out/failures.txt"
       cp /tmp/smoke_$v/perf.json "$out/smoke_perf_$v.json" 2>/dev/null
     done
@@ -185,7 +185,7 @@ case "$stage" in
         v=$([ $((i % 2)) = 0 ] && echo ours || echo rl)
         timeout $(( ${minutes%.*} * 60 + 240 )) python train/run.py --task pull_drawer --variant $v --seed $((i / 2)) \
           --num-envs ${NUM_ENVS:-352} --max-minutes "$minutes" --max-iterations 1000000 --no-progress --profile \
-          --checkpoint-every 100000 --log-dir /tmp/share_${mode}_$i > "$out/share_${mode}_$i.log" 2>&1 &
+          --checkpoint-every 100000 --overwrite --log-dir /tmp/share_${mode}_$i > "$out/share_${mode}_$i.log" 2>&1 &
       done
       wait
       [ $mode = 1 ] && mps_stop

@@ -215,36 +215,48 @@ def apply_resume(args) -> None:
         raise SystemExit(f"--resume {args.resume}: not a checkpoint of train/run.py (no run_info)")
     defaults = build_parser().parse_args([])
     wanted = {dest: info[key] for key, dest in RESUMED.items() if key in info}
-    steps = (ck.get("train_cfg") or {}).get("num_steps_per_env")
-    if steps is not None:
-        wanted["steps_per_env"] = int(steps)
-    if info.get("cp_small"):
-        wanted["small_cp"] = True
-    if int(info.get("world_size", 1)) == 1 and "num_envs" in info:
-        wanted["num_envs"] = int(info["num_envs"])
+    train_cfg = ck.get("train_cfg") or {}
+    if train_cfg.get("num_steps_per_env") is not None:
+        wanted["steps_per_env"] = int(train_cfg["num_steps_per_env"])
+    if "cp_small" in info:
+        wanted["small_cp"] = bool(info["cp_small"])
+    if "success_gate" in info:
+        wanted["success_gate"] = float(info["success_gate"])
+    world_run, world_now = int(info.get("world_size", 1)), int(os.environ.get("WORLD_SIZE", "1"))
+    if world_run != world_now:
+        raise SystemExit(f"--resume {args.resume}: the run had {world_run} process(es), this one {world_now}: "
+                         f"resume it with the same number of processes")
+    if "num_envs" in info:
+        wanted["num_envs"] = int(info["num_envs"])  # per process
     explicit = getattr(args, "explicit", None)  # None: args not from parse_args; a non-default value counts as given
     given = (lambda d: d in explicit) if explicit is not None else (lambda d: getattr(args, d) != getattr(defaults, d))
     conflicts = [f"--{d.replace('_', '-')} {getattr(args, d)} (the run: {v})" for d, v in wanted.items()
                  if given(d) and getattr(args, d) != v]
-    n_obj = len(info.get("run_objects") or []) or None
-    if args.replicas is not None and "num_envs" in wanted and (n_obj is None or n_obj * args.replicas != wanted["num_envs"]):
-        conflicts.append(f"--replicas {args.replicas} (the run: {wanted['num_envs']} envs of {n_obj} objects)")
-    if args.num_objects is not None and info.get("run_objects") and args.num_objects != len(info["run_objects"]):
-        conflicts.append(f"--num-objects {args.num_objects} (the run: {len(info['run_objects'])})")
+    # the objects it trained on: recorded since session 14; older checkpoints: the multitask vocabulary,
+    # or the single process's objects
+    trained = info.get("run_objects") or info.get("object_vocab") or (info.get("objects") if world_run == 1 else None)
+    per_rank = len(trained) // world_run if trained else None
+    if args.replicas is not None and (per_rank is None or per_rank * args.replicas != wanted.get("num_envs")):
+        conflicts.append(f"--replicas {args.replicas} (the run: {wanted.get('num_envs')} envs of {per_rank} objects "
+                         "per process)")
+    if args.num_objects is not None and trained and args.num_objects != len(trained):
+        conflicts.append(f"--num-objects {args.num_objects} (the run: {len(trained)})")
     source = info.get("objects_source")
-    if args.objects and source and [os.path.abspath(x) for x in args.objects] != source:
-        conflicts.append(f"--objects {' '.join(args.objects)} (the run: {' '.join(source)})")
+    if args.objects and [os.path.abspath(x) for x in args.objects] != (source or []):
+        conflicts.append(f"your --objects {' '.join(args.objects)} (the run: "
+                         f"{' '.join(source) if source else 'the shipped objects'})")
     if conflicts:
         raise SystemExit(f"--resume {args.resume}: " + "; ".join(conflicts) + ". Leave these flags out to continue "
                          "the run as it was, or start a new run")
     for d, v in wanted.items():
         setattr(args, d, v)
-    if "num_envs" in wanted:
-        args.replicas = None
+    args.replicas = None
     if source and not args.objects:
         args.objects = list(source)
-    if info.get("run_objects"):
-        args.resume_objects = list(info["run_objects"])
+    if trained:
+        args.resume_objects = list(trained)
+    if train_cfg.get("algorithm", {}).get("num_mini_batches") is not None:
+        args.resume_num_mini_batches = int(train_cfg["algorithm"]["num_mini_batches"])
     if args.log_dir is None:
         args.log_dir = os.path.dirname(os.path.abspath(args.resume))
     args.resume_applied = True
@@ -281,8 +293,8 @@ def build(args):
         pool = {o.name: o for o in objs + ([] if args.objects else shipped_split(task.category, "test"))}
         missing = [n for n in resumed if n not in pool]
         if missing:
-            raise SystemExit(f"--resume: the run trained on objects not found now: {missing[:3]} "
-                             f"({'its --objects ' + ' '.join(args.objects) if args.objects else 'shipped set'})")
+            where = f"the run's --objects {' '.join(args.objects)}" if args.objects else "the shipped set"
+            raise SystemExit(f"--resume: the run trained on objects not found now: {missing[:3]} (among {where})")
         objs = [pool[n] for n in resumed]
     elif args.num_objects:
         if args.variant == "multitask" and not args.objects:  # the oracle: a share of train and of test objects
@@ -330,9 +342,11 @@ def build(args):
     loop = AffordanceLoop(env, acfg, seed=args.seed)
     torch.manual_seed(args.seed + 7919 * rank)  # the policy's initial weights; decorrelated action noise across ranks
     train_cfg, precision, policy_kernel = runner_cfg(args, num_envs, cpu)
+    if getattr(args, "resume_num_mini_batches", None):  # as the run had them (not recomputed for this card)
+        train_cfg["algorithm"]["num_mini_batches"] = args.resume_num_mini_batches
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
-                cp_precision=acfg.cp_precision, buffer_capacity=acfg.buffer_capacity,
+                cp_precision=acfg.cp_precision, buffer_capacity=acfg.buffer_capacity, success_gate=acfg.success_gate,
                 raycast_scores=acfg.raycast_scores,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"])
@@ -375,10 +389,12 @@ def main(argv=None):
 
     check_args(args)  # before the env build: a resumed run's settings, conflicting flags, missing files
     log_dir = args.log_dir or os.path.join("runs", f"{args.task}_{args.variant}_s{args.seed}")
-    restage = args.variant == "two_stage" and os.path.isfile(_stage1_path(log_dir))  # stage 2 again from stage1.pt
-    if args.resume is None and not args.overwrite and not restage and os.path.isfile(os.path.join(log_dir, "latest.pt")):
-        raise SystemExit(f"{log_dir} already holds a run (latest.pt): continue it with --resume "
-                         f"{os.path.join(log_dir, 'latest.pt')}, pick another --log-dir, or pass --overwrite")
+    if args.resume is None and os.path.isfile(os.path.join(log_dir, "latest.pt")):
+        if not args.overwrite:
+            raise SystemExit(f"{log_dir} already holds a run (latest.pt): continue it with --resume "
+                             f"{os.path.join(log_dir, 'latest.pt')}, pick another --log-dir, or pass --overwrite")
+        if int(os.environ.get("RANK", "0")) == 0:
+            _clear_run_dir(log_dir)
     env, loop, train_cfg, info = build(args)
     cpu = info["device"] == "cpu"
     iters = args.max_iterations if args.max_iterations is not None else (3 if cpu else 1500)
@@ -473,6 +489,16 @@ def _two_stage_collect(env, loop, train_cfg, args, pretrained: dict):
     loop.freeze()
     env.use_mpo, env.extra_reward = use_mpo, extra_reward
     env.reset()
+
+
+def _clear_run_dir(log_dir: str) -> None:
+    """--overwrite: remove the old run's checkpoints, logs and records from ``log_dir`` (a matching
+    two_stage ``stage1*.pt`` is kept: it is keyed by its settings and refused if they differ)."""
+    import glob
+
+    for pattern in ("latest.pt", "model_*.pt", "events.out.tfevents.*", "run_info.json", "perf.json"):
+        for f in glob.glob(os.path.join(log_dir, pattern)):
+            os.remove(f)
 
 
 def _stage1_path(log_dir: str) -> str:

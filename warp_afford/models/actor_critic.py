@@ -274,30 +274,35 @@ def export_policy(model: PointNetModel, path: str, example_obs: TensorDict, form
         scripted.save(path)
     elif format == "onnx":
         module = model.as_onnx().cpu().eval()
-        torch.onnx.export(
-            module,
-            (obs_1d, *points),
-            path,
-            export_params=True,
-            opset_version=18,
-            input_names=module.input_names,
-            output_names=module.output_names,
-            dynamo=True,
-            external_data=False,  # one self-contained file (the weights inside, not in a .data file beside it)
-            dynamic_shapes=({0: torch.export.Dim("batch")}, tuple({0: torch.export.Dim("batch")} for _ in points)),
-        )
+        # Traced at a batch of at least 2: torch.export (before 2.13) specialises a size-1 dimension
+        # and would fix the batch axis at 1 despite the dynamic shape.
+        if obs_1d.shape[0] < 2:
+            obs_1d, points = obs_1d.repeat(2, 1), [p.repeat(2, *([1] * (p.dim() - 1))) for p in points]
+        batch = torch.export.Dim("batch")
+        kwargs = dict(export_params=True, opset_version=18, input_names=module.input_names,
+                      output_names=module.output_names)
+        try:
+            torch.onnx.export(module, (obs_1d, *points), path, dynamo=True,
+                              external_data=False,  # one file: the weights inside, not in a .data file beside it
+                              dynamic_shapes=({0: batch}, tuple({0: batch} for _ in points)), **kwargs)
+        except TypeError:  # a torch without the dynamo exporter's arguments: the TorchScript-based exporter
+            torch.onnx.export(module, (obs_1d, *points), path,
+                              dynamic_axes={n: {0: "batch"} for n in (*module.input_names, *module.output_names)},
+                              **kwargs)
         try:  # check the file against the model where the onnx package has its reference evaluator
             from onnx.reference import ReferenceEvaluator
         except ImportError:
             ReferenceEvaluator = None
         if ReferenceEvaluator is not None:
-            feeds = dict(zip(module.input_names, (obs_1d.numpy(), *(p.numpy() for p in points))))
-            out = torch.from_numpy(ReferenceEvaluator(path).run(None, feeds)[0])
-            with torch.no_grad():
-                ref = module(obs_1d, *points)
-            if not torch.allclose(ref, out, atol=1e-4, rtol=1e-4):
-                raise RuntimeError(f"ONNX export does not reproduce the model output (max error "
-                                   f"{float((ref - out).abs().max()):.2e})")
+            evaluator = ReferenceEvaluator(path)
+            for n in (obs_1d.shape[0], obs_1d.shape[0] + 1):  # the traced batch and another: the axis is dynamic
+                idx = torch.arange(n) % obs_1d.shape[0]
+                args = (obs_1d[idx], *(p[idx] for p in points))
+                out = torch.from_numpy(evaluator.run(None, dict(zip(module.input_names, (a.numpy() for a in args))))[0])
+                with torch.no_grad():
+                    ref = module(*args)
+                if out.shape != ref.shape or not torch.allclose(ref, out, atol=1e-4, rtol=1e-4):
+                    raise RuntimeError(f"ONNX export does not reproduce the model output at batch {n}")
     else:
         raise ValueError(f"unknown export format '{format}'")
     return path
