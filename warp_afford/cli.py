@@ -31,5 +31,5 @@ def run_cli(main: Callable[[], object]) -> None:
             raise
         prog = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "warp-afford"
         msg = str(exc) if not isinstance(exc, OSError) or not exc.filename else f"{exc.strerror}: {exc.filename}"
-        print(f"{prog}: error: {msg}", file=sys.stderr)
+        print(f"{prog}: error: {msg}  [WARP_AFFORD_TRACEBACK=1 shows where]", file=sys.stderr)
         sys.exit(2)
