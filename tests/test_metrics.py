@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from warp_afford.metrics import (
-    MeanStd,
     aggregate_seeds,
     asr,
     episode_success_table,

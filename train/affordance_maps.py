@@ -26,25 +26,25 @@ def main(argv=None):
     p.add_argument("--out", default="runs/maps")
     args = p.parse_args(argv)
 
-    import torch
-
     from warp_afford import make_env, resolve_device
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
     from warp_afford.affordance.maps import render_png
-    from warp_afford.assets import shipped_split
     from warp_afford.tasks import get_task
     from warp_afford.usd_export import add_points, affordance_colors
 
-    if not os.path.isfile(args.checkpoint):
-        raise SystemExit(f"checkpoint not found: {args.checkpoint}")
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from eval import load_checkpoint, split_objects
+
     device = resolve_device(args.device)
-    ck = torch.load(args.checkpoint, weights_only=False, map_location=device)
-    info = ck.get("run_info") or {}
+    ck, info = load_checkpoint(args.checkpoint, device)
     aff = ck.get("affordance") or {}
     if "predictor" not in aff:
         raise SystemExit(f"{args.checkpoint} has no Contact Predictor (variant {info.get('variant')!r})")
     task = get_task(info["task"])
-    objs = shipped_split(task.category, args.split)[: args.num_objects]
+    # the run's own train objects, or the test split (as train/eval.py evaluates them)
+    objs = split_objects(info, task.category, args.split, args.checkpoint)[: args.num_objects]
+    if not objs:
+        raise SystemExit(f"{args.checkpoint}: no {args.split} objects to map")
     env = make_env(info["task"], len(objs), device=device, objects=objs, contact_source="none",
                    cloud__num_points=int(info.get("num_points", 2048)))
     loop = AffordanceLoop(env, AffordanceCfg(variant=info["variant"], cp_small=bool(info.get("cp_small", False))))
