@@ -104,12 +104,11 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     objs = split_objects(info, task.category, split, path)
     if num_objects:
         objs = objs[:num_objects]
-    if not objs:
-        print(f"[eval] {path}: no {split} objects to evaluate: split skipped", flush=True)
-        return [], dict(info, eval_cloud_mode=info.get("cloud_mode", "presampled") if cloud_mode == "train"
-                        else cloud_mode, eval_maps="", iteration=int(ck.get("iter", -1)))
     if cloud_mode == "train":
         cloud_mode = info.get("cloud_mode", "presampled")
+    if not objs:
+        print(f"[eval] {path}: no {split} objects to evaluate: split skipped", flush=True)
+        return [], dict(info, eval_cloud_mode=cloud_mode, eval_maps="", iteration=int(ck.get("iter", -1)))
     env, runner, maps = build_policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores)
     info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, iteration=int(ck.get("iter", -1)))
     policy = runner.get_inference_policy(device)

@@ -250,6 +250,10 @@ def apply_resume(args) -> None:
                          "the run as it was, or start a new run")
     for d, v in wanted.items():
         setattr(args, d, v)
+    if args.raycast_scores is None:  # the maps its policy trained with, unless --raycast-scores is given
+        from warp_afford.affordance.loop import trained_raycast_scores
+
+        args.raycast_scores = trained_raycast_scores(info)
     args.replicas = None
     if source and not args.objects:
         args.objects = list(source)
@@ -331,7 +335,7 @@ def build(args):
     if cpu:
         overrides["cloud__num_surface"] = 4 * num_points
     env = make_env(args.task, num_envs, device=device, seed=args.seed + 7919 * rank, objects=objs, **overrides)
-    raycast_scores = args.raycast_scores or _resumed_raycast_scores(args.resume) or "canonical"
+    raycast_scores = args.raycast_scores or "canonical"  # a resumed run's own: apply_resume
     acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu, cp_precision=args.cp_precision,
                          object_vocab=vocab if args.variant == "multitask" else None,
                          buffer_capacity=args.buffer_capacity, raycast_scores=raycast_scores)
@@ -355,17 +359,6 @@ def build(args):
     if args.variant == "multitask":
         info["object_vocab"] = list(vocab)
     return env, loop, train_cfg, info
-
-
-def _resumed_raycast_scores(path) -> str | None:
-    """The affordance maps of the run ``--resume`` continues (its policy trained with them), or None."""
-    if not path or not os.path.isfile(path):
-        return None  # no resume, or runner.load names the missing file
-    import torch
-
-    from warp_afford.affordance.loop import trained_raycast_scores
-
-    return trained_raycast_scores(torch.load(path, weights_only=False, map_location="cpu").get("run_info") or {})
 
 
 def parse_args(argv=None) -> argparse.Namespace:
