@@ -19,12 +19,24 @@ def run_scripted(env, steps=None):
     q_min = env.part_q.clone()
     q_max = env.part_q.clone()
     success = torch.zeros(env.num_envs, dtype=torch.bool)
+    peak = np.zeros(env.num_envs, dtype=np.int64)
     for _ in range((steps or env.max_episode_length) - 1):
         _, _, _, extras = env.step(pol())
         q_min = torch.minimum(q_min, env.part_q)
         q_max = torch.maximum(q_max, env.part_q)
         success |= extras["success"]
+        peak = np.maximum(peak, contacts_per_world(env))
+    # The capacity sized from the scene holds every world's contacts of the scripted motion, with room.
+    assert int(env.num_overflow_resets) == 0
+    assert peak.max() > 0 and 2 * peak.max() <= env.scene.nconmax, (peak, env.scene.nconmax)
     return q_min, q_max, success
+
+
+def contacts_per_world(env) -> np.ndarray:
+    """int64 [W]: MuJoCo Warp contacts of each world after the last substep."""
+    d = env.scene.solver.mjw_data
+    n = int(d.nacon.numpy()[0])
+    return np.bincount(d.contact.worldid.numpy()[:n], minlength=env.num_envs)
 
 
 # --- scene ------------------------------------------------------------------------------------
@@ -188,6 +200,32 @@ def test_nonfinite_physics_is_reset_and_counted():
     assert torch.isfinite(rew).all() and rew[0] == 0
     assert torch.isfinite(obs["policy"]).all() and torch.isfinite(obs["points"]).all()
     torch.testing.assert_close(env.part_q[0], env.part_q_start[0])
+
+
+def test_contact_capacity_is_sized_from_the_scene_geoms():
+    import newton
+
+    from warp_afford.scene import SceneCfg, contact_capacity
+
+    collide, visual = int(newton.ShapeFlags.COLLIDE_SHAPES), int(newton.ShapeFlags.VISIBLE)
+
+    class Model:  # the two fields contact_capacity reads
+        def __init__(self, flags, dofs):
+            self.shape_flags = type("A", (), {"numpy": lambda _s: np.asarray(flags, dtype=np.int32)})()
+            self.joint_dof_count = dofs
+
+    # 2 worlds of 5 collidable + 1 visual-only shape, 12 DoF each.
+    m = Model([collide | visual] * 10 + [visual] * 2, 24)
+    assert contact_capacity(m, 2, SceneCfg()) == (15, 4 * 15 + 24 + 16)
+    assert contact_capacity(m, 2, SceneCfg(contacts_per_geom=1.1)) == (6, 4 * 6 + 24 + 16)  # ceil
+    more = Model([collide] * 20, 24)  # more convex pieces -> more room
+    assert contact_capacity(more, 2, SceneCfg())[0] == 30
+    assert contact_capacity(m, 2, SceneCfg(nconmax=7, njmax=50)) == (7, 50)
+    assert contact_capacity(m, 2, SceneCfg(nconmax=7)) == (7, 28 + 24 + 16)
+    for bad, name in ((dict(nconmax=0), "scene__nconmax=0"), (dict(njmax=2.5), "scene__njmax=2.5"),
+                      (dict(contacts_per_geom=0.0), "scene__contacts_per_geom=0.0")):
+        with pytest.raises(ValueError, match=name):
+            contact_capacity(m, 2, SceneCfg(**bad))
 
 
 def test_contact_capacity_overflow_is_counted_not_silent():

@@ -45,10 +45,15 @@ class SceneCfg:
     """Passive damping of the object joint."""
     contact_gap: float = 0.01
     """Contact detection gap of the object's shapes [m]."""
-    nconmax: int = 96
-    """Contact capacity per world (MuJoCo Warp); overflow is detected every step."""
+    nconmax: int | None = None
+    """Contact capacity per world (MuJoCo Warp); None sizes it from the scene (:func:`contact_capacity`).
+    MuJoCo Warp pools ``nconmax * num_worlds`` contacts across worlds; overflow is detected every step."""
+    contacts_per_geom: float = 3.0
+    """Sizing rule of ``nconmax=None``: contacts per collidable geom of one world. Scripted open / close /
+    pull / push motions on shipped objects peak at 13-40 contacts in a world of 37 geoms (docs/results)."""
     njmax: int | None = None
-    """Constraint-row capacity per world; default 6 * nconmax + 64."""
+    """Constraint-row capacity per world; None: 4 rows per contact (pyramidal cone, condim 3) plus one limit
+    and one friction row per DoF, plus 16."""
     solver_iterations: int = 20
     ls_iterations: int = 10
 
@@ -186,6 +191,35 @@ def _pad_mesh_slots(objects: list) -> list:
             dataclasses.replace(o, base=pad_meshes(o.base, nb), moving=pad_meshes(o.moving, np_)) for o in objects]
 
 
+def contact_capacity(model, num_worlds: int, cfg: SceneCfg) -> tuple[int, int]:
+    """(nconmax, njmax) per world for a finalized model of ``num_worlds`` identical-topology worlds.
+
+    ``nconmax = ceil(cfg.contacts_per_geom * G)`` with G the collidable geoms (shapes with the collide flag,
+    the ground plane included) of one world, so an object with more convex pieces gets more room;
+    ``njmax = 4 * nconmax + 2 * dofs + 16``. Explicit ``cfg.nconmax`` / ``cfg.njmax`` win.
+
+    Raises:
+        ValueError: if an explicit capacity or ``contacts_per_geom`` is not positive.
+    """
+    import newton
+
+    for name in ("nconmax", "njmax"):
+        v = getattr(cfg, name)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1):
+            raise ValueError(f"scene__{name}={v!r} must be a positive integer (or None to size it from the scene)")
+    if cfg.nconmax is not None:
+        nconmax = int(cfg.nconmax)
+    else:
+        if not cfg.contacts_per_geom > 0:
+            raise ValueError(f"scene__contacts_per_geom={cfg.contacts_per_geom!r} must be > 0")
+        flags = model.shape_flags.numpy()
+        collide = int(np.count_nonzero(flags & int(newton.ShapeFlags.COLLIDE_SHAPES)))
+        nconmax = int(np.ceil(cfg.contacts_per_geom * collide / num_worlds))
+    dofs = model.joint_dof_count // num_worlds
+    njmax = int(cfg.njmax) if cfg.njmax is not None else 4 * nconmax + 2 * dofs + 16
+    return nconmax, njmax
+
+
 def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: SceneCfg | None = None) -> Scene:
     """Build the Newton model and SolverMuJoCo for ``num_envs`` worlds over ``objects``.
 
@@ -248,10 +282,10 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
     if len(roles) != model.shape_count:
         raise RuntimeError(f"shape roles ({len(roles)}) do not cover the model's {model.shape_count} shapes")
     shape_role = roles.astype(np.int32)
-    njmax = cfg.njmax if cfg.njmax is not None else 6 * cfg.nconmax + 64
+    nconmax, njmax = contact_capacity(model, num_envs, cfg)
     solver = newton.solvers.SolverMuJoCo(
         model,
-        nconmax=cfg.nconmax,
+        nconmax=nconmax,
         njmax=njmax,
         iterations=cfg.solver_iterations,
         ls_iterations=cfg.ls_iterations,
@@ -279,7 +313,7 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
         mount_pos_world=mounts,
         shape_role=shape_role,
         part_q_limits=limits,
-        nconmax=cfg.nconmax,
+        nconmax=nconmax,
         njmax=njmax,
     )
 
