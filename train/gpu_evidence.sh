@@ -82,6 +82,7 @@ case "$stage" in
     # calls, use a folder that outlives a call (/tmp/ratio on the warm machine, not $OUT): SIZES=4096
     # LOOP=0, then SIZES="1024 16384"; the layouts are timed once per folder. Then tar it into $OUT.
     # Shorter: STAGE_AB=0 drops the per-stage compile A/B at 4096, CLOUD_TPP=1|2|tile the layout timing.
+    # CAPACITY_AB=N adds the old fixed contact capacities at N envs (the scene-sized ones are the default).
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
     if [ -z "${CLOUD_TPP:-}" ] && [ ! -s "$out/bench_cloud.json" ]; then  # CLOUD_TPP=1|2|tile skips the layout timing
       timeout 90 python train/bench_kernels.py --only cloud --out "$out/bench_cloud.json" > "$out/bench_cloud.log" 2>&1 \
@@ -95,6 +96,11 @@ case "$stage" in
         --steps 100 --rounds 3 --cloud-threads $tpp $([ $n = 4096 ] && echo --kernels $([ "${STAGE_AB:-1}" = 1 ] && echo --stage-ab)) --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 \
         || echo "bench_env $n failed: $?" >> "$out/failures.txt"
     done
+    if [ -n "${CAPACITY_AB:-}" ]; then  # CAPACITY_AB=N: the capacities of sessions 1-14 (96 contacts, 640 rows) at N envs
+      timeout 200 python train/bench_env.py --task pull_drawer --num-envs $CAPACITY_AB --steps 100 --rounds 2 \
+        --cloud-threads $tpp --set scene__nconmax=96 --set scene__njmax=640 --out "$out/bench_env.jsonl" \
+        > "$out/bench_capacity_$CAPACITY_AB.log" 2>&1 || echo "capacity A/B failed: $?" >> "$out/failures.txt"
+    fi
     if [ "${LOOP:-1}" = 1 ]; then  # graph vs eager with the training's affordance loop (contact buffer, MPO hooks)
       timeout 200 python train/bench_env.py --task pull_drawer --num-envs 4096 --steps 100 --rounds 3 --loop ours \
         --cloud-threads $tpp --out "$out/bench_env.jsonl" > "$out/bench_loop.log" 2>&1 || echo "loop failed: $?" >> "$out/failures.txt"
