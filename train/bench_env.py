@@ -280,7 +280,6 @@ def main(argv=None):
         task=args.task, loop=args.loop, device=device, card=torch.cuda.get_device_name() if cuda else "cpu",
         num_envs=E, objects=k, replicas=n, cloud_mode=args.cloud_mode, overrides=overrides, steps=args.steps,
         build_s=t_build, gpu_mem_gib=mem_used, nconmax=env.scene.nconmax, njmax=env.scene.njmax,
-        overflow_resets=int(env.num_overflow_resets), nonfinite_resets=int(env.num_nonfinite_resets),
         env_sps=E * args.steps / t_env, physics_sps=E * args.steps / t_phys,
         ratio=t_env / t_phys, step_graph=graph_active, step_graph_verify_diff=env.step_graph_verify_diff,
         compiled_stages=compiled,
