@@ -837,6 +837,26 @@ def test_broken_episode_is_not_a_finished_episode(tmp_path):
     assert float(env._done_window) == 0.0  # the broken episode is not in the success window
 
 
+def test_run_cli_shortens_only_the_projects_own_input_errors(capsys, monkeypatch):
+    import fractions
+
+    from warp_afford import make_env
+    from warp_afford.cli import run_cli
+
+    monkeypatch.delenv("WARP_AFFORD_TRACEBACK", raising=False)
+    with pytest.raises(SystemExit) as e:
+        run_cli(lambda: make_env("open_drawer", 1, device="cpu"))
+    assert e.value.code == 2 and "error: Unknown task 'open_drawer'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="Invalid literal for Fraction"):  # raised in a library: a bug, traceback kept
+        run_cli(lambda: fractions.Fraction("x"))
+    with pytest.raises(SystemExit) as e:  # a missing file stays one line, wherever it was raised
+        run_cli(lambda: open("/nonexistent/warp_afford_file"))
+    assert e.value.code == 2 and "/nonexistent/warp_afford_file" in capsys.readouterr().err
+    monkeypatch.setenv("WARP_AFFORD_TRACEBACK", "1")
+    with pytest.raises(ValueError, match="Unknown task"):
+        run_cli(lambda: make_env("open_drawer", 1, device="cpu"))
+
+
 def test_commands_print_input_errors_as_one_line(tmp_path):
     """A bad input to a train/ command is one line on stderr naming it (exit status 2), not a traceback."""
     import subprocess

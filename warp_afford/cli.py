@@ -3,7 +3,9 @@
 A bad input (unknown task or variant, missing file, malformed asset, no GPU where one is asked for)
 raises ``ValueError``, ``FileNotFoundError`` or :class:`NoGPUError` with a message that names the bad
 value and what to do. The commands print that message as one line instead of a traceback;
-``WARP_AFFORD_TRACEBACK=1`` shows the traceback (for bug reports).
+``WARP_AFFORD_TRACEBACK=1`` shows the traceback (for bug reports). A ``ValueError`` raised inside a
+library (numpy, torch, Warp, Newton) rather than by the project's own checks is a bug, not an input
+error: it keeps its traceback.
 """
 
 from __future__ import annotations
@@ -11,6 +13,10 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Callable
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_PROJECT_DIRS = tuple(os.path.join(_ROOT, d) for d in ("warp_afford", "kernels", "train"))
+"""Where the project's own code lies (``kernels/`` is mapped into the package as ``warp_afford.kernels``)."""
 
 
 class NoGPUError(RuntimeError):
@@ -21,13 +27,27 @@ USER_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryEr
 """Exceptions that carry an input error's message (printed as one line by :func:`run_cli`)."""
 
 
+def raised_by_project(exc: BaseException) -> bool:
+    """Whether the innermost Python frame of ``exc``'s traceback is the project's own code
+    (warp_afford/, kernels/, train/; an error raised in C code counts for the Python frame that called it)."""
+    tb = exc.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    path = os.path.abspath(tb.tb_frame.f_code.co_filename)
+    return any(os.path.commonpath([path, d]) == d for d in _PROJECT_DIRS)
+
+
 def run_cli(main: Callable[[], object]) -> None:
     """Run a command's ``main()``; an input error (:data:`USER_ERRORS`) becomes one line on stderr
-    and exit status 2."""
+    and exit status 2. A ``ValueError`` from inside a library keeps its traceback (a bug)."""
     try:
         main()
     except USER_ERRORS as exc:
         if os.environ.get("WARP_AFFORD_TRACEBACK", "") not in ("", "0"):
+            raise
+        if type(exc) is ValueError and not raised_by_project(exc):
             raise
         prog = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "warp-afford"
         msg = str(exc) if not isinstance(exc, OSError) or not exc.filename else f"{exc.strerror}: {exc.filename}"
