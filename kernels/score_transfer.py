@@ -88,8 +88,9 @@ def transfer_scores(points, point_is_part, object_ids, base_pose, part_pose, ref
     Args:
         points: float32 [E, N, 3] observed points in a frame F (e.g. world).
         point_is_part: bool [E, N], True on the moving part.
-        object_ids: int32 [E], object of each env (row of the ``ref_*`` tensors; must be < K: values
-            are not checked, which would need a host synchronisation).
+        object_ids: int32 [E], object of each env (row of the ``ref_*`` tensors, in [0, K)). Checked on
+            a CPU device; on CUDA the check would need a host synchronisation per call, so callers
+            validate the ids once (the env's ids come from its scene's world -> object map).
         base_pose: float32 [E, 7] (p, q xyzw) object base frame -> F.
         part_pose: float32 [E, 7] moving-part frame -> F.
         ref_points: float32 [K, S, 3] canonical clouds: base points in the object frame, part
@@ -120,6 +121,11 @@ def transfer_scores(points, point_is_part, object_ids, base_pose, part_pose, ref
     if E and K == 0:
         raise ValueError("transfer_scores: no canonical clouds (ref_points has 0 objects)")
     dev = U.same_device(pts, is_part, ids, bp, pp, ref, ref_part, sc)
+    if E and not dev.type == "cuda":
+        lo, hi = int(ids.min()), int(ids.max())
+        if lo < 0 or hi >= K:
+            raise ValueError(f"transfer_scores: object_ids must lie in [0, {K}) (ref_points has {K} objects), "
+                             f"got values in [{lo}, {hi}]")
     if out is None:
         out = torch.empty((E, N), dtype=torch.float32, device=dev)
     else:

@@ -107,6 +107,11 @@ def test_bad_inputs_name_the_argument():
     bad[3] = torch.zeros(2, 7)
     with pytest.raises(ValueError, match=r"base_pose: expected shape \[1, 7\]"):
         transfer_scores(*bad)
+    for oid in (1, -1):  # one canonical cloud: only object 0 exists
+        bad = list(args)
+        bad[2] = torch.full((1,), oid, dtype=torch.int32)
+        with pytest.raises(ValueError, match=rf"object_ids must lie in \[0, 1\).*got values in \[{oid}, {oid}\]"):
+            transfer_scores(*bad)
 
 
 def test_out_argument_strided_inputs_and_ties():
