@@ -82,15 +82,16 @@ def _transfer_scores_kernel(
 
 
 def transfer_scores(points, point_is_part, object_ids, base_pose, part_pose, ref_points, ref_is_part, ref_scores,
-                    k: int = 3, eps: float = 1.0e-8, out=None) -> torch.Tensor:
+                    k: int = 3, eps: float = 1.0e-8, out=None, check_ids: bool = True) -> torch.Tensor:
     """Scores of observed points from their object's canonical scored cloud (see the module doc).
 
     Args:
         points: float32 [E, N, 3] observed points in a frame F (e.g. world).
         point_is_part: bool [E, N], True on the moving part.
         object_ids: int32 [E], object of each env (row of the ``ref_*`` tensors, in [0, K)). Checked on
-            a CPU device; on CUDA the check would need a host synchronisation per call, so callers
-            validate the ids once (the env's ids come from its scene's world -> object map).
+            a CPU device unless ``check_ids=False``; on CUDA the check would need a host
+            synchronisation per call, so callers validate the ids once (the env's come from its
+            scene's world -> object map, and the per-step caller passes ``check_ids=False``).
         base_pose: float32 [E, 7] (p, q xyzw) object base frame -> F.
         part_pose: float32 [E, 7] moving-part frame -> F.
         ref_points: float32 [K, S, 3] canonical clouds: base points in the object frame, part
@@ -100,6 +101,7 @@ def transfer_scores(points, point_is_part, object_ids, base_pose, part_pose, ref
         k: neighbours (1, 2 or 3).
         eps: added to each distance [m] before inverting.
         out: optional float32 [E, N] to write into.
+        check_ids: check ``object_ids`` against K (CPU only; reads two values on the host).
 
     Returns:
         float32 [E, N].
@@ -121,7 +123,7 @@ def transfer_scores(points, point_is_part, object_ids, base_pose, part_pose, ref
     if E and K == 0:
         raise ValueError("transfer_scores: no canonical clouds (ref_points has 0 objects)")
     dev = U.same_device(pts, is_part, ids, bp, pp, ref, ref_part, sc)
-    if E and not dev.type == "cuda":
+    if check_ids and E and dev.type != "cuda":
         lo, hi = int(ids.min()), int(ids.max())
         if lo < 0 or hi >= K:
             raise ValueError(f"transfer_scores: object_ids must lie in [0, {K}) (ref_points has {K} objects), "

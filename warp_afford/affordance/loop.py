@@ -186,6 +186,10 @@ class AffordanceLoop:
             """float32 [K, M, 3]: the canonical points the ray-cast maps are interpolated from."""
             self._transfer_ref_part = env.clouds.object_part_mask[:, :m].contiguous()
             """bool [K, M]: which of them lie on the moving part."""
+            K = self._transfer_ref.shape[0]
+            if env.num_envs and not (0 <= int(env.object_id32.min()) and int(env.object_id32.max()) < K):
+                raise ValueError(f"env object ids outside [0, {K}): the scene's world -> object map does not "
+                                 "match its canonical clouds")
             env.points_hooks.append(self.on_points_transfer)
         elif c.uses_affordance and c.uses_mpo:
             env.points_hooks.append(self.on_points_presampled)
@@ -237,7 +241,7 @@ class AffordanceLoop:
         poses = env.object_poses_world  # [E, >=2, 7]: base, moving part -> world
         transfer_scores(p_world, points[:, :N, CH_MOVING] > 0.5, env.object_id32, poses[:, 0], poses[:, 1],
                         self._transfer_ref, self._transfer_ref_part, self.scores[:, : self._transfer_ref.shape[1]],
-                        out=env.affordance)
+                        out=env.affordance, check_ids=False)  # ids checked at set-up
         self._observe_maps(env, points, p_world)
 
     @staticmethod
