@@ -371,6 +371,38 @@ def test_compiled_encoder_matches_eager():
     assert comp.compile and comp._compiled is not None  # really compiled, not the eager fallback
 
 
+def test_compiled_encoder_pads_new_batch_sizes_to_one_bucket(monkeypatch):
+    """Mini-batches that lost a few broken rows run at one padded size (no recompile per size), exactly."""
+    from warp_afford.models.pointnet import compile_bucket
+
+    assert [compile_bucket(b) for b in (0, 1, 16, 17, 33, 4092, 8181, 8184, 8192, 8193)] == [
+        0, 1, 16, 17, 34, 4096, 8192, 8192, 8192, 8704]
+    seen = []
+
+    def recording_compile(fn, **kw):
+        assert kw.get("dynamic") is False
+        return lambda x: (seen.append(x.shape[0]), fn(x))[1]
+
+    monkeypatch.setattr(torch, "compile", recording_compile)
+    torch.manual_seed(0)
+    enc = PointNetEncoder(C).double()
+    comp = PointNetEncoder(C, compile=True).double()
+    comp.load_state_dict(enc.state_dict())
+    g = torch.Generator().manual_seed(2)
+    for B in (40, 37, 39, 40, 36):  # 40 -> 40; 37 -> 38 (new bucket); 39 -> 40; 36 -> 36 (a bucket itself)
+        x = torch.randn(B, 24, C, dtype=torch.float64, generator=g)
+        comp.zero_grad()
+        enc.zero_grad()
+        y = comp(x)
+        assert y.shape == (B, enc.output_dim)
+        torch.testing.assert_close(y, enc(x), rtol=1e-10, atol=1e-10)
+        (y ** 2).sum().backward()
+        (enc(x) ** 2).sum().backward()
+        for a, b in zip(comp.parameters(), enc.parameters()):  # padded rows add no gradient
+            torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-10)
+    assert seen == [40, 38, 40, 40, 36] and comp._compiled_sizes == {36, 38, 40}
+
+
 def test_compile_failure_warns_and_runs_eagerly(monkeypatch):
     def broken_compile(fn, **kw):
         def run(*a):

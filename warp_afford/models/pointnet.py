@@ -47,6 +47,17 @@ def _centre_xyz(points: torch.Tensor) -> torch.Tensor:
     return torch.cat([xyz - mean, points[..., 3:], mean.expand_as(xyz)], dim=-1)
 
 
+def compile_bucket(batch: int) -> int:
+    """The batch size the compiled encoder runs ``batch`` clouds at: rounded up to a multiple of
+    ``2 ** (floor(log2(batch)) - 4)`` (at most 1/16 extra rows; 8181..8192 -> 8192, 16 -> 16), so that
+    mini-batches that lost a few broken rows reuse one compiled graph (``dynamic=False`` would compile
+    one per size, and fall back to eager after torch's recompile limit)."""
+    if batch <= 16:
+        return max(int(batch), 0)
+    m = 1 << (int(batch).bit_length() - 1 - 4)
+    return -(-int(batch) // m) * m
+
+
 def _mlp(in_dim: int, dims: Sequence[int], activation: str, inplace: bool = False) -> nn.Sequential:
     layers: list[nn.Module] = []
     for d in dims:
@@ -136,6 +147,8 @@ class PointNetEncoder(nn.Module):
         self._fused_warned = False
         self._fused_checked = False
         self._compiled = None
+        self._compiled_sizes: set[int] = set()
+        """Batch sizes the compiled encoder has run at (a new size is padded to :func:`compile_bucket`)."""
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
         self.precision = precision
@@ -188,22 +201,31 @@ class PointNetEncoder(nn.Module):
                               f"{'compiled' if self.compile else 'eager'} encoder (same math)")
                 self._fused_warned = True
         if self.compile:
-            if self._compiled is None:
-                compiled = torch.compile(self._pooled_eager, dynamic=False)
-                try:
-                    out = compiled(points)  # the first call compiles: a missing toolchain fails here
-                except Exception as exc:
-                    import warnings
-
-                    warnings.warn(f"torch.compile of the policy PointNet failed ({type(exc).__name__}: "
-                                  f"{str(exc)[:200]}); running it eagerly (same math, about 3x slower to train "
-                                  "on a GPU; pass --no-compile-policy to silence)")
-                    self.compile = False
-                    return self._pooled_eager(points)
-                self._compiled = compiled
-                return out
-            return self._compiled(points)
+            B = points.shape[0]
+            Bp = B if B in self._compiled_sizes else compile_bucket(B)
+            self._compiled_sizes.add(Bp)
+            if Bp != B:  # PPO's mini-batches less broken rows vary by a few rows: one compiled size per bucket
+                pad = points.new_zeros((Bp - B, *points.shape[1:]))
+                return self._pooled_compiled(torch.cat([points, pad]))[:B]  # clouds pool independently
+            return self._pooled_compiled(points)
         return self._pooled_eager(points)
+
+    def _pooled_compiled(self, points: torch.Tensor) -> torch.Tensor:
+        if self._compiled is not None:
+            return self._compiled(points)
+        compiled = torch.compile(self._pooled_eager, dynamic=False)
+        try:
+            out = compiled(points)  # the first call compiles: a missing toolchain fails here
+        except Exception as exc:
+            import warnings
+
+            warnings.warn(f"torch.compile of the policy PointNet failed ({type(exc).__name__}: "
+                          f"{str(exc)[:200]}); running it eagerly (same math, about 3x slower to train "
+                          "on a GPU; pass --no-compile-policy to silence)")
+            self.compile = False
+            return self._pooled_eager(points)
+        self._compiled = compiled
+        return out
 
     def _pooled_eager(self, points: torch.Tensor) -> torch.Tensor:
         return PlainPointNetEncoder.pooled(self, points)
@@ -262,6 +284,7 @@ class PointNetEncoder(nn.Module):
         state = self.__dict__.copy()
         state["_last"] = None
         state["_compiled"] = None
+        state["_compiled_sizes"] = set()
         state["_fused_checked"] = False
         return state
 
