@@ -19,17 +19,35 @@ def run_scripted(env, steps=None):
     q_min = env.part_q.clone()
     q_max = env.part_q.clone()
     success = torch.zeros(env.num_envs, dtype=torch.bool)
-    peak = np.zeros(env.num_envs, dtype=np.int64)
+    peak = record_capacity_peaks(env)
     for _ in range((steps or env.max_episode_length) - 1):
         _, _, _, extras = env.step(pol())
         q_min = torch.minimum(q_min, env.part_q)
         q_max = torch.maximum(q_max, env.part_q)
         success |= extras["success"]
-        peak = np.maximum(peak, contacts_per_world(env))
-    # The capacity sized from the scene holds every world's contacts of the scripted motion, with room.
+    # The capacities sized from the scene hold every world's contacts and constraint rows of the
+    # scripted motion at every substep, with room.
     assert int(env.num_overflow_resets) == 0
-    assert peak.max() > 0 and 2 * peak.max() <= env.scene.nconmax, (peak, env.scene.nconmax)
+    c, r = peak["contacts"].max(), peak["rows"].max()
+    assert c > 0 and 2 * c <= env.scene.nconmax, (peak, env.scene.nconmax)
+    assert r > 0 and 1.5 * r <= env.scene.njmax, (peak, env.scene.njmax)
     return q_min, q_max, success
+
+
+def record_capacity_peaks(env) -> dict:
+    """Wrap the solver's step so that every substep raises the per-world peaks of MuJoCo Warp's
+    contacts and constraint rows: dict of int64 [W] arrays "contacts", "rows" (updated in place)."""
+    peak = {"contacts": np.zeros(env.num_envs, dtype=np.int64), "rows": np.zeros(env.num_envs, dtype=np.int64)}
+    step = type(env.solver).step.__get__(env.solver)  # the solver's own step, also when wrapped before
+
+    def recording_step(*args, **kwargs):
+        out = step(*args, **kwargs)
+        np.maximum(peak["contacts"], contacts_per_world(env), out=peak["contacts"])
+        np.maximum(peak["rows"], env.solver.mjw_data.nefc.numpy(), out=peak["rows"])
+        return out
+
+    env.solver.step = recording_step
+    return peak
 
 
 def contacts_per_world(env) -> np.ndarray:
@@ -222,8 +240,15 @@ def test_contact_capacity_is_sized_from_the_scene_geoms():
     assert contact_capacity(more, 2, SceneCfg())[0] == 30
     assert contact_capacity(m, 2, SceneCfg(nconmax=7, njmax=50)) == (7, 50)
     assert contact_capacity(m, 2, SceneCfg(nconmax=7)) == (7, 28 + 24 + 16)
+    assert contact_capacity(Model([collide] * 50, 24), 2, SceneCfg(contacts_per_geom=2.2))[0] == 55  # not 56
+    condim6 = Model([collide] * 10, 24)  # an asset with condim 6: 10 rows per pyramidal contact
+    condim6.mujoco = type("M", (), {"condim": type("A", (), {"numpy": lambda _s: np.array([3, 6, 3])})()})()
+    assert contact_capacity(condim6, 2, SceneCfg()) == (15, 10 * 15 + 24 + 16)
     for bad, name in ((dict(nconmax=0), "scene__nconmax=0"), (dict(njmax=2.5), "scene__njmax=2.5"),
-                      (dict(contacts_per_geom=0.0), "scene__contacts_per_geom=0.0")):
+                      (dict(contacts_per_geom=0.0), "scene__contacts_per_geom=0.0"),
+                      (dict(contacts_per_geom=float("inf")), "scene__contacts_per_geom=inf"),
+                      (dict(contacts_per_geom="3"), "scene__contacts_per_geom='3'"),
+                      (dict(nconmax=8, contacts_per_geom=-1.0), "scene__contacts_per_geom=-1.0")):
         with pytest.raises(ValueError, match=name):
             contact_capacity(m, 2, SceneCfg(**bad))
 
@@ -238,11 +263,11 @@ def test_contact_capacity_overflow_is_counted_not_silent():
     assert int(env.num_overflow_resets) > 0
 
 
-def _env_with_loop(mode):
+def _env_with_loop(mode, raycast_scores="canonical"):
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
 
     env = small_env("pull_drawer", [0], replicas=2, cloud__mode=mode, cloud__raycast_resolution=24)
-    AffordanceLoop(env, AffordanceCfg(variant="ours", cp_small=True))
+    AffordanceLoop(env, AffordanceCfg(variant="ours", cp_small=True, raycast_scores=raycast_scores))
     return env
 
 
@@ -278,10 +303,15 @@ def test_mpo_equals_max_affordance_point_of_the_moved_cloud():
     assert (env.mpo_robot - before).abs().max() > 0.05  # the selected door points moved with the door
 
 
-@pytest.mark.parametrize("which", ["plain", "ours_presampled", "ours_raycast"])
+@pytest.mark.parametrize("which", ["plain", "ours_presampled", "ours_raycast", "ours_raycast_per_step"])
 def test_step_makes_no_host_round_trip(monkeypatch, door_env, which):
-    """Also with the affordance loop's hooks (buffer insert, MPO, MPR; per-step CP in ray-cast mode)."""
-    env = door_env if which == "plain" else _env_with_loop(which.split("_")[1])
+    """Also with the affordance loop's hooks (buffer insert, MPO, MPR; in ray-cast mode the score
+    transfer, or the CP run on every cloud with ``raycast_scores='per_step'``)."""
+    if which == "plain":
+        env = door_env
+    else:
+        parts = which.split("_", 2)
+        env = _env_with_loop(parts[1], *(parts[2:] or ["canonical"]))
     env.step(torch.zeros(env.num_envs, env.num_actions))  # warm
 
     def boom(*a, **k):

@@ -11,8 +11,9 @@ Modes:
   farthest-point sampling. Every step a kernel moves the moving part's points with the part pose.
 - ``raycast`` (true occlusion, for evaluation): per step depth from virtual cameras through
   ``warp_afford.kernels`` ray casting against per-part meshes; see ``warp_afford.raycast``. Its
-  points change every step, so the affordance channel is the CP's per-object map only in the
-  pre-sampled mode (the learning code evaluates the CP per step in ray-cast mode).
+  points change every step, so the learning code carries the CP's per-object map onto them
+  (``kernels.transfer_scores``, part-aware 3-NN; the default) or, with ``raycast_scores='per_step'``,
+  runs the CP on every env's cloud every step.
 """
 
 from __future__ import annotations

@@ -17,6 +17,9 @@ moving part), ``ROLE_BASE`` (the object's fixed base).
 
 from __future__ import annotations
 
+import math
+from fractions import Fraction
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -191,32 +194,54 @@ def _pad_mesh_slots(objects: list) -> list:
             dataclasses.replace(o, base=pad_meshes(o.base, nb), moving=pad_meshes(o.moving, np_)) for o in objects]
 
 
+def check_capacity_cfg(cfg: SceneCfg) -> None:
+    """Refuse capacity settings that cannot size a solver, by name (before the scene is built).
+
+    Raises:
+        ValueError: if ``cfg.nconmax`` / ``cfg.njmax`` is set but not a positive integer, or
+            ``cfg.contacts_per_geom`` is not a finite positive number.
+    """
+    for name in ("nconmax", "njmax"):
+        v = getattr(cfg, name)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1):
+            raise ValueError(f"scene__{name}={v!r} must be a positive integer (or None to size it from the scene)")
+    c = cfg.contacts_per_geom
+    if isinstance(c, bool) or not isinstance(c, int | float | np.integer | np.floating) or not (0 < c < math.inf):
+        raise ValueError(f"scene__contacts_per_geom={c!r} must be a finite number > 0 (contacts per collidable geom)")
+
+
+def rows_per_contact(model) -> int:
+    """Constraint rows of one contact under the pyramidal cone: ``2 * (condim - 1)`` for the largest
+    condim among the model's shapes (Newton's ``mujoco:condim``, 3 unless an asset sets it; condim 1: 1)."""
+    condim = getattr(getattr(model, "mujoco", None), "condim", None)
+    c = int(np.max(condim.numpy(), initial=3)) if condim is not None else 3
+    return max(1, 2 * (c - 1))
+
+
 def contact_capacity(model, num_worlds: int, cfg: SceneCfg) -> tuple[int, int]:
     """(nconmax, njmax) per world for a finalized model of ``num_worlds`` identical-topology worlds.
 
     ``nconmax = ceil(cfg.contacts_per_geom * G)`` with G the collidable geoms (shapes with the collide flag,
     the ground plane included) of one world, so an object with more convex pieces gets more room;
-    ``njmax = 4 * nconmax + 2 * dofs + 16``. Explicit ``cfg.nconmax`` / ``cfg.njmax`` win.
+    ``njmax = R * nconmax + 2 * dofs + 16`` with R the rows of one contact (:func:`rows_per_contact`: 4 at
+    condim 3). Explicit ``cfg.nconmax`` / ``cfg.njmax`` win.
 
     Raises:
-        ValueError: if an explicit capacity or ``contacts_per_geom`` is not positive.
+        ValueError: as :func:`check_capacity_cfg`.
     """
     import newton
 
-    for name in ("nconmax", "njmax"):
-        v = getattr(cfg, name)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1):
-            raise ValueError(f"scene__{name}={v!r} must be a positive integer (or None to size it from the scene)")
+    check_capacity_cfg(cfg)
     if cfg.nconmax is not None:
         nconmax = int(cfg.nconmax)
     else:
-        if not cfg.contacts_per_geom > 0:
-            raise ValueError(f"scene__contacts_per_geom={cfg.contacts_per_geom!r} must be > 0")
         flags = model.shape_flags.numpy()
         collide = int(np.count_nonzero(flags & int(newton.ShapeFlags.COLLIDE_SHAPES)))
-        nconmax = int(np.ceil(cfg.contacts_per_geom * collide / num_worlds))
+        per_world = -(-collide // num_worlds)  # identical worlds: exact; else the busiest world's bound
+        # exact rational product, so 2.2 * 25 is 55 (float: 55.000000000000007 -> 56)
+        nconmax = math.ceil(Fraction(str(float(cfg.contacts_per_geom))) * per_world)
     dofs = model.joint_dof_count // num_worlds
-    njmax = int(cfg.njmax) if cfg.njmax is not None else 4 * nconmax + 2 * dofs + 16
+    njmax = int(cfg.njmax) if cfg.njmax is not None else rows_per_contact(model) * nconmax + 2 * dofs + 16
     return nconmax, njmax
 
 
@@ -230,6 +255,7 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
     import newton
 
     cfg = cfg or SceneCfg()
+    check_capacity_cfg(cfg)
     k = len(objects)
     if k == 0:
         raise ValueError("No objects given: pass at least one object (objects=None uses the shipped set)")
@@ -296,6 +322,10 @@ def build_scene(objects: list[ArticulatedObject], num_envs: int, device, cfg: Sc
     # counted reset, iteration limits -> logged); MuJoCo Warp's in-kernel printf warnings for the
     # same events would only flood the logs (seen on an H100: one per line-search limit hit).
     solver.mjw_model.opt.warn_overflow = 0
+    # What the solver allocated: Newton raises a too-small capacity to the initial state's contacts
+    # and rows (with a warning), so record its sizes, not the request.
+    nconmax = int(solver.mjw_data.naconmax) // num_envs
+    njmax = int(solver.mjw_data.njmax)
     limits = np.array([o.joint_limits for o in objects], dtype=np.float32)
     return Scene(
         model=model,
