@@ -372,11 +372,12 @@ def test_compiled_encoder_matches_eager():
 
 
 def test_compiled_encoder_pads_new_batch_sizes_to_one_bucket(monkeypatch):
-    """Mini-batches that lost a few broken rows run at one padded size (no recompile per size), exactly."""
+    """Mini-batches that lost a few broken rows reuse a compiled size (no recompile per size); the
+    zero padding changes no output and no gradient."""
     from warp_afford.models.pointnet import compile_bucket
 
-    assert [compile_bucket(b) for b in (0, 1, 16, 17, 33, 4092, 8181, 8184, 8192, 8193)] == [
-        0, 1, 16, 17, 34, 4096, 8192, 8192, 8192, 8704]
+    assert [compile_bucket(b) for b in (0, 1, 64, 65, 129, 4092, 8184, 8192, 8193, 8200)] == [
+        0, 1, 64, 65, 130, 4096, 8192, 8192, 8320, 8320]
     seen = []
 
     def recording_compile(fn, **kw):
@@ -389,7 +390,8 @@ def test_compiled_encoder_pads_new_batch_sizes_to_one_bucket(monkeypatch):
     comp = PointNetEncoder(C, compile=True).double()
     comp.load_state_dict(enc.state_dict())
     g = torch.Generator().manual_seed(2)
-    for B in (40, 37, 39, 40, 36):  # 40 -> 40; 37 -> 38 (new bucket); 39 -> 40; 36 -> 36 (a bucket itself)
+    # 40 new; 37 new (40 > 37 + 37 // 16); 39 and 40 reuse 40; 36 reuses 37 (36 + 2 >= 37)
+    for B in (40, 37, 39, 40, 36):
         x = torch.randn(B, 24, C, dtype=torch.float64, generator=g)
         comp.zero_grad()
         enc.zero_grad()
@@ -400,7 +402,36 @@ def test_compiled_encoder_pads_new_batch_sizes_to_one_bucket(monkeypatch):
         (enc(x) ** 2).sum().backward()
         for a, b in zip(comp.parameters(), enc.parameters()):  # padded rows add no gradient
             torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-10)
-    assert seen == [40, 38, 40, 40, 36] and comp._compiled_sizes == {36, 38, 40}
+    assert seen == [40, 37, 40, 40, 37] and comp._compiled_sizes == {37, 40}
+    # a full mini-batch above the graphs compiled so far opens one bucket; its smaller neighbours reuse it
+    comp._compiled_sizes = {8320}
+    assert [comp.compiled_size(b) for b in (8200, 8150, 8193, 7800, 8300)] == [8320, 8320, 8320, 7808, 8320]
+
+
+def test_compiled_encoder_really_reuses_one_graph_per_size():
+    """Counted by Dynamo itself (backend 'eager': the graph capture and its guards, no C++ build):
+    sizes that reuse a compiled size add no graph; each new size and grad mode adds one."""
+    import torch._dynamo
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    comp = PointNetEncoder(C, compile=True)
+    comp.compile_backend = "eager"
+    g = torch.Generator().manual_seed(3)
+
+    def graphs():
+        return counters["stats"]["unique_graphs"]
+
+    before = graphs()
+    for B in (40, 39, 38, 40):  # one size: 40
+        comp(torch.randn(B, 24, C, generator=g)).sum().backward()
+    assert graphs() - before == 1 and comp._compiled_sizes == {40}
+    comp(torch.randn(30, 24, C, generator=g)).sum().backward()  # 30 + 1 < 40: a new size
+    assert graphs() - before == 2
+    with torch.no_grad():  # acting: another grad mode, then reused
+        comp(torch.randn(40, 24, C, generator=g))
+        comp(torch.randn(39, 24, C, generator=g))
+    assert graphs() - before == 3 and comp._compiled_sizes == {30, 40}
 
 
 def test_compile_failure_warns_and_runs_eagerly(monkeypatch):

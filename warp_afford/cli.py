@@ -5,7 +5,8 @@ raises ``ValueError``, ``FileNotFoundError`` or :class:`NoGPUError` with a messa
 value and what to do. The commands print that message as one line instead of a traceback;
 ``WARP_AFFORD_TRACEBACK=1`` shows the traceback (for bug reports). A ``ValueError`` raised inside a
 library (numpy, torch, Warp, Newton) rather than by the project's own checks is a bug, not an input
-error: it keeps its traceback.
+error: it keeps its traceback. Its subclasses stay one line wherever they are raised: they name a
+malformed input (``json.JSONDecodeError``, ``UnicodeDecodeError`` of a bad file).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import os
 import sys
 from collections.abc import Callable
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_ROOT = os.path.dirname(os.path.dirname(os.path.realpath(__file__)))
 _PROJECT_DIRS = tuple(os.path.join(_ROOT, d) for d in ("warp_afford", "kernels", "train"))
 """Where the project's own code lies (``kernels/`` is mapped into the package as ``warp_afford.kernels``)."""
 
@@ -35,13 +36,13 @@ def raised_by_project(exc: BaseException) -> bool:
         return False
     while tb.tb_next is not None:
         tb = tb.tb_next
-    path = os.path.abspath(tb.tb_frame.f_code.co_filename)
+    path = os.path.realpath(tb.tb_frame.f_code.co_filename)
     return any(os.path.commonpath([path, d]) == d for d in _PROJECT_DIRS)
 
 
 def run_cli(main: Callable[[], object]) -> None:
     """Run a command's ``main()``; an input error (:data:`USER_ERRORS`) becomes one line on stderr
-    and exit status 2. A ``ValueError`` from inside a library keeps its traceback (a bug)."""
+    and exit status 2. A plain ``ValueError`` from inside a library keeps its traceback (a bug)."""
     try:
         main()
     except USER_ERRORS as exc:

@@ -48,13 +48,15 @@ def _centre_xyz(points: torch.Tensor) -> torch.Tensor:
 
 
 def compile_bucket(batch: int) -> int:
-    """The batch size the compiled encoder runs ``batch`` clouds at: rounded up to a multiple of
-    ``2 ** (floor(log2(batch)) - 4)`` (at most 1/16 extra rows; 8181..8192 -> 8192, 16 -> 16), so that
-    mini-batches that lost a few broken rows reuse one compiled graph (``dynamic=False`` would compile
-    one per size, and fall back to eager after torch's recompile limit)."""
-    if batch <= 16:
+    """The batch size a new compiled graph of the encoder is opened at for ``batch`` clouds: rounded up
+    to a multiple of ``2 ** (floor(log2(batch)) - 6)`` (at most 1/64 extra rows; 8184 -> 8192,
+    8200 -> 8320, 64 -> 64). :meth:`PointNetEncoder.compiled_size` first reuses a graph already
+    compiled for up to 1/16 more rows, so mini-batches that lost a few broken rows run at one
+    compiled size (``dynamic=False`` compiles one graph per size and falls back to eager after
+    torch's recompile limit)."""
+    if batch <= 64:
         return max(int(batch), 0)
-    m = 1 << (int(batch).bit_length() - 1 - 4)
+    m = 1 << (int(batch).bit_length() - 1 - 6)
     return -(-int(batch) // m) * m
 
 
@@ -112,6 +114,9 @@ class PointNetEncoder(nn.Module):
             observations, in acting and in the update). One-shot: the second call consumes it.
     """
 
+    compile_backend: str = "inductor"
+    """``torch.compile`` backend of ``compile=True`` (tests count Dynamo's graphs with ``"eager"``)."""
+
     output_channels = None  # flat output, mirrors rsl-rl's CNN attribute
 
     def __init__(
@@ -148,7 +153,7 @@ class PointNetEncoder(nn.Module):
         self._fused_checked = False
         self._compiled = None
         self._compiled_sizes: set[int] = set()
-        """Batch sizes the compiled encoder has run at (a new size is padded to :func:`compile_bucket`)."""
+        """Batch sizes the compiled encoder has run at (see :meth:`compiled_size`)."""
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
         self.precision = precision
@@ -202,7 +207,7 @@ class PointNetEncoder(nn.Module):
                 self._fused_warned = True
         if self.compile:
             B = points.shape[0]
-            Bp = B if B in self._compiled_sizes else compile_bucket(B)
+            Bp = self.compiled_size(B)
             self._compiled_sizes.add(Bp)
             if Bp != B:  # PPO's mini-batches less broken rows vary by a few rows: one compiled size per bucket
                 pad = points.new_zeros((Bp - B, *points.shape[1:]))
@@ -210,10 +215,17 @@ class PointNetEncoder(nn.Module):
             return self._pooled_compiled(points)
         return self._pooled_eager(points)
 
+    def compiled_size(self, batch: int) -> int:
+        """The batch size the compiled encoder runs ``batch`` clouds at (zero rows pad the rest; clouds
+        pool independently, so the padding changes no output or gradient): the smallest size already
+        compiled within ``batch + batch // 16``, else a new graph at :func:`compile_bucket`."""
+        fits = [S for S in self._compiled_sizes if batch <= S <= batch + batch // 16]
+        return min(fits) if fits else compile_bucket(batch)
+
     def _pooled_compiled(self, points: torch.Tensor) -> torch.Tensor:
         if self._compiled is not None:
             return self._compiled(points)
-        compiled = torch.compile(self._pooled_eager, dynamic=False)
+        compiled = torch.compile(self._pooled_eager, dynamic=False, backend=self.compile_backend)
         try:
             out = compiled(points)  # the first call compiles: a missing toolchain fails here
         except Exception as exc:
