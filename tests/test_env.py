@@ -397,6 +397,21 @@ def test_malformed_or_missing_urdf(tmp_path):
         franka_builder(RobotCfg(urdf_path=str(bad)))
 
 
+def test_franka_template_is_parsed_once_and_each_call_gets_its_own_copy():
+    from warp_afford import robot
+
+    cfg = robot.RobotCfg()
+    a, layout_a = robot.franka_builder(cfg)
+    n_cached = len(robot._TEMPLATES)
+    a.add_body(label="scratch")  # a caller's change stays in its copy
+    b, layout_b = robot.franka_builder(robot.RobotCfg())
+    assert len(robot._TEMPLATES) == n_cached  # same settings: no second parse
+    assert b.body_count == a.body_count - 1 and b is not a and repr(layout_b) == repr(layout_a)
+    assert b.shape_source[0] is not a.shape_source[0] or b.shape_source[0] is None  # meshes copied too
+    c, layout_c = robot.franka_builder(robot.RobotCfg(slider_base=False))  # other settings: their own
+    assert len(robot._TEMPLATES) == n_cached + 1 and c.joint_dof_count == b.joint_dof_count - 2
+
+
 def test_unknown_env_option():
     with pytest.raises(ValueError, match="Unknown option 'sucess_fraction' \\(did you mean 'success_fraction'\\?\\)"):
         small_env("open_door", [0], sucess_fraction=0.75)

@@ -285,7 +285,18 @@ def test_unknown_variant():
         AffordanceCfg(transfer_points=0)
 
 
-def test_eval_maps_and_export_commands(tmp_path):
+@pytest.fixture
+def short_episodes(monkeypatch):
+    """close_door episodes of 8 steps: evaluation runs whole episodes, and the task's 192 steps with a
+    PointNet per step take minutes on a CPU; the tables, splits and selection logic are the same."""
+    import dataclasses
+
+    from warp_afford.tasks import TASKS
+
+    monkeypatch.setitem(TASKS, "close_door", dataclasses.replace(TASKS["close_door"], episode_length=8))
+
+
+def test_eval_maps_and_export_commands(tmp_path, short_episodes):
     """train/eval.py, train/affordance_maps.py and train/export_policy.py on a tiny checkpoint."""
     import affordance_maps
     import eval as eval_cmd
@@ -334,7 +345,7 @@ def test_eval_maps_and_export_commands(tmp_path):
     torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
 
 
-def test_multitask_one_hot_is_over_the_run_objects_in_training_and_evaluation(tmp_path):
+def test_multitask_one_hot_is_over_the_run_objects_in_training_and_evaluation(tmp_path, short_episodes):
     """The one-hot id indexes the run's object list (run_info['object_vocab']), so evaluating on a
     subset of them keeps the width and the codes; an object outside it is refused by name; the
     exported policy takes the same observation."""
@@ -373,7 +384,7 @@ def test_multitask_one_hot_is_over_the_run_objects_in_training_and_evaluation(tm
     assert [line.split(",")[0] for line in per_obj] == [vocab[1]]
 
 
-def test_eval_select_best_checkpoint_of_a_run(tmp_path):
+def test_eval_select_best_checkpoint_of_a_run(tmp_path, short_episodes):
     """--select-best: a run directory's checkpoints are scored on the train objects and the best
     train ASR is reported (the later one on a tie); selection.csv lists the candidates."""
     import csv

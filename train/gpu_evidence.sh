@@ -96,8 +96,10 @@ case "$stage" in
         --steps 100 --rounds 3 --cloud-threads $tpp $([ $n = 4096 ] && echo --kernels $([ "${STAGE_AB:-1}" = 1 ] && echo --stage-ab)) --out "$out/bench_env.jsonl" > "$out/bench_env_$n.log" 2>&1 \
         || echo "bench_env $n failed: $?" >> "$out/failures.txt"
     done
-    if [ -n "${CAPACITY_AB:-}" ]; then  # CAPACITY_AB=N: the capacities of sessions 1-14 (96 contacts, 640 rows) at N envs
-      timeout 200 python train/bench_env.py --task pull_drawer --num-envs $CAPACITY_AB --steps 100 --rounds 2 \
+    # CAPACITY_AB=N: the capacities of sessions 1-14 (96 contacts, 640 rows) at N envs, against the N-env row
+    # above (N must be in SIZES). Two processes back to back: compare their physics ms/step as indicative.
+    if [ -n "${CAPACITY_AB:-}" ]; then
+      timeout 200 python train/bench_env.py --task pull_drawer --num-envs $CAPACITY_AB --steps 100 --rounds 3 \
         --cloud-threads $tpp --set scene__nconmax=96 --set scene__njmax=640 --out "$out/bench_env.jsonl" \
         > "$out/bench_capacity_$CAPACITY_AB.log" 2>&1 || echo "capacity A/B failed: $?" >> "$out/failures.txt"
     fi

@@ -19,6 +19,7 @@ The hand tip (grasp centre between the fingertips) is the URDF's ``panda_hand_tc
 
 from __future__ import annotations
 
+import copy
 import re
 import sys
 from dataclasses import dataclass, field
@@ -133,16 +134,31 @@ def franka_builder(cfg: RobotCfg | None = None):
     the URDF is parsed once, and collapsing its fixed joints (link8, hand, tcp into link7) stays
     local to the template (``collapse_fixed_joints`` acts on a whole builder).
 
+    The URDF and its meshes are parsed once per process and settings (``_TEMPLATES``; about 6 s on a
+    CPU core, most of it the visual meshes); every call returns its own deep copy.
+
     Returns:
         (template builder, layout with local indices: body_start = dof_start = 0).
     """
+    cfg = cfg or RobotCfg()
+    text, package_dirs = _panda_urdf_text(cfg)
+    key = (repr(cfg), text, tuple(package_dirs))
+    if key not in _TEMPLATES:
+        _TEMPLATES[key] = _build_franka(cfg, text, package_dirs)
+    builder, layout = _TEMPLATES[key]
+    return copy.deepcopy(builder), copy.deepcopy(layout)
+
+
+_TEMPLATES: dict = {}
+"""Parsed Franka templates of this process: (RobotCfg repr, URDF text, package dirs) -> (builder, layout)."""
+
+
+def _build_franka(cfg: RobotCfg, text: str, package_dirs: list[str]):
     import newton
 
-    cfg = cfg or RobotCfg()
     builder = newton.ModelBuilder()
     newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
     builder.rigid_gap = cfg.contact_gap
-    text, package_dirs = _panda_urdf_text(cfg)
 
     parent = -1
     if cfg.slider_base:
