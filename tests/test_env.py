@@ -244,6 +244,8 @@ def test_contact_capacity_is_sized_from_the_scene_geoms():
     condim6 = Model([collide] * 10, 24)  # an asset with condim 6: 10 rows per pyramidal contact
     condim6.mujoco = type("M", (), {"condim": type("A", (), {"numpy": lambda _s: np.array([3, 6, 3])})()})()
     assert contact_capacity(condim6, 2, SceneCfg()) == (15, 10 * 15 + 24 + 16)
+    condim6.mujoco.condim.numpy = lambda: np.array([1, 1])  # frictionless contacts: one row each
+    assert contact_capacity(condim6, 2, SceneCfg()) == (15, 15 + 24 + 16)
     for bad, name in ((dict(nconmax=0), "scene__nconmax=0"), (dict(njmax=2.5), "scene__njmax=2.5"),
                       (dict(contacts_per_geom=0.0), "scene__contacts_per_geom=0.0"),
                       (dict(contacts_per_geom=float("inf")), "scene__contacts_per_geom=inf"),

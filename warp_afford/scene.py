@@ -18,9 +18,8 @@ moving part), ``ROLE_BASE`` (the object's fixed base).
 from __future__ import annotations
 
 import math
-from fractions import Fraction
-
 from dataclasses import dataclass, field
+from fractions import Fraction
 
 import numpy as np
 import warp as wp
@@ -214,7 +213,7 @@ def rows_per_contact(model) -> int:
     """Constraint rows of one contact under the pyramidal cone: ``2 * (condim - 1)`` for the largest
     condim among the model's shapes (Newton's ``mujoco:condim``, 3 unless an asset sets it; condim 1: 1)."""
     condim = getattr(getattr(model, "mujoco", None), "condim", None)
-    c = int(np.max(condim.numpy(), initial=3)) if condim is not None else 3
+    c = int(np.max(condim.numpy(), initial=1)) if condim is not None else 3
     return max(1, 2 * (c - 1))
 
 
