@@ -305,15 +305,12 @@ def test_mpo_equals_max_affordance_point_of_the_moved_cloud():
     assert (env.mpo_robot - before).abs().max() > 0.05  # the selected door points moved with the door
 
 
-@pytest.mark.parametrize("which", ["plain", "ours_presampled", "ours_raycast", "ours_raycast_per_step"])
-def test_step_makes_no_host_round_trip(monkeypatch, door_env, which):
+@pytest.mark.parametrize("loop_clouds, raycast_scores", [(None, None), ("presampled", "canonical"),
+                                                          ("raycast", "canonical"), ("raycast", "per_step")])
+def test_step_makes_no_host_round_trip(monkeypatch, door_env, loop_clouds, raycast_scores):
     """Also with the affordance loop's hooks (buffer insert, MPO, MPR; in ray-cast mode the score
     transfer, or the CP run on every cloud with ``raycast_scores='per_step'``)."""
-    if which == "plain":
-        env = door_env
-    else:
-        parts = which.split("_", 2)
-        env = _env_with_loop(parts[1], *(parts[2:] or ["canonical"]))
+    env = door_env if loop_clouds is None else _env_with_loop(loop_clouds, raycast_scores)
     env.step(torch.zeros(env.num_envs, env.num_actions))  # warm
 
     def boom(*a, **k):

@@ -236,7 +236,7 @@ def contact_capacity(model, num_worlds: int, cfg: SceneCfg) -> tuple[int, int]:
     else:
         flags = model.shape_flags.numpy()
         collide = int(np.count_nonzero(flags & int(newton.ShapeFlags.COLLIDE_SHAPES)))
-        per_world = -(-collide // num_worlds)  # identical worlds: exact; else the busiest world's bound
+        per_world = collide // num_worlds  # every world has the same geoms (MuJoCo Warp's rule)
         # exact rational product, so 2.2 * 25 is 55 (float: 55.000000000000007 -> 56)
         nconmax = math.ceil(Fraction(str(float(cfg.contacts_per_geom))) * per_world)
     dofs = model.joint_dof_count // num_worlds

@@ -209,7 +209,7 @@ class PointNetEncoder(nn.Module):
             B = points.shape[0]
             Bp = self.compiled_size(B)
             self._compiled_sizes.add(Bp)
-            if Bp != B:  # PPO's mini-batches less broken rows vary by a few rows: one compiled size per bucket
+            if Bp != B:  # mini-batches less a few broken rows run at an already-compiled size
                 pad = points.new_zeros((Bp - B, *points.shape[1:]))
                 return self._pooled_compiled(torch.cat([points, pad]))[:B]  # clouds pool independently
             return self._pooled_compiled(points)
