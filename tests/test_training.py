@@ -329,6 +329,24 @@ def test_eval_maps_and_export_commands(tmp_path, short_episodes):
     rows = eval_cmd.main(["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
                           "--splits", "test", "--cloud-mode", "train", "--out", str(tmp_path / "eval2")])
     assert rows[0]["clouds"] == "presampled" and "presampled" in (tmp_path / "eval2" / "per_object.csv").read_text()
+    # --set: task fields for the evaluation. close_door starts 0.3 rad open: a threshold of 1 rad succeeds
+    # at once, one below zero never; the override is a column, and tables of different overrides never pool
+    one = ["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1", "--splits", "train",
+           "--cloud-mode", "train"]
+    easy = eval_cmd.main(one + ["--set", "success_threshold=1.0", "--out", str(tmp_path / "easy")])
+    hard = eval_cmd.main(one + ["--set", "success_threshold=-1.0", "--out", str(tmp_path / "hard")])
+    assert easy[0]["set"] == "success_threshold=1.0" and easy[0]["train_asr"].mean == 1.0
+    assert hard[0]["set"] == "success_threshold=-1.0" and hard[0]["train_asr"].mean == 0.0
+    assert "success_threshold=1.0" in (tmp_path / "easy" / "per_object.csv").read_text()
+    with pytest.raises(SystemExit, match="different task/variant/clouds/set"):
+        eval_cmd.main(["--from-tables", str(tmp_path / "easy" / "per_object.csv"),
+                       str(tmp_path / "hard" / "per_object.csv"), "--out", str(tmp_path / "pooled")])
+    with pytest.raises(ValueError, match="--set cloud__num_points: not an evaluation override"):
+        eval_cmd.main(one + ["--set", "cloud__num_points=64", "--out", str(tmp_path / "bad")])
+    with pytest.raises(ValueError, match="no_such_field"):
+        eval_cmd.main(one + ["--set", "no_such_field=1", "--out", str(tmp_path / "bad")])
+    with pytest.raises(ValueError, match="expected KEY=VALUE"):
+        eval_cmd.main(one + ["--set", "success_threshold", "--out", str(tmp_path / "bad")])
     affordance_maps.main(["--checkpoint", ck, "--split", "test", "--num-objects", "2", "--device", "cpu",
                           "--out", str(tmp_path / "maps")])
     pngs = sorted((tmp_path / "maps").glob("*.png"))

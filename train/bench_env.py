@@ -44,17 +44,12 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 def parse_overrides(items: list[str], parser: argparse.ArgumentParser) -> dict:
     """``["a__b=1", "c=fixed"]`` -> ``{"a__b": 1, "c": "fixed"}`` (values as Python literals where
     they parse as one); a malformed item is a parser error naming it."""
-    import ast
+    from warp_afford.cli import parse_set
 
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            parser.error(f"--set {item!r}: expected KEY=VALUE, e.g. --set cloud__raycast_framing=fixed")
-        try:
-            out[key.strip()] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key.strip()] = value
+    try:
+        out = parse_set(items)
+    except ValueError as exc:
+        parser.error(str(exc))
     if "cloud__mode" in out:
         parser.error("--set cloud__mode: use --cloud-mode")
     return out

@@ -25,6 +25,11 @@ In ray-cast mode the affordance channel holds the CP's per-object scores of each
 canonical cloud carried onto the observed points (``--raycast-scores canonical``), or the CP run
 on each env's partial cloud every step (``per_step``); the default ``train`` takes the maps the
 policy trained with (``canonical`` for a pre-sampled run, whose maps are the canonical ones).
+
+``--set KEY=VALUE`` (repeatable) changes a task field or env option for the evaluation, e.g.
+``--set success_fraction=0.75`` (an open task then needs 75 % of the joint range). The overrides
+are the ``set`` column of every table; checkpoints evaluated with different ones are neither pooled
+nor compared.
 """
 
 from __future__ import annotations
@@ -53,12 +58,26 @@ def load_checkpoint(path: str, device: str = "cpu") -> tuple[dict, dict]:
     return ck, info
 
 
+EVAL_OWNED = {"cloud__mode": "--cloud-mode", "cloud__num_points": "the checkpoint (the policy's input size)",
+              "contact_source": "the evaluation (no contacts are collected)", "objects": "--splits / --num-objects",
+              "seed": "the checkpoint's seed"}
+"""``--set`` keys the evaluation sets itself, and what sets them."""
+
+
+def check_eval_set(overrides: dict) -> None:
+    """Refuse ``--set`` keys the evaluation owns (:data:`EVAL_OWNED`), naming what sets them."""
+    for key in overrides:
+        if key in EVAL_OWNED:
+            raise ValueError(f"--set {key}: not an evaluation override (set by {EVAL_OWNED[key]})")
+
+
 def build_policy_env(ck: dict, info: dict, objs: list, replicas: int, device: str, cloud_mode: str,
-                     raycast_scores: str = "train"):
+                     raycast_scores: str = "train", overrides: dict | None = None):
     """(env, runner with the checkpoint's policy, maps) for ``objs`` x ``replicas`` envs: the env as the
     run observed it (points, extra observations such as the multitask one-hot over the run's object
     vocabulary), the checkpoint's Contact Predictor scoring these objects, frozen. ``maps``: the
-    affordance maps the policy is shown (none, canonical, per_step)."""
+    affordance maps the policy is shown (none, canonical, per_step). ``overrides``: task fields and env
+    options of ``--set`` (e.g. ``success_fraction=0.75``; unknown ones are an error naming them)."""
     from warp_afford import make_env
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop, trained_raycast_scores
     from warp_afford.models import default_train_cfg
@@ -66,7 +85,7 @@ def build_policy_env(ck: dict, info: dict, objs: list, replicas: int, device: st
 
     env = make_env(info["task"], len(objs) * replicas, device=device, seed=int(info.get("seed", 0)) + 1000,
                    objects=objs, cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=cloud_mode,
-                   contact_source="none")
+                   contact_source="none", **(overrides or {}))
     if raycast_scores == "train":
         raycast_scores = trained_raycast_scores(info)
     acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)),
@@ -90,14 +109,19 @@ def build_policy_env(ck: dict, info: dict, objs: list, replicas: int, device: st
 
 
 def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
-                        num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "train"):
-    """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split."""
+                        num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "train",
+                        overrides: dict | None = None):
+    """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split
+    (``overrides``: ``--set`` task fields / env options, recorded as ``info["eval_set"]``)."""
     import torch
 
     from warp_afford import resolve_device
+    from warp_afford.cli import format_set
     from warp_afford.metrics import episode_success_table
     from warp_afford.tasks import get_task
 
+    overrides = dict(overrides or {})
+    check_eval_set(overrides)
     device = resolve_device(device)
     ck, info = load_checkpoint(path, device)
     task = get_task(info["task"])
@@ -108,9 +132,11 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
         cloud_mode = info.get("cloud_mode", "presampled")
     if not objs:
         print(f"[eval] {path}: no {split} objects to evaluate: split skipped", flush=True)
-        return [], dict(info, eval_cloud_mode=cloud_mode, eval_maps="", iteration=int(ck.get("iter", -1)))
-    env, runner, maps = build_policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores)
-    info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, iteration=int(ck.get("iter", -1)))
+        return [], dict(info, eval_cloud_mode=cloud_mode, eval_maps="", eval_set=format_set(overrides),
+                        iteration=int(ck.get("iter", -1)))
+    env, runner, maps = build_policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides)
+    info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, eval_set=format_set(overrides),
+                iteration=int(ck.get("iter", -1)))
     policy = runner.get_inference_policy(device)
     env.reset()
     obs = env.get_observations()
@@ -209,7 +235,7 @@ def pick_best(scores: list) -> int:
 
 def read_per_object_tables(paths) -> dict:
     """``{checkpoint: (ObjectSuccess rows, info)}`` from ``per_object.csv`` files written by this
-    command (columns object, split, episodes, successes, checkpoint, clouds, task, variant; maps and
+    command (columns object, split, episodes, successes, checkpoint, clouds, task, variant; maps, set and
     seed where present: tables from before those columns leave them empty)."""
     import csv
 
@@ -227,9 +253,11 @@ def read_per_object_tables(paths) -> dict:
                 table, info = out.setdefault(r["checkpoint"], ([], {"task": r["task"], "variant": r["variant"],
                                                                    "eval_cloud_mode": r["clouds"],
                                                                    "eval_maps": r.get("maps") or "",
+                                                                   "eval_set": r.get("set") or "",
                                                                    "seed": r.get("seed") or None}))
-                if (info["task"], info["variant"], info["eval_cloud_mode"]) != (r["task"], r["variant"], r["clouds"]):
-                    raise SystemExit(f"{path}: checkpoint {r['checkpoint']} appears with different task/variant/clouds")
+                if ((info["task"], info["variant"], info["eval_cloud_mode"], info["eval_set"])
+                        != (r["task"], r["variant"], r["clouds"], r.get("set") or "")):
+                    raise SystemExit(f"{path}: checkpoint {r['checkpoint']} appears with different task/variant/clouds/set")
                 if any(x.object_id == r["object"] and x.split == r["split"] for x in table):
                     raise SystemExit(f"{path}: object {r['object']} ({r['split']}) of {r['checkpoint']} appears twice "
                                      "(the same evaluation given twice?)")
@@ -254,6 +282,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--raycast-scores", default="train", choices=["train", "canonical", "per_step"],
                    help="ray-cast clouds: the CP's per-object canonical scores carried onto the observed points, "
                         "or the CP run on every env's partial cloud every step; default: the maps the run trained with")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="task field or env option for the evaluation, repeatable (e.g. success_fraction=0.75 for a "
+                        "stricter success test, episode_length=96); a column of the tables: checkpoints evaluated "
+                        "with different --set are neither pooled nor compared")
     p.add_argument("--baseline", default="rl",
                    help="method the others are compared with (difference of seed means, permutation p-value): "
                         "comparison.md / .csv when its checkpoints are among the given ones")
@@ -282,6 +314,12 @@ def main(argv=None):
         parser.error(f"--splits: unknown split {bad[0]!r}; use train and/or test")
     if args.select_best and "train" not in args.splits:
         raise SystemExit("--select-best chooses on the train ASR: keep 'train' in --splits")
+    from warp_afford.cli import parse_set
+
+    overrides = parse_set(args.overrides)
+    check_eval_set(overrides)
+    if overrides and args.from_tables:
+        parser.error("--set applies to evaluations; --from-tables reads tables whose 'set' column says how they were run")
 
     from warp_afford.metrics import (compare_methods, object_rows, seed_metrics, summary_rows, write_csv_table,
                                      write_markdown_table)
@@ -292,10 +330,10 @@ def main(argv=None):
 
     def add(ck, table, info):
         key = (info["task"], info["variant"])
-        how = (info["eval_cloud_mode"], info.get("eval_maps", ""))
+        how = (info["eval_cloud_mode"], info.get("eval_maps", ""), info.get("eval_set", ""))
         g = groups.setdefault(key, {"how": how, "checkpoints": [], "seeds": {}})
         if g["how"] != how:
-            raise SystemExit(f"{key[0]}/{key[1]}: checkpoints evaluated with different clouds/maps ({g['how']} vs "
+            raise SystemExit(f"{key[0]}/{key[1]}: checkpoints evaluated with different clouds/maps/set ({g['how']} vs "
                              f"{how} for {ck}): their seeds cannot be pooled; evaluate them in separate calls")
         if ck in g["checkpoints"]:
             raise SystemExit(f"{ck} is given twice: each checkpoint counts as one seed")
@@ -309,7 +347,7 @@ def main(argv=None):
         m = seed_metrics(table)
         print(f"{ck}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items() if not k.endswith("objects")), flush=True)
         results.setdefault(info["task"], {}).setdefault(info["variant"], []).append(m)
-        per_object.extend(dict(r, checkpoint=ck, clouds=how[0], maps=how[1], task=info["task"],
+        per_object.extend(dict(r, checkpoint=ck, clouds=how[0], maps=how[1], set=how[2], task=info["task"],
                                variant=info["variant"], seed="" if seed is None else seed) for r in object_rows(table))
 
     if args.from_tables:
@@ -322,7 +360,7 @@ def main(argv=None):
         for split in splits:
             rows, split_info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas,
                                                    args.num_objects, cloud_mode=args.cloud_mode,
-                                                   raycast_scores=args.raycast_scores)
+                                                   raycast_scores=args.raycast_scores, overrides=overrides)
             if rows or not info:  # a skipped (empty) split does not say how the others were evaluated
                 info = split_info
             table += rows
@@ -350,7 +388,7 @@ def main(argv=None):
                 table, info = table + more, more_info
         add(c, table, info)
     metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
-    rows = [dict(r, clouds=groups[(r["task"], r["method"])]["how"][0], maps=groups[(r["task"], r["method"])]["how"][1])
+    rows = [dict(r, **dict(zip(("clouds", "maps", "set"), groups[(r["task"], r["method"])]["how"])))
             for r in summary_rows(results, metrics=metrics)]
     os.makedirs(args.out, exist_ok=True)
     md = write_markdown_table(os.path.join(args.out, "results.md"), rows)
@@ -360,15 +398,17 @@ def main(argv=None):
         write_csv_table(os.path.join(args.out, "selection.csv"), selection)
     print(md)
     print(f"[eval] wrote results.md, results.csv and per_object.csv to {os.path.abspath(args.out)}", flush=True)
-    comparable = {}  # a method is compared with the baseline only on the same clouds
+    comparable = {}  # a method is compared with the baseline only on the same clouds and --set
     for task, methods in results.items():
         if args.baseline not in methods:
             continue
-        clouds = groups[(task, args.baseline)]["how"][0]
-        comparable[task] = {v: m for v, m in methods.items() if groups[(task, v)]["how"][0] == clouds}
+        base = groups[(task, args.baseline)]["how"]
+        same = lambda v: (groups[(task, v)]["how"][0], groups[(task, v)]["how"][2]) == (base[0], base[2])  # noqa: E731
+        comparable[task] = {v: m for v, m in methods.items() if same(v)}
         for v in sorted(set(methods) - set(comparable[task])):
-            print(f"[eval] {task}/{v} is not compared with {args.baseline}: evaluated on {groups[(task, v)]['how'][0]} "
-                  f"clouds, {args.baseline} on {clouds}", flush=True)
+            how = groups[(task, v)]["how"]
+            print(f"[eval] {task}/{v} is not compared with {args.baseline}: evaluated on {how[0]} clouds with "
+                  f"--set {how[2] or '(none)'}, {args.baseline} on {base[0]} with --set {base[2] or '(none)'}", flush=True)
     comps = compare_methods(comparable, baseline=args.baseline, metrics=metrics)
     if comps:
         write_csv_table(os.path.join(args.out, "comparison.csv"), comps)

@@ -20,6 +20,30 @@ _PROJECT_DIRS = tuple(os.path.join(_ROOT, d) for d in ("warp_afford", "kernels",
 """Where the project's own code lies (``kernels/`` is mapped into the package as ``warp_afford.kernels``)."""
 
 
+def parse_set(items) -> dict:
+    """``--set`` items ``["a__b=1", "c=fixed"]`` -> ``{"a__b": 1, "c": "fixed"}``: values as Python
+    literals where they parse as one, else strings. A malformed item is a ``ValueError`` naming it;
+    a key given twice keeps its last value."""
+    import ast
+
+    out = {}
+    for item in items:
+        key, sep, value = str(item).partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. --set success_fraction=0.75 or --set scene__nconmax=64")
+        try:
+            out[key.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            out[key.strip()] = value.strip()
+    return out
+
+
+def format_set(overrides: dict) -> str:
+    """The canonical one-cell form of ``--set`` overrides (sorted ``key=value`` joined by ``;``; '' for none)."""
+    return ";".join(f"{k}={overrides[k]!r}" if isinstance(overrides[k], str) else f"{k}={overrides[k]}"
+                    for k in sorted(overrides))
+
+
 class NoGPUError(RuntimeError):
     """A CUDA device was asked for on a machine without one."""
 
