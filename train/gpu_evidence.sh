@@ -15,6 +15,8 @@
 #         MPS=1 shares the card through an MPS daemon instead of time slices)
 #   bash train/gpu_evidence.sh share   OUT_DIR [MINUTES]  # RUNS=6 runs at 352 envs sharing the card: time-sliced vs MPS (share.json)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
+#   bash train/gpu_evidence.sh cache-save OUT_DIR         # this machine's Warp + Inductor kernel caches as <= 15 MB parts
+#   bash train/gpu_evidence.sh cache-load DIR             # restore them on a fresh machine (DIR: the carried parts)
 # Figures land in OUT_DIR as JSON lines / logs; the card is recorded in every bench row. PACK=1 leaves
 # one OUT_DIR.tgz instead (the device returns only a few files per call). `train` also copies every
 # run's TensorBoard logs to OUT_DIR/runs/ and writes OUT_DIR/curves_TASK.csv (train/curves.py).
@@ -224,7 +226,25 @@ PY
     done
     wait
     ;;
-  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | fused | memory | smoke | train | share | eval)"; exit 2 ;;
+  cache-save)
+    # The compiled-kernel caches of this machine (Warp's CUDA modules, Inductor's Triton kernels), as
+    # parts of <= 15 MB in OUT_DIR: a fresh machine spends minutes compiling them. A later session
+    # copies the parts into an ignored folder of the checkout, carries it in one call and runs
+    # `bash train/gpu_evidence.sh cache-load DIR` before its first measurement. Warp's cache is keyed
+    # by its version and each module's source hash, so a stale part only costs a recompile.
+    wdir=$(python -c "import warp as wp; wp.init(); print(wp.config.kernel_cache_dir)" 2>/dev/null | tail -n1)
+    idir=${TORCHINDUCTOR_CACHE_DIR:-/tmp/torchinductor_$(whoami)}
+    echo "warp cache: $wdir ($(du -sh "$wdir" 2>/dev/null | cut -f1)); inductor cache: $idir ($(du -sh "$idir" 2>/dev/null | cut -f1))" | tee "$out/cache.txt"
+    # Warp's generated .cu/.cpp sources are not needed to load a module (.cubin/.ptx + .meta are)
+    tar czf /tmp/kcache.tgz --exclude='*.cu' --exclude='*.cpp' -C / "${wdir#/}" $([ "${INDUCTOR:-1}" = 1 ] && [ -d "$idir" ] && echo "${idir#/}")
+    ls -la /tmp/kcache.tgz | tee -a "$out/cache.txt"
+    split -b 15M -d /tmp/kcache.tgz "$out/kcache.part"
+    ;;
+  cache-load)
+    # cache-load DIR: unpack the parts cache-save wrote (copied into DIR of the checkout, carried)
+    cat "$out"/kcache.part* | tar xzf - -C / && echo "kernel caches restored from $out"
+    ;;
+  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | fused | memory | smoke | train | share | eval | cache-save | cache-load)"; exit 2 ;;
 esac
 # PACK=1: one archive OUT_DIR.tgz instead of the folder (the device returns a limited number of files
 # per call: session 7 lost four of six training logs to that limit).
