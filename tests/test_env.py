@@ -177,6 +177,11 @@ def test_success_flips_exactly_at_threshold():
     assert closing.success(view([c, above])).tolist() == [True, False]
     strict = get_task("pull_drawer", success_fraction=0.75)  # 75 % of the 1.5 range
     assert strict.success(view([1.12, 1.125])).tolist() == [False, True]
+    with pytest.raises(ValueError, match="success_fraction=0.5 applies to open tasks only; 'push_drawer' closes"):
+        get_task("push_drawer", success_fraction=0.5)  # a close task's test ignores it: refused, not silent
+    for bad in (0.0, 1.5, -0.2):
+        with pytest.raises(ValueError, match=f"success_fraction must be in \\(0, 1\\].*got {bad}"):
+            get_task("open_door", success_fraction=bad)
 
 
 # --- resets -----------------------------------------------------------------------------------
