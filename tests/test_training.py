@@ -303,6 +303,7 @@ def test_eval_maps_and_export_commands(tmp_path, short_episodes):
     import export_policy
 
     r = make_runner(tmp_path / "run", "--task", "close_door", "--variant", "ours")
+    assert r.env.cfg.step_graph == "split"  # run.py's default step mode (the fastest with the loop, H100)
     r.learn(1)
     ck = str(tmp_path / "run" / "latest.pt")
     with pytest.raises(SystemExit, match="is given twice: each checkpoint counts as one seed"):
@@ -433,9 +434,9 @@ def test_eval_select_best_checkpoint_of_a_run(tmp_path, short_episodes):
 
 def test_raycast_mode_scores_each_step_with_the_cp(tmp_path):
     r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast", "--raycast-scores", "per_step",
-                    "--step-graph", "split")
+                    "--step-graph", "whole")
     assert r.loop.per_step_inference and not r.loop.transfers_scores
-    assert r.env.cfg.step_graph == "split"  # --step-graph reaches the env (a CUDA-only choice; no effect here)
+    assert r.env.cfg.step_graph is True  # --step-graph reaches the env (a CUDA-only choice; no effect here)
     obs = r.env.get_observations()
     n = r.env.clouds.num_object_points
     aff = obs["points"][:, :n, 4]

@@ -94,10 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "installed and --fused-policy is off: acting 146 -> 104 ms per iteration at 4092 envs on an "
                         "H200; bf16 rounds slightly differently in the two, see PointNetEncoder.fused_inference; "
                         "--no-fused-act opts out)")
-    p.add_argument("--step-graph", choices=("whole", "split", "off"), default="whole",
-                   help="CUDA: the env step as one CUDA graph (whole), its post-physics part as one graph with the "
-                        "physics graph launched before it (split), or stage by stage (off); train/bench_env.py "
-                        "times all three against the bare physics (EnvCfg.step_graph)")
+    p.add_argument("--step-graph", choices=("whole", "split", "off"), default="split",
+                   help="CUDA: the env step's post-physics part as one graph with the physics graph launched before "
+                        "it (split, the default: fastest with the affordance loop, H100), the whole step as one CUDA "
+                        "graph (whole), or stage by stage (off); train/bench_env.py times all three against the bare "
+                        "physics (EnvCfg.step_graph)")
     p.add_argument("--minibatch-envs", type=int, default=8192,
                    help="samples per PPO minibatch at most: raises num_mini_batches above the reference's 8 when "
                         "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
@@ -330,7 +331,7 @@ def build(args):
         print(f"[warp-afford] no GPU in use: small CPU run ({k} objects, {num_envs} envs, {num_points} points, "
               "small Contact Predictor). Pass --device cuda on a GPU machine for real training.", flush=True)
     overrides = dict(cloud__num_points=num_points, cloud__mode=args.cloud_mode, contact_source=args.contact_source)
-    step_graph = getattr(args, "step_graph", "whole")
+    step_graph = getattr(args, "step_graph", "split")
     overrides["step_graph"] = {"whole": True, "split": "split", "off": False}[step_graph]
     if cpu:
         overrides["cloud__num_surface"] = 4 * num_points
