@@ -6,6 +6,11 @@ at (padding), Dynamo's unique graphs so far, the median fwd+bwd time and the rel
 output against the eager bf16 encoder with the same weights.
 
     python train/bench_compile_sizes.py --out compile_sizes.json [--sizes 8184,8150,8190,8184,7000]
+
+``--gemm-bound`` adds, per size, the time of the per-point layer's three dense bf16 GEMMs alone
+(``[B*P, 256] x [256, 256]`` forward, and the input and weight gradients of the backward): the
+floor a recomputing fused backward could approach, to set against the compiled encoder's fwd+bwd.
+Runs on a bare torch install too (no rsl-rl, Warp or Newton needed).
 """
 from __future__ import annotations
 
@@ -16,12 +21,50 @@ import time
 import torch
 
 
+def _bare_models_package() -> None:
+    """Import ``warp_afford.models`` submodules without its ``__init__`` where rsl-rl is missing
+    (the GPU image before staging): the encoder itself needs only torch."""
+    import os
+    import sys
+    import types
+
+    try:
+        import rsl_rl  # noqa: F401
+        return
+    except ImportError:
+        pass
+    import warp_afford
+
+    pkg = types.ModuleType("warp_afford.models")
+    pkg.__path__ = [os.path.join(os.path.dirname(warp_afford.__file__), "models")]
+    sys.modules["warp_afford.models"] = pkg
+
+
+def gemm_bound_ms(rows: int, width: int, dev, sync, reps: int) -> float:
+    """Median ms of ``Y = H @ W`` plus the backward's ``dH = dY @ W.T`` and ``dW = H.T @ dY`` in bf16
+    for ``H: [rows, width]`` (the per-point 256 -> 256 layer's dense work, no activations or pooling)."""
+    h = torch.randn(rows, width, device=dev, dtype=torch.bfloat16)
+    w = torch.randn(width, width, device=dev, dtype=torch.bfloat16)
+    dy = torch.randn(rows, width, device=dev, dtype=torch.bfloat16)
+    times = []
+    for i in range(reps + 2):
+        sync()
+        t0 = time.perf_counter()
+        h @ w, dy @ w.T, h.T @ dy
+        sync()
+        if i >= 2:
+            times.append(time.perf_counter() - t0)
+    times.sort()
+    return 1e3 * times[len(times) // 2]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="8184,8150,8190,8184,7000")
     ap.add_argument("--points", type=int, default=1024)
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--out", default="")
+    ap.add_argument("--gemm-bound", action="store_true", help="also time the per-point layer's dense GEMMs alone")
     ap.add_argument("--device", default="cuda", help="cuda (the measurement) or cpu (a smoke run: fp32)")
     args = ap.parse_args()
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -29,6 +72,7 @@ def main() -> None:
                          "--device cpu runs a float32 smoke test")
     from torch._dynamo.utils import counters
 
+    _bare_models_package()
     from warp_afford.models.pointnet import PointNetEncoder
 
     dev = torch.device(args.device)
@@ -58,6 +102,8 @@ def main() -> None:
         row = dict(batch=B, ran_at=enc.compiled_size(B), unique_graphs=int(counters["stats"]["unique_graphs"]),
                    first_call_s=round(first_s, 3), fwd_bwd_ms=round(1e3 * times[len(times) // 2], 3),
                    rel_err_vs_eager=rel, card=torch.cuda.get_device_name() if dev.type == "cuda" else "cpu")
+        if args.gemm_bound:
+            row["gemm_bound_ms"] = round(gemm_bound_ms(B * args.points, 256, dev, sync, args.reps), 3)
         rows.append(row)
         print(json.dumps(row), flush=True)
     if args.out:
