@@ -53,6 +53,18 @@ def test_bench_env_overrides_parse_and_bad_ones_are_named(capsys):
         assert want in capsys.readouterr().err
 
 
+def test_bench_compile_sizes_reuses_a_compiled_size(tmp_path):
+    """A batch a few rows short runs at the size already compiled; one more than 1/16 smaller opens
+    a new graph (Dynamo's own count, backend 'eager' to keep it fast); outputs match eager."""
+    out = tmp_path / "cs.json"
+    _run("bench_compile_sizes.py", "--device", "cpu", "--backend", "eager", "--sizes", "130,128,100",
+         "--points", "16", "--reps", "1", "--gemm-bound", "--out", str(out))
+    rows = json.loads(out.read_text())
+    assert [r["ran_at"] for r in rows] == [130, 130, 100]
+    assert rows[0]["unique_graphs"] == rows[1]["unique_graphs"] < rows[2]["unique_graphs"]
+    assert all(r["rel_err_vs_eager"] < 1e-5 and r["gemm_bound_ms"] > 0 and r["card"] == "cpu" for r in rows)
+
+
 def test_bench_kernels_cloud_layouts_agree(tmp_path):
     out = tmp_path / "kernels.json"
     _run("bench_kernels.py", "--small", "--only", "cloud,three_nn", "--out", str(out))

@@ -64,6 +64,7 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=1024)
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--out", default="")
+    ap.add_argument("--backend", default="inductor", help="torch.compile backend (the tests use 'eager')")
     ap.add_argument("--gemm-bound", action="store_true", help="also time the per-point layer's dense GEMMs alone")
     ap.add_argument("--device", default="cuda", help="cuda (the measurement) or cpu (a smoke run: fp32)")
     args = ap.parse_args()
@@ -79,6 +80,7 @@ def main() -> None:
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     torch.manual_seed(0)
     enc = PointNetEncoder(6, precision="bf16", compile=True).to(dev)
+    enc.compile_backend = args.backend
     ref = PointNetEncoder(6, precision="bf16", compile=False).to(dev)
     ref.load_state_dict(enc.state_dict())
     rows = []
