@@ -60,7 +60,8 @@ def load_checkpoint(path: str, device: str = "cpu") -> tuple[dict, dict]:
 
 EVAL_OWNED = {"cloud__mode": "--cloud-mode", "cloud__num_points": "the checkpoint (the policy's input size)",
               "contact_source": "the evaluation (no contacts are collected)", "objects": "--splits / --num-objects",
-              "seed": "the checkpoint's seed"}
+              "seed": "the checkpoint's seed", "num_envs": "--replicas x the objects", "device": "--device",
+              "task": "the checkpoint"}
 """``--set`` keys the evaluation sets itself, and what sets them."""
 
 
