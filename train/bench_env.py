@@ -7,7 +7,8 @@ Measures, in one process and one scene:
 - ``physics_sps``: env steps/s of the bare Newton/MuJoCo Warp substeps alone (same CUDA graph), driven
   by the same random-action PD control (so the solver does the same work as in the env),
 - ``ratio`` = physics_sps / env_sps (goal <= 1.2 for the task env; the cloud mode is reported); on
-  CUDA the env step runs as one CUDA graph (``step_graph``: whether its verified capture is in use)
+  CUDA the env step of ``ratio`` runs as one CUDA graph (``step_graph=True``; ``step_graph``: whether
+  its verified capture is in use; the env's default since session 17 is the split graph below)
   with its torch stages compiled (``compiled_stages``); ``uncompiled_ratio`` is the same graph with
   the torch stages op by op (the A/B of ``EnvCfg.compile_stages``), ``eager_ratio`` the step
   without the graph, and ``split_graph_ratio`` the step with only its post-physics part as a graph
