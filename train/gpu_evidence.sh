@@ -11,10 +11,11 @@
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
 #        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
 #         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call
-#         (EVAL_TIMEOUT, default 60 s + 60 s a seed: leave that much of the call for it);
+#         (the eval-runs stage: one process per checkpoint, EVAL_TIMEOUT each, default 300 s);
 #         MPS=1 shares the card through an MPS daemon instead of time slices)
 #   bash train/gpu_evidence.sh share   OUT_DIR [MINUTES]  # RUNS=6 runs at 352 envs sharing the card: time-sliced vs MPS (share.json)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
+#   bash train/gpu_evidence.sh eval-runs OUT_DIR TASK RUNS_DIR   # SEEDS="0 1 2": ours + rl latest.pt of each seed, in parallel, joined
 #   bash train/gpu_evidence.sh cache-save OUT_DIR         # this machine's Warp + Inductor kernel caches as <= 15 MB parts
 #   bash train/gpu_evidence.sh cache-load DIR             # restore them on a fresh machine (DIR: the carried parts)
 # Figures land in OUT_DIR as JSON lines / logs; the card is recorded in every bench row. PACK=1 leaves
@@ -169,55 +170,29 @@ case "$stage" in
     done; done
     python train/curves.py "${dirs[@]}" --out "$out/curves_${task}.csv" > "$out/curves_${task}.log" 2>&1 \
       || echo "curves failed: $?" >> "$out/failures.txt"
-    # EVAL=1: evaluate right away (pre-sampled clouds as trained, 16 episodes per env), one table
-    # per variant with mean +- std over the seeds.
+    # EVAL=1: evaluate right away (pre-sampled clouds as trained), then one table of both variants
+    # with mean +- std over the seeds and ours vs rl (permutation test over the seeds).
     if [ "${EVAL:-0}" = 1 ]; then
-      for v in ours rl; do
-        cks=(); for s in $seeds; do cks+=("$runs/${task}_${v}_s${s}/latest.pt"); done
-        timeout ${EVAL_TIMEOUT:-$((60 + 60 * $(echo $seeds | wc -w)))} python train/eval.py --checkpoint "${cks[@]}" --cloud-mode train \
-          --out "$out/eval_${task}_${v}" > "$out/eval_${task}_${v}.log" 2>&1 &
-      done
-      wait
-      # both variants in one table, and ours vs rl (permutation test over the seeds): comparison.md
-      python train/eval.py --from-tables "$out/eval_${task}_ours/per_object.csv" "$out/eval_${task}_rl/per_object.csv" \
-        --out "$out/eval_${task}" > "$out/eval_${task}.log" 2>&1 || echo "eval join failed: $?" >> "$out/failures.txt"
+      SEEDS="$seeds" PACK=0 bash "$0" eval-runs "$out" "$task" "$runs"
     fi
     ;;
-  share)
-    # How runs share one card: RUNS processes (ours / rl alternating, NUM_ENVS=352) train for MINUTES
-    # each, first time-sliced (no MPS), then through an MPS daemon; share.json has every run's
-    # iterations and env-steps/s per mode. Decides whether `train` should run with MPS=1. Run it on a
-    # warm machine (after the ratio stage): a cold first CUDA compile takes about 3 minutes.
-    minutes=${1:-1}; nrun=${RUNS:-6}
-    for mode in 0 1; do
-      [ $mode = 1 ] && { mps_start || break; }
-      for i in $(seq 0 $((nrun - 1))); do
-        v=$([ $((i % 2)) = 0 ] && echo ours || echo rl)
-        timeout $(( ${minutes%.*} * 60 + 240 )) python train/run.py --task pull_drawer --variant $v --seed $((i / 2)) \
-          --num-envs ${NUM_ENVS:-352} --max-minutes "$minutes" --max-iterations 1000000 --no-progress --profile \
-          --checkpoint-every 100000 --overwrite --log-dir /tmp/share_${mode}_$i > "$out/share_${mode}_$i.log" 2>&1 &
-      done
-      wait
-      [ $mode = 1 ] && mps_stop
-    done
-    python - "$out" "$nrun" > "$out/share.json" <<'PY'
-import json, sys
-out, n = sys.argv[1], int(sys.argv[2])
-res = {}
-for mode in (0, 1):
-    rows = []
-    for i in range(n):
-        try:
-            rows.append(json.load(open(f"/tmp/share_{mode}_{i}/perf.json")))
-        except OSError:
-            pass
-    res["mps" if mode else "time_sliced"] = dict(
-        runs=len(rows), iterations=[r["iterations_timed"] + 1 for r in rows],
-        env_steps_per_s=[round(r.get("env_steps_per_s", 0)) for r in rows],  # 0: one iteration only
-        total_env_steps_per_s=round(sum(r.get("env_steps_per_s", 0) for r in rows)),
-        ms_per_iteration=[r.get("ms_per_iteration") for r in rows])
-print(json.dumps(res, indent=1))
-PY
+  eval-runs)
+    # eval-runs OUT_DIR TASK RUNS_DIR (SEEDS="0 1 2"): every seed's latest.pt of ours and rl, one
+    # process per checkpoint side by side (the card is mostly idle under one small eval), each
+    # object in EVAL_REPLICAS envs of EVAL_EPISODES episodes (default 4 x 4: the 16 episodes per
+    # object of train/eval.py's default in a quarter of the steps); then the per-object tables are
+    # joined. EVAL_FLAGS: more eval.py flags (e.g. --num-objects 2 --device cpu for a trial run).
+    task=$1; runs=$2; seeds=${SEEDS:-0}
+    tables=()
+    for s in $seeds; do for v in ours rl; do
+      name="${task}_${v}_s${s}"; tables+=("$out/eval_$name/per_object.csv")
+      timeout ${EVAL_TIMEOUT:-300} python train/eval.py --checkpoint "$runs/$name/latest.pt" --cloud-mode train \
+        --replicas ${EVAL_REPLICAS:-4} --episodes ${EVAL_EPISODES:-4} ${EVAL_FLAGS:-} --out "$out/eval_$name" \
+        > "$out/eval_$name.log" 2>&1 || echo "eval $name failed: $?" >> "$out/failures.txt" &
+    done; done
+    wait
+    python train/eval.py --from-tables "${tables[@]}" --out "$out/eval_${task}" > "$out/eval_${task}.log" 2>&1 \
+      || echo "eval join failed: $?" >> "$out/failures.txt"
     ;;
   eval)
     for ck in "$@"; do
@@ -244,7 +219,7 @@ PY
     # cache-load DIR: unpack the parts cache-save wrote (copied into DIR of the checkout, carried)
     cat "$out"/kcache.part* | tar xzf - -C / && echo "kernel caches restored from $out"
     ;;
-  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | fused | memory | smoke | train | share | eval | cache-save | cache-load)"; exit 2 ;;
+  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | fused | memory | smoke | train | share | eval | eval-runs | cache-save | cache-load)"; exit 2 ;;
 esac
 # PACK=1: one archive OUT_DIR.tgz instead of the folder (the device returns a limited number of files
 # per call: session 7 lost four of six training logs to that limit).
