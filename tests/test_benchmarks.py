@@ -75,3 +75,20 @@ def test_bench_kernels_cloud_layouts_agree(tmp_path):
     assert sum(r["default"] for r in cloud.values()) == 1
     (nn,) = [r for r in rows if r["case"] == "three_nn"]
     assert nn["same_neighbour_sets"] == 1.0 and nn["d2_max_abs_diff"] < 1e-5
+
+
+def test_gpu_evidence_script_parses_and_names_its_stages(tmp_path):
+    """train/gpu_evidence.sh (run only on the GPU machine) is valid bash, and an unknown stage is
+    refused with the list of its stages, which matches the stages it has."""
+    import re
+
+    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
+    assert subprocess.run(["bash", "-n", script], capture_output=True).returncode == 0
+    proc = subprocess.run(["bash", script, "no_such_stage", str(tmp_path / "o")], capture_output=True, text=True)
+    assert proc.returncode == 2 and "unknown stage no_such_stage" in proc.stdout
+    listed = set(re.search(r"\(([^)]*)\)", proc.stdout.split("unknown stage no_such_stage", 1)[1]).group(1).split(" | "))
+    text = open(script).read()
+    cases = set(re.findall(r"^  ([a-z0-9-]+)\)$", text, flags=re.M))
+    assert listed == cases and {"ratio", "train", "eval-runs", "cache-save", "cache-load"} <= cases
+    usage = set(re.findall(r"^#   bash train/gpu_evidence.sh ([a-z0-9-]+)", text, flags=re.M))
+    assert usage == cases  # every stage is in the header's usage lines

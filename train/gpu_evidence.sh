@@ -176,6 +176,42 @@ case "$stage" in
       SEEDS="$seeds" PACK=0 bash "$0" eval-runs "$out" "$task" "$runs"
     fi
     ;;
+  share)
+    # How runs share one card: RUNS processes (ours / rl alternating, NUM_ENVS=352) train for MINUTES
+    # each, first time-sliced (no MPS), then through an MPS daemon; share.json has every run's
+    # iterations and env-steps/s per mode. Decides whether `train` should run with MPS=1. Run it on a
+    # warm machine (after the ratio stage): a cold first CUDA compile takes about 3 minutes.
+    minutes=${1:-1}; nrun=${RUNS:-6}
+    for mode in 0 1; do
+      [ $mode = 1 ] && { mps_start || break; }
+      for i in $(seq 0 $((nrun - 1))); do
+        v=$([ $((i % 2)) = 0 ] && echo ours || echo rl)
+        timeout $(( ${minutes%.*} * 60 + 240 )) python train/run.py --task pull_drawer --variant $v --seed $((i / 2)) \
+          --num-envs ${NUM_ENVS:-352} --max-minutes "$minutes" --max-iterations 1000000 --no-progress --profile \
+          --checkpoint-every 100000 --overwrite --log-dir /tmp/share_${mode}_$i > "$out/share_${mode}_$i.log" 2>&1 &
+      done
+      wait
+      [ $mode = 1 ] && mps_stop
+    done
+    python - "$out" "$nrun" > "$out/share.json" <<'PY'
+import json, sys
+out, n = sys.argv[1], int(sys.argv[2])
+res = {}
+for mode in (0, 1):
+    rows = []
+    for i in range(n):
+        try:
+            rows.append(json.load(open(f"/tmp/share_{mode}_{i}/perf.json")))
+        except OSError:
+            pass
+    res["mps" if mode else "time_sliced"] = dict(
+        runs=len(rows), iterations=[r["iterations_timed"] + 1 for r in rows],
+        env_steps_per_s=[round(r.get("env_steps_per_s", 0)) for r in rows],  # 0: one iteration only
+        total_env_steps_per_s=round(sum(r.get("env_steps_per_s", 0) for r in rows)),
+        ms_per_iteration=[r.get("ms_per_iteration") for r in rows])
+print(json.dumps(res, indent=1))
+PY
+    ;;
   eval-runs)
     # eval-runs OUT_DIR TASK RUNS_DIR (SEEDS="0 1 2"): every seed's latest.pt of ours and rl, one
     # process per checkpoint side by side (the card is mostly idle under one small eval), each
@@ -219,7 +255,7 @@ case "$stage" in
     # cache-load DIR: unpack the parts cache-save wrote (copied into DIR of the checkout, carried)
     cat "$out"/kcache.part* | tar xzf - -C / && echo "kernel caches restored from $out"
     ;;
-  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | fused | memory | smoke | train | share | eval | eval-runs | cache-save | cache-load)"; exit 2 ;;
+  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | memory | raycast | fused | smoke | train | share | eval | eval-runs | cache-save | cache-load)"; exit 2 ;;
 esac
 # PACK=1: one archive OUT_DIR.tgz instead of the folder (the device returns a limited number of files
 # per call: session 7 lost four of six training logs to that limit).
