@@ -499,13 +499,29 @@ def test_resume_takes_the_runs_settings_and_log_dir_and_refuses_contradictions(t
 
     first = run.main(["--device", "cpu", "--task", "open_door", "--variant", "rl", "--num-objects", "2",
                       "--replicas", "1", "--num-points", "128", "--steps-per-env", "4", "--max-iterations", "1",
-                      "--no-progress", "--log-dir", str(tmp_path / "od")])
+                      "--no-progress", "--log-dir", str(tmp_path / "od"), "--set", "success_fraction=0.5",
+                      "--set", "episode_length=12"])
+    assert first.env.max_episode_length == 12 and first.env.task.success_fraction == 0.5
     ck = str(tmp_path / "od" / "latest.pt")
     resumed = run.main(["--resume", ck, "--device", "cpu", "--max-iterations", "1", "--no-progress"])
     assert resumed.completed_iterations == 2 and resumed.save_dir == str(tmp_path / "od")
     info = resumed.run_info
     assert (info["task"], info["variant"], info["num_envs"], info["num_points"]) == ("open_door", "rl", 2, 128)
     assert info["run_objects"] == first.run_info["run_objects"]
+    # --set is part of the run: recorded canonically, kept on resume, a different one refused
+    assert info["set"] == ["episode_length=12", "success_fraction=0.5"] and resumed.env.max_episode_length == 12
+    with pytest.raises(SystemExit, match=r"--set \['episode_length=20'\] \(the run: \['episode_length=12', "):
+        run.main(["--resume", ck, "--device", "cpu", "--set", "episode_length=20"])
+    import eval as eval_cmd  # evaluation keeps the run's --set (some change what the policy sees); its own on top
+
+    one = ["--checkpoint", ck, "--device", "cpu", "--num-objects", "1", "--episodes", "1", "--splits", "train",
+           "--cloud-mode", "train"]
+    rows = eval_cmd.main(one + ["--out", str(tmp_path / "ev")])
+    assert rows[0]["set"] == "episode_length=12;success_fraction=0.5"
+    rows = eval_cmd.main(one + ["--set", "success_fraction=0.75", "--out", str(tmp_path / "ev2")])
+    assert rows[0]["set"] == "episode_length=12;success_fraction=0.75"
+    with pytest.raises(SystemExit, match="--set cloud__mode: use --cloud-mode"):
+        run.main(["--device", "cpu", "--set", "cloud__mode=raycast", "--log-dir", str(tmp_path / "x")])
     with pytest.raises(SystemExit, match=r"--task pull_drawer \(the run: open_door\); --num-points 256 \(the run: 128\)"):
         run.main(["--resume", ck, "--device", "cpu", "--task", "pull_drawer", "--num-points", "256"])
     with pytest.raises(SystemExit, match="no such checkpoint file"):

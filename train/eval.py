@@ -27,8 +27,9 @@ on each env's partial cloud every step (``per_step``); the default ``train`` tak
 policy trained with (``canonical`` for a pre-sampled run, whose maps are the canonical ones).
 
 ``--set KEY=VALUE`` (repeatable) changes a task field or env option for the evaluation, e.g.
-``--set success_fraction=0.75`` (an open task then needs 75 % of the joint range). The overrides
-are the ``set`` column of every table; checkpoints evaluated with different ones are neither pooled
+``--set success_fraction=0.75`` (an open task then needs 75 % of the joint range), on top of the
+``--set`` the run trained with (``run.py --set``, kept in its run_info). The overrides in use are
+the ``set`` column of every table; checkpoints evaluated with different ones are neither pooled
 nor compared.
 """
 
@@ -72,13 +73,22 @@ def check_eval_set(overrides: dict) -> None:
             raise ValueError(f"--set {key}: not an evaluation override (set by {EVAL_OWNED[key]})")
 
 
+def run_overrides(info: dict, overrides: dict | None = None) -> dict:
+    """The env of an evaluation: the run's own ``--set`` (``run_info["set"]``: it trained with them, and
+    some change what the policy observes), then ``overrides`` (the evaluation's ``--set``) on top."""
+    from warp_afford.cli import parse_set
+
+    return {**parse_set(info.get("set") or []), **(overrides or {})}
+
+
 def build_policy_env(ck: dict, info: dict, objs: list, replicas: int, device: str, cloud_mode: str,
                      raycast_scores: str = "train", overrides: dict | None = None):
     """(env, runner with the checkpoint's policy, maps) for ``objs`` x ``replicas`` envs: the env as the
     run observed it (points, extra observations such as the multitask one-hot over the run's object
     vocabulary), the checkpoint's Contact Predictor scoring these objects, frozen. ``maps``: the
     affordance maps the policy is shown (none, canonical, per_step). ``overrides``: task fields and env
-    options of ``--set`` (e.g. ``success_fraction=0.75``; unknown ones are an error naming them)."""
+    options of ``--set`` (e.g. ``success_fraction=0.75``; unknown ones are an error naming them), over
+    the run's own (:func:`run_overrides`)."""
     from warp_afford import make_env
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop, trained_raycast_scores
     from warp_afford.models import default_train_cfg
@@ -86,7 +96,7 @@ def build_policy_env(ck: dict, info: dict, objs: list, replicas: int, device: st
 
     env = make_env(info["task"], len(objs) * replicas, device=device, seed=int(info.get("seed", 0)) + 1000,
                    objects=objs, cloud__num_points=int(info.get("num_points", 2048)), cloud__mode=cloud_mode,
-                   contact_source="none", **(overrides or {}))
+                   contact_source="none", **run_overrides(info, overrides))
     if raycast_scores == "train":
         raycast_scores = trained_raycast_scores(info)
     acfg = AffordanceCfg(variant=info.get("variant", "ours"), cp_small=bool(info.get("cp_small", False)),
@@ -125,6 +135,7 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     check_eval_set(overrides)
     device = resolve_device(device)
     ck, info = load_checkpoint(path, device)
+    used = run_overrides(info, overrides)  # the run's --set and this evaluation's: the 'set' column
     task = get_task(info["task"])
     objs = split_objects(info, task.category, split, path)
     if num_objects:
@@ -133,10 +144,10 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
         cloud_mode = info.get("cloud_mode", "presampled")
     if not objs:
         print(f"[eval] {path}: no {split} objects to evaluate: split skipped", flush=True)
-        return [], dict(info, eval_cloud_mode=cloud_mode, eval_maps="", eval_set=format_set(overrides),
+        return [], dict(info, eval_cloud_mode=cloud_mode, eval_maps="", eval_set=format_set(used),
                         iteration=int(ck.get("iter", -1)))
     env, runner, maps = build_policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides)
-    info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, eval_set=format_set(overrides),
+    info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, eval_set=format_set(used),
                 iteration=int(ck.get("iter", -1)))
     policy = runner.get_inference_policy(device)
     env.reset()

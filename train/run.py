@@ -103,6 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="samples per PPO minibatch at most: raises num_mini_batches above the reference's 8 when "
                         "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
                         "per 1000 samples of 2112 points in bf16); two runs sharing an 80 GB card: 4096")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="task field or env option, repeatable (e.g. success_fraction=0.75, episode_length=96, "
+                        "robot__finger_effort=10); recorded in run_info: a resumed run keeps them and train/eval.py "
+                        "evaluates with them")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--verbose", action="store_true", help="keep Warp's module-load messages")
     p.add_argument("--sync-episodes", action="store_true",
@@ -184,12 +188,30 @@ def runner_cfg(args, num_envs: int, cpu: bool):
 
 # run_info key -> argparse dest: the settings a resumed run takes from its checkpoint
 RESUMED = {"task": "task", "variant": "variant", "seed": "seed", "num_points": "num_points", "cloud_mode": "cloud_mode",
-           "contact_source": "contact_source", "buffer_capacity": "buffer_capacity", "cp_precision": "cp_precision"}
+           "contact_source": "contact_source", "buffer_capacity": "buffer_capacity", "cp_precision": "cp_precision",
+           "set": "overrides"}
+
+RUN_OWNED = {"cloud__num_points": "--num-points", "cloud__mode": "--cloud-mode", "contact_source": "--contact-source",
+             "step_graph": "--step-graph", "objects": "--objects / --num-objects", "seed": "--seed",
+             "num_envs": "--num-envs / --replicas", "device": "--device", "task": "--task"}
+"""``--set`` keys that have their own flag (or are the run's identity), and that flag."""
+
+
+def normalize_set(items) -> list[str]:
+    """``--set`` items parsed, checked against :data:`RUN_OWNED` and written canonically (sorted)."""
+    from warp_afford.cli import parse_set, set_items
+
+    overrides = parse_set(items)
+    for key in overrides:
+        if key in RUN_OWNED:
+            raise SystemExit(f"--set {key}: use {RUN_OWNED[key]}")
+    return set_items(overrides)
 
 
 def check_args(args) -> None:
     """Checks that need no env (before a build of many seconds): conflicting or missing inputs, and
     ``--resume``'s settings taken from its checkpoint (:func:`apply_resume`)."""
+    args.overrides = normalize_set(getattr(args, "overrides", None) or [])
     if args.num_envs is not None and args.replicas is not None:
         raise SystemExit(f"--num-envs {args.num_envs} and --replicas {args.replicas}: give one of them "
                          "(num_envs = objects x replicas)")
@@ -216,6 +238,7 @@ def apply_resume(args) -> None:
         raise SystemExit(f"--resume {args.resume}: not a checkpoint of train/run.py (no run_info)")
     defaults = build_parser().parse_args([])
     wanted = {dest: info[key] for key, dest in RESUMED.items() if key in info}
+    wanted["overrides"] = list(info.get("set") or [])  # runs from before --set had none
     train_cfg = ck.get("train_cfg") or {}
     if train_cfg.get("num_steps_per_env") is not None:
         wanted["steps_per_env"] = int(train_cfg["num_steps_per_env"])
@@ -231,7 +254,8 @@ def apply_resume(args) -> None:
         wanted["num_envs"] = int(info["num_envs"])  # per process
     explicit = getattr(args, "explicit", None)  # None: args not from parse_args; a non-default value counts as given
     given = (lambda d: d in explicit) if explicit is not None else (lambda d: getattr(args, d) != getattr(defaults, d))
-    conflicts = [f"--{d.replace('_', '-')} {getattr(args, d)} (the run: {v})" for d, v in wanted.items()
+    flag = lambda d: "--set" if d == "overrides" else f"--{d.replace('_', '-')}"  # noqa: E731
+    conflicts = [f"{flag(d)} {getattr(args, d)} (the run: {v})" for d, v in wanted.items()
                  if given(d) and getattr(args, d) != v]
     # the objects it trained on: recorded since session 14; older checkpoints: the multitask vocabulary,
     # or the single process's objects
@@ -335,6 +359,9 @@ def build(args):
     overrides["step_graph"] = {"whole": True, "split": "split", "off": False}[step_graph]
     if cpu:
         overrides["cloud__num_surface"] = 4 * num_points
+    from warp_afford.cli import parse_set
+
+    overrides.update(parse_set(args.overrides))  # --set: task fields and env options (recorded in run_info)
     env = make_env(args.task, num_envs, device=device, seed=args.seed + 7919 * rank, objects=objs, **overrides)
     raycast_scores = args.raycast_scores or "canonical"  # a resumed run's own: apply_resume
     acfg = AffordanceCfg(variant=args.variant, cp_small=args.small_cp or cpu, cp_precision=args.cp_precision,
@@ -354,7 +381,7 @@ def build(args):
                 cp_precision=acfg.cp_precision, buffer_capacity=acfg.buffer_capacity, success_gate=acfg.success_gate,
                 raycast_scores=acfg.raycast_scores,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
-                num_mini_batches=train_cfg["algorithm"]["num_mini_batches"])
+                num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides))
     info["run_objects"] = list(vocab)  # every process's objects: eval.py's train split
     info["objects_source"] = [os.path.abspath(x) for x in args.objects] if args.objects else None
     if args.variant == "multitask":

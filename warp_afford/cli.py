@@ -38,10 +38,15 @@ def parse_set(items) -> dict:
     return out
 
 
+def set_items(overrides: dict) -> list[str]:
+    """``--set`` overrides as sorted canonical ``KEY=VALUE`` items (strings quoted), which
+    :func:`parse_set` reads back to the same dict (how a run records them in its run_info)."""
+    return [f"{k}={overrides[k]!r}" if isinstance(overrides[k], str) else f"{k}={overrides[k]}" for k in sorted(overrides)]
+
+
 def format_set(overrides: dict) -> str:
     """The canonical one-cell form of ``--set`` overrides (sorted ``key=value`` joined by ``;``; '' for none)."""
-    return ";".join(f"{k}={overrides[k]!r}" if isinstance(overrides[k], str) else f"{k}={overrides[k]}"
-                    for k in sorted(overrides))
+    return ";".join(set_items(overrides))
 
 
 class NoGPUError(RuntimeError):
