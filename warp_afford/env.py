@@ -49,8 +49,8 @@ class EnvCfg:
     use_cuda_graph: bool = True
     """Capture the physics substeps in a CUDA graph (CUDA devices only)."""
     step_graph: bool | str = "split"
-    """CUDA only. ``"split"`` (the default) and ``True`` capture the step in CUDA graphs. ``True``: the WHOLE step (actions, physics, checks, contacts, hooks, reward, resets,
-    observations) in one CUDA graph, replayed every step; the capture is verified against an eager
+    """CUDA only. ``"split"`` (the default) and ``True`` capture the step in CUDA graphs. ``True``:
+    the WHOLE step (actions, physics, checks, contacts, hooks, reward, resets, observations) in one CUDA graph, replayed every step; the capture is verified against an eager
     step from the same state (see ``_capture_step``) and falls back to eager steps, with a warning,
     if it fails or differs. Removes the per-step host launch overhead (hundreds of small launches).
     ``"split"``: the actions stage and the physics (its own Warp graph, as in eager steps) are
@@ -59,8 +59,8 @@ class EnvCfg:
     step (False), it orders Newton's launches (Warp's blocking stream) and torch's through the
     legacy default stream's implicit synchronization: step it on torch's default stream.
     Measured with the training's affordance loop at 4092 envs (H100, session 17): split 1.14x the
-    bare physics step, whole 1.17x, eager 1.32x; without the loop eager is fastest (1.07x) and split
-    is within 1-3 % of whole at 1012 / 4092 / 16368 envs (``train/bench_env.py``)."""
+    bare physics step, whole 1.17x, eager 1.32x; without the loop eager is fastest (1.07x at 4092) and
+    split is at or below whole (by 0.1-2.5 %) at 1012 / 4092 / 16368 envs (``train/bench_env.py``)."""
     step_graph_atol: float = 1.0e-3
     """Largest |graph - eager| difference of the verification step's outputs that is accepted."""
     step_graph_buffers: int = 2
