@@ -52,7 +52,8 @@ class EnvCfg:
     """CUDA only. ``"split"`` (the default) and ``True`` capture the step in CUDA graphs. ``True``:
     the WHOLE step (actions, physics, checks, contacts, hooks, reward, resets, observations) in one
     CUDA graph, replayed every step; the capture is verified against an eager step from the same
-    state (see ``_capture_step``) and falls back to eager steps, with a warning, if it fails or differs. Removes the per-step host launch overhead (hundreds of small launches).
+    state (see ``_capture_step``) and falls back to eager steps, with a warning, if it fails or differs.
+    Removes the per-step host launch overhead (hundreds of small launches).
     ``"split"``: the actions stage and the physics (its own Warp graph, as in eager steps) are
     launched as they are, and everything after the physics is one verified CUDA graph (three
     launches per step; the physics graph is never nested in a torch-driven capture). Like an eager
