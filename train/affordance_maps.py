@@ -33,7 +33,7 @@ def main(argv=None):
     from warp_afford.usd_export import add_points, affordance_colors
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from eval import load_checkpoint, split_objects
+    from eval import load_checkpoint, run_overrides, split_objects
 
     device = resolve_device(args.device)
     ck, info = load_checkpoint(args.checkpoint, device)
@@ -46,7 +46,7 @@ def main(argv=None):
     if not objs:
         raise SystemExit(f"{args.checkpoint}: no {args.split} objects to map")
     env = make_env(info["task"], len(objs), device=device, objects=objs, contact_source="none",
-                   cloud__num_points=int(info.get("num_points", 2048)))
+                   cloud__num_points=int(info.get("num_points", 2048)), **run_overrides(info))  # the run's --set
     loop = AffordanceLoop(env, AffordanceCfg(variant=info["variant"], cp_small=bool(info.get("cp_small", False))))
     loop.predictor.load_state_dict(aff["predictor"])
     loop._refresh_scores()
