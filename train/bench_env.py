@@ -48,12 +48,9 @@ def parse_overrides(items: list[str], parser: argparse.ArgumentParser) -> dict:
     from warp_afford.cli import parse_set
 
     try:
-        out = parse_set(items)
+        return parse_set(items, owned={"cloud__mode": "use --cloud-mode"})
     except ValueError as exc:
         parser.error(str(exc))
-    if "cloud__mode" in out:
-        parser.error("--set cloud__mode: use --cloud-mode")
-    return out
 
 
 def kernel_table(fn, steps: int, cuda: bool, rows: int = 25) -> tuple[str, float | None]:

@@ -59,18 +59,12 @@ def load_checkpoint(path: str, device: str = "cpu") -> tuple[dict, dict]:
     return ck, info
 
 
-EVAL_OWNED = {"cloud__mode": "--cloud-mode", "cloud__num_points": "the checkpoint (the policy's input size)",
-              "contact_source": "the evaluation (no contacts are collected)", "objects": "--splits / --num-objects",
-              "seed": "the checkpoint's seed", "num_envs": "--replicas x the objects", "device": "--device",
-              "task": "the checkpoint"}
-"""``--set`` keys the evaluation sets itself, and what sets them."""
-
-
-def check_eval_set(overrides: dict) -> None:
-    """Refuse ``--set`` keys the evaluation owns (:data:`EVAL_OWNED`), naming what sets them."""
-    for key in overrides:
-        if key in EVAL_OWNED:
-            raise ValueError(f"--set {key}: not an evaluation override (set by {EVAL_OWNED[key]})")
+EVAL_OWNED = {key: f"not an evaluation override (set by {by})" for key, by in {
+    "cloud__mode": "--cloud-mode", "cloud__num_points": "the checkpoint (the policy's input size)",
+    "contact_source": "the evaluation (no contacts are collected)", "objects": "--splits / --num-objects",
+    "seed": "the checkpoint's seed", "num_envs": "--replicas x the objects", "device": "--device",
+    "task": "the checkpoint"}.items()}
+"""``--set`` keys the evaluation sets itself, and what sets them (:func:`warp_afford.cli.refuse_owned`)."""
 
 
 def run_overrides(info: dict, overrides: dict | None = None) -> dict:
@@ -127,12 +121,12 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     import torch
 
     from warp_afford import resolve_device
-    from warp_afford.cli import format_set
+    from warp_afford.cli import format_set, refuse_owned
     from warp_afford.metrics import episode_success_table
     from warp_afford.tasks import get_task
 
     overrides = dict(overrides or {})
-    check_eval_set(overrides)
+    refuse_owned(overrides, EVAL_OWNED)
     device = resolve_device(device)
     ck, info = load_checkpoint(path, device)
     used = run_overrides(info, overrides)  # the run's --set and this evaluation's: the 'set' column
@@ -328,8 +322,7 @@ def main(argv=None):
         raise SystemExit("--select-best chooses on the train ASR: keep 'train' in --splits")
     from warp_afford.cli import parse_set
 
-    overrides = parse_set(args.overrides)
-    check_eval_set(overrides)
+    overrides = parse_set(args.overrides, EVAL_OWNED)
     if overrides and args.from_tables:
         parser.error("--set applies to evaluations; --from-tables reads tables whose 'set' column says how they were run")
 

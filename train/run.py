@@ -191,9 +191,10 @@ RESUMED = {"task": "task", "variant": "variant", "seed": "seed", "num_points": "
            "contact_source": "contact_source", "buffer_capacity": "buffer_capacity", "cp_precision": "cp_precision",
            "set": "overrides"}
 
-RUN_OWNED = {"cloud__num_points": "--num-points", "cloud__mode": "--cloud-mode", "contact_source": "--contact-source",
-             "step_graph": "--step-graph", "objects": "--objects / --num-objects", "seed": "--seed",
-             "num_envs": "--num-envs / --replicas", "device": "--device", "task": "--task"}
+RUN_OWNED = {key: f"use {flag}" for key, flag in {
+    "cloud__num_points": "--num-points", "cloud__mode": "--cloud-mode", "contact_source": "--contact-source",
+    "step_graph": "--step-graph", "objects": "--objects / --num-objects", "seed": "--seed",
+    "num_envs": "--num-envs / --replicas", "device": "--device", "task": "--task"}.items()}
 """``--set`` keys that have their own flag (or are the run's identity), and that flag."""
 
 
@@ -201,11 +202,10 @@ def normalize_set(items) -> list[str]:
     """``--set`` items parsed, checked against :data:`RUN_OWNED` and written canonically (sorted)."""
     from warp_afford.cli import parse_set, set_items
 
-    overrides = parse_set(items)
-    for key in overrides:
-        if key in RUN_OWNED:
-            raise SystemExit(f"--set {key}: use {RUN_OWNED[key]}")
-    return set_items(overrides)
+    try:
+        return set_items(parse_set(items, RUN_OWNED))
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def check_args(args) -> None:

@@ -20,10 +20,18 @@ _PROJECT_DIRS = tuple(os.path.join(_ROOT, d) for d in ("warp_afford", "kernels",
 """Where the project's own code lies (``kernels/`` is mapped into the package as ``warp_afford.kernels``)."""
 
 
-def parse_set(items) -> dict:
+def refuse_owned(overrides, owned: dict | None) -> None:
+    """A ``ValueError`` ``"--set KEY: <owned[KEY]>"`` for the first key of ``overrides`` that a
+    command sets by other means (``owned``: key -> what to do instead, e.g. ``"use --cloud-mode"``)."""
+    for key in overrides:
+        if owned and key in owned:
+            raise ValueError(f"--set {key}: {owned[key]}")
+
+
+def parse_set(items, owned: dict | None = None) -> dict:
     """``--set`` items ``["a__b=1", "c=fixed"]`` -> ``{"a__b": 1, "c": "fixed"}``: values as Python
-    literals where they parse as one, else strings. A malformed item is a ``ValueError`` naming it;
-    a key given twice keeps its last value."""
+    literals where they parse as one, else strings. A malformed item, or a key of ``owned``
+    (:func:`refuse_owned`), is a ``ValueError`` naming it; a key given twice keeps its last value."""
     import ast
 
     out = {}
@@ -35,6 +43,7 @@ def parse_set(items) -> dict:
             out[key.strip()] = ast.literal_eval(value.strip())
         except (ValueError, SyntaxError):
             out[key.strip()] = value.strip()
+    refuse_owned(out, owned)
     return out
 
 

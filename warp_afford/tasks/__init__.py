@@ -22,13 +22,7 @@ def get_task(name: str, **overrides) -> Task:
     bad = set(overrides) - fields
     if bad:
         raise ValueError(f"Unknown option(s) {sorted(bad)} for task {name!r}; task options: {sorted(fields)}")
-    task = dataclasses.replace(task, **overrides)
-    if task.success_fraction is not None and task.mode != "open":
-        raise ValueError(f"success_fraction={task.success_fraction!r} applies to open tasks only; {name!r} closes "
-                         f"(its success test is q - lower <= success_threshold: set success_threshold instead)")
-    if task.success_fraction is not None and not 0.0 < float(task.success_fraction) <= 1.0:
-        raise ValueError(f"success_fraction must be in (0, 1] (a share of the joint range), got {task.success_fraction!r}")
-    return task
+    return dataclasses.replace(task, **overrides)  # Task.__post_init__ checks the values
 
 
 __all__ = ["TASKS", "Task", "TaskView", "distance_reward", "get_task"]

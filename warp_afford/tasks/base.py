@@ -67,6 +67,13 @@ class Task:
     mpr_weight: float = 0.01
     """Weight of the max-affordance point reward (used by the learning code)."""
 
+    def __post_init__(self) -> None:
+        if self.success_fraction is not None and self.mode != "open":
+            raise ValueError(f"success_fraction={self.success_fraction!r} applies to open tasks only; {self.name!r} "
+                             "closes (its success test is q - lower <= success_threshold: set success_threshold instead)")
+        if self.success_fraction is not None and not 0.0 < float(self.success_fraction) <= 1.0:
+            raise ValueError(f"success_fraction must be in (0, 1] (a share of the joint range), got {self.success_fraction!r}")
+
     def start_q(self, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
         return torch.clamp(lower + self.start_open, lower, upper)
 
