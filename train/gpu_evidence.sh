@@ -11,7 +11,7 @@
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
 #        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
 #         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call
-#         (the eval-runs stage: one process per checkpoint, EVAL_TIMEOUT each, default 300 s);
+#         (the eval-runs stage: one process per checkpoint, EVAL_TIMEOUT each, default 300 s; TRAIN_TIMEOUT bounds each run);
 #         MPS=1 shares the card through an MPS daemon instead of time slices)
 #   bash train/gpu_evidence.sh share   OUT_DIR [MINUTES]  # RUNS=6 runs at 352 envs sharing the card: time-sliced vs MPS (share.json)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
@@ -32,6 +32,10 @@ mps_start() {
   export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
   mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
   nvidia-cuda-mps-control -d || { echo "mps daemon failed" >> "$out/failures.txt"; return 1; }
+  # a client must get through the daemon, or the runs would fail or hang: else quit it (time slices)
+  timeout 90 python -c "import torch; assert torch.ones(8, device='cuda').sum().item() == 8" > "$out/mps_probe.txt" 2>&1 \
+    || { echo "mps client probe failed: time slices instead" >> "$out/failures.txt"; mps_stop
+         unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY; return 1; }
 }
 mps_stop() { echo quit | nvidia-cuda-mps-control; cat "$CUDA_MPS_LOG_DIRECTORY"/control.log >> "$out/mps.txt" 2>/dev/null; }
 case "$stage" in
@@ -142,7 +146,9 @@ case "$stage" in
   train)
     minutes=$1; task=${2:-pull_drawer}; seed=${3:-0}; runs=${4:-/tmp/runs}
     seeds=${SEEDS:-$seed}  # SEEDS="0 1 2": every variant x seed side by side on the one card
-    nenv=${NUM_ENVS:-4092}; ckpt=$([ "$nenv" -lt 1000 ] && echo 500 || echo 25)  # about one checkpoint a minute
+    # about one checkpoint a minute of a run sharing the card (session 7: ~48 iterations a minute at 352
+    # envs, 6 runs): a run cut off by its timeout loses at most that
+    nenv=${NUM_ENVS:-4092}; ckpt=$([ "$nenv" -lt 1000 ] && echo 50 || echo 25)
     # A run whose checkpoint is already in RUNS_DIR (carried over from an earlier device call or
     # session) continues from it: long budgets accumulate over several calls. At 352 envs one run
     # leaves most of the card idle (small kernels), so several seeds cost little more than one.
@@ -155,7 +161,8 @@ case "$stage" in
     for s in $seeds; do for v in ours rl; do
       dir="$runs/${task}_${v}_s${s}"
       resume=(); [ -f "$dir/latest.pt" ] && resume=(--resume "$dir/latest.pt")
-      timeout $(( ${minutes%.*} * 60 + 150 )) python train/run.py --task "$task" --variant "$v" --seed "$s" \
+      # TRAIN_TIMEOUT (s): a bound on each run's process, its env build and first compile included
+      timeout ${TRAIN_TIMEOUT:-$(( ${minutes%.*} * 60 + 150 ))} python train/run.py --task "$task" --variant "$v" --seed "$s" \
         --num-envs "$nenv" --max-minutes "$minutes" --max-iterations 1000000 --no-progress --profile \
         --checkpoint-every "$ckpt" --log-dir "$dir" "${resume[@]}" >> "$out/train_${task}_${v}_s${s}.log" 2>&1 &
     done; done
