@@ -65,6 +65,25 @@ def test_bench_compile_sizes_reuses_a_compiled_size(tmp_path):
     assert all(r["rel_err_vs_eager"] < 1e-5 and r["gemm_bound_ms"] > 0 and r["card"] == "cpu" for r in rows)
 
 
+def test_bench_share_torch_counts_every_worker(tmp_path):
+    """Two workers meet at the start line and both report; the card's total is their sum; MPS and
+    unknown modes are refused by name on the CPU."""
+    out = tmp_path / "share.json"
+    _run("bench_share_torch.py", "--device", "cpu", "--modes", "time_sliced", "--procs", "1,2", "--batch", "3",
+         "--points", "32", "--seconds", "0.5", "--out", str(out))
+    rows = json.loads(out.read_text())
+    assert [(r["mode"], r["procs"], r["ran"]) for r in rows] == [("time_sliced", 1, 1), ("time_sliced", 2, 2)]
+    for r in rows:
+        assert r["errors"] == [] and all(v > 0 for v in r["steps_per_s"]) and r["card"] == "cpu"
+        assert math.isclose(r["total_samples_per_s"], 3 * sum(r["steps_per_s"]), rel_tol=1e-3)
+    for args, want in ((["--modes", "mps"], "--modes mps needs --device cuda (got --device cpu)"),
+                       (["--modes", "slices"], "--modes: unknown mode 'slices'"),
+                       (["--modes", "time_sliced", "--procs", "0"], "--procs: every count must be >= 1")):
+        proc = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_share_torch.py"), "--device", "cpu",
+                               *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert proc.returncode != 0 and want in proc.stderr
+
+
 def test_bench_kernels_cloud_layouts_agree(tmp_path):
     out = tmp_path / "kernels.json"
     _run("bench_kernels.py", "--small", "--only", "cloud,three_nn", "--out", str(out))
