@@ -74,7 +74,8 @@ def test_bench_share_torch_counts_every_worker(tmp_path):
     rows = json.loads(out.read_text())
     assert [(r["mode"], r["procs"], r["ran"]) for r in rows] == [("time_sliced", 1, 1), ("time_sliced", 2, 2)]
     for r in rows:
-        assert r["errors"] == [] and all(v > 0 for v in r["steps_per_s"]) and r["card"] == "cpu"
+        assert r["errors"] == [] and r["started_together"] and r["card"] == "cpu"
+        assert all(v > 0 for v in r["steps_per_s"])
         assert math.isclose(r["total_samples_per_s"], 3 * sum(r["steps_per_s"]), rel_tol=1e-3)
     for args, want in ((["--modes", "mps"], "--modes mps needs --device cuda (got --device cpu)"),
                        (["--modes", "slices"], "--modes: unknown mode 'slices'"),

@@ -117,10 +117,15 @@ def _run(args, mode: str, procs: int) -> dict:
         workers = [subprocess.Popen([*cmd, "--rank", str(r)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                     text=True) for r in range(procs)]
         deadline = time.time() + args.wait
-        while sum(os.path.exists(os.path.join(sync_dir, f"ready_{r}")) for r in range(procs)) < procs:
+
+        def ready() -> int:
+            return sum(os.path.exists(os.path.join(sync_dir, f"ready_{r}")) for r in range(procs))
+
+        while ready() < procs:
             if any(w.poll() not in (None, 0) for w in workers) or time.time() > deadline:
                 break
             time.sleep(0.05)
+        all_ready = ready() == procs  # False: some timed windows did not overlap (the total is not the card's)
         open(os.path.join(sync_dir, "go"), "w").close()
         rows, errors = [], []
         for w in workers:
@@ -134,7 +139,7 @@ def _run(args, mode: str, procs: int) -> dict:
         if mode == "mps":
             _mps_stop(env)
         shutil.rmtree(sync_dir, ignore_errors=True)
-    return dict(mode=mode, procs=procs, ran=len(rows), batch=args.batch, points=args.points,
+    return dict(mode=mode, procs=procs, ran=len(rows), started_together=all_ready, batch=args.batch, points=args.points,
                 steps_per_s=[r["steps_per_s"] for r in rows],
                 total_samples_per_s=round(sum(r["steps_per_s"] for r in rows) * args.batch, 1),
                 errors=errors, card=rows[0]["card"] if rows else None)
