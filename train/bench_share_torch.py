@@ -129,7 +129,12 @@ def _run(args, mode: str, procs: int) -> dict:
         open(os.path.join(sync_dir, "go"), "w").close()
         rows, errors = [], []
         for w in workers:
-            out, err = w.communicate()
+            try:  # a worker hung in a CUDA call (a broken MPS daemon, say) must not hang the benchmark
+                out, err = w.communicate(timeout=args.seconds + args.wait)
+            except subprocess.TimeoutExpired:
+                w.kill()
+                out, err = w.communicate()
+                err += f"\nkilled: no result {args.seconds + args.wait:.0f} s after the start line"
             lines = [ln for ln in out.splitlines() if ln.startswith("{")]
             if w.returncode != 0 or not lines:
                 errors.append(f"rc={w.returncode}: {err.strip().splitlines()[-1] if err.strip() else 'no output'}")
