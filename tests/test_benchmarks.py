@@ -76,7 +76,7 @@ def test_bench_share_torch_counts_every_worker(tmp_path):
     for r in rows:
         assert r["errors"] == [] and r["started_together"] and r["card"] == "cpu"
         assert all(v > 0 for v in r["steps_per_s"])
-        assert math.isclose(r["total_samples_per_s"], 3 * sum(r["steps_per_s"]), rel_tol=1e-3)
+        assert math.isclose(r["total_samples_per_s"], 3 * sum(r["steps_per_s"]), rel_tol=1e-6, abs_tol=1e-3)
     for args, want in ((["--modes", "mps"], "--modes mps needs --device cuda (got --device cpu)"),
                        (["--modes", "slices"], "--modes: unknown mode 'slices'"),
                        (["--modes", "time_sliced", "--procs", "0"], "--procs: every count must be >= 1")):

@@ -146,7 +146,7 @@ def _run(args, mode: str, procs: int) -> dict:
         shutil.rmtree(sync_dir, ignore_errors=True)
     return dict(mode=mode, procs=procs, ran=len(rows), started_together=all_ready, batch=args.batch, points=args.points,
                 steps_per_s=[r["steps_per_s"] for r in rows],
-                total_samples_per_s=round(sum(r["steps_per_s"] for r in rows) * args.batch, 1),
+                total_samples_per_s=round(sum(r["steps_per_s"] for r in rows) * args.batch, 3),
                 errors=errors, card=rows[0]["card"] if rows else None)
 
 
