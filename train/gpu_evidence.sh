@@ -37,7 +37,7 @@ mps_start() {
     || { echo "mps client probe failed: time slices instead" >> "$out/failures.txt"; mps_stop
          unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY; return 1; }
 }
-mps_stop() { echo quit | nvidia-cuda-mps-control; cat "$CUDA_MPS_LOG_DIRECTORY"/control.log >> "$out/mps.txt" 2>/dev/null; }
+mps_stop() { echo quit | nvidia-cuda-mps-control; cat "$CUDA_MPS_LOG_DIRECTORY"/control.log >> "$out/mps_control.log" 2>/dev/null; }
 case "$stage" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
@@ -154,7 +154,7 @@ case "$stage" in
     # leaves most of the card idle (small kernels), so several seeds cost little more than one.
     # MPS=1: the runs share the SMs through an MPS control daemon (started here as a user process,
     # quit after the runs) instead of time-slicing one context after another; small 352-env kernels
-    # of several processes then run side by side. mps.txt records whether it was on.
+    # of several processes then run side by side. mps.txt records whether it was on, mps_control.log the daemon's log.
     mps_on=0
     [ "${MPS:-0}" = 1 ] && mps_start && mps_on=1
     echo "mps=$mps_on (asked: ${MPS:-0})" > "$out/mps.txt"
