@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 import os
 import sys
 
@@ -919,3 +920,40 @@ def test_commands_print_input_errors_as_one_line(tmp_path):
         assert proc.returncode == 2, proc.stderr[-2000:]
         lines = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("Warp ")]
         assert lines[-1].startswith(want) and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+
+
+def test_pack_runs_carries_a_run_that_resumes_exactly(tmp_path):
+    """train/pack_runs.py: a run packed into small parts and unpacked elsewhere resumes exactly as
+    from its own checkpoint; missing parts and empty dirs are refused by name."""
+    import pack_runs
+
+    a = make_runner(tmp_path / "runs" / "pd_ours_s0", "--task", "pull_drawer")
+    a.learn(1)
+    (tmp_path / "runs" / "pd_ours_s0" / "run_info.json").write_text('{"task": "pull_drawer"}')  # run.py writes it
+    parts = pack_runs.save(str(tmp_path / "runs"), str(tmp_path / "parts"), part_mib=0.5)
+    assert len(parts) > 2 and all(os.path.getsize(p) <= 0.5 * 2**20 for p in parts)
+    assert pack_runs.load(str(tmp_path / "parts"), str(tmp_path / "back")) == ["pd_ours_s0"]
+    orig = torch.load(tmp_path / "runs" / "pd_ours_s0" / "latest.pt", weights_only=False)
+    back = torch.load(tmp_path / "back" / "pd_ours_s0" / "latest.pt", weights_only=False)
+    assert back["ranks"] is None and orig["ranks"] is not None and back["iter"] == orig["iter"] == 1
+    assert (tmp_path / "back" / "pd_ours_s0" / "run_info.json").read_text() == '{"task": "pull_drawer"}'
+    assert glob.glob(str(tmp_path / "back" / "pd_ours_s0" / "events.out.tfevents.*"))
+
+    a.learn(1)  # the uninterrupted run
+    b = make_runner(tmp_path / "b", "--task", "pull_drawer")
+    b.load(str(tmp_path / "back" / "pd_ours_s0" / "latest.pt"))
+    b.learn(1)
+    full, resumed = params(a), params(b)
+    for k in full:
+        torch.testing.assert_close(resumed[k], full[k], rtol=0, atol=0, msg=k)
+    torch.testing.assert_close(b.loop.buffer.state_dict()["positions"], a.loop.buffer.state_dict()["positions"],
+                               rtol=0, atol=0)
+
+    os.remove(parts[-1])  # the last part lost: the archive is cut short
+    with pytest.raises(SystemExit, match="do not form a whole archive"):
+        pack_runs.load(str(tmp_path / "parts"), str(tmp_path / "back2"))
+    os.remove(parts[1])
+    with pytest.raises(SystemExit, match="parts missing .*runs.part01"):
+        pack_runs.load(str(tmp_path / "parts"), str(tmp_path / "back2"))
+    with pytest.raises(SystemExit, match="no run with a latest.pt under"):
+        pack_runs.save(str(tmp_path / "parts"), str(tmp_path / "p2"))
