@@ -125,21 +125,41 @@ def wp_stream(device: torch.device):
     return s
 
 
-def launch_tiled(kernel, dim, inputs, device: torch.device, block_dim: int) -> None:
+# While a CPU launch runs, the block size the same launch has on a CUDA device (top of this stack;
+# launchers whose block size depends on the device say it with ``cuda_block_dim``).
+# train/prebuild_cuda_cache.py reads it to build, without a GPU, the CUDA module variant
+# (Warp hashes each module per block size) that a GPU machine will look up in its kernel cache.
+CPU_LAUNCH_CUDA_BLOCK: list[int] = []
+
+
+def launch_tiled(kernel, dim, inputs, device: torch.device, block_dim: int, cuda_block_dim: int | None = None) -> None:
     """``wp.launch_tiled`` on ``device`` (torch's current stream on CUDA). Warp runs tiles with one
     thread per block on the CPU (unless ``wp.config.enable_cpu_blocks``), so the kernel must size
-    its work by ``wp.block_dim()`` and the caller pass the block it sized the grid for."""
+    its work by ``wp.block_dim()`` and the caller pass the block it sized the grid for;
+    ``cuda_block_dim``: the block this launch has on a CUDA device, where it differs."""
     if device.type == "cuda":
         s = wp_stream(device)
         wp.launch_tiled(kernel, dim=dim, inputs=inputs, device=s.device, stream=s, block_dim=block_dim)
     else:
-        wp.launch_tiled(kernel, dim=dim, inputs=inputs, device="cpu", block_dim=block_dim)
+        CPU_LAUNCH_CUDA_BLOCK.append(int(cuda_block_dim or block_dim))
+        try:
+            wp.launch_tiled(kernel, dim=dim, inputs=inputs, device="cpu", block_dim=block_dim)
+        finally:
+            CPU_LAUNCH_CUDA_BLOCK.pop()
 
 
-def launch(kernel, dim, inputs, device: torch.device, block_dim: int | None = None) -> None:
-    """Launch ``kernel`` on ``device`` (on torch's current stream when it is a CUDA device)."""
+def launch(kernel, dim, inputs, device: torch.device, block_dim: int | None = None,
+           cuda_block_dim: int | None = None) -> None:
+    """Launch ``kernel`` on ``device`` (on torch's current stream when it is a CUDA device).
+    ``block_dim``: threads per block on this device (default 256 on CUDA, 1 on the CPU);
+    ``cuda_block_dim``: the block this launch has on a CUDA device, where the caller chose
+    ``block_dim`` by device."""
     if device.type == "cuda":
         s = wp_stream(device)
         wp.launch(kernel, dim=dim, inputs=inputs, device=s.device, stream=s, block_dim=block_dim or 256)
     else:
-        wp.launch(kernel, dim=dim, inputs=inputs, device="cpu", block_dim=block_dim or 1)
+        CPU_LAUNCH_CUDA_BLOCK.append(int(cuda_block_dim or block_dim or 256))
+        try:
+            wp.launch(kernel, dim=dim, inputs=inputs, device="cpu", block_dim=block_dim or 1)
+        finally:
+            CPU_LAUNCH_CUDA_BLOCK.pop()

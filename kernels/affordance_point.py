@@ -99,6 +99,7 @@ def max_affordance_point(points, scores, valid=None, delta: float = 0.1, return_
             ],
             dev,
             block_dim=bd,
+            cuda_block_dim=U.CUDA_BLOCK,
         )
     return (out, cnt) if return_count else out
 

@@ -159,6 +159,7 @@ def dynamic_ground_truth(points, buffer, counts, radius: float, eps: float = 1e-
         ],
         dev,
         block_dim=bd,
+        cuda_block_dim=U.CUDA_BLOCK,
     )
     U.launch(_dgt_normalise_kernel, (K, N), [U.to_wp(scores), U.to_wp(max_count), float(eps)], dev)
     return scores

@@ -117,12 +117,11 @@ def farthest_point_sample(points, num_samples: int, start: int = 0, valid_counts
         return (idx.zero_(), uniq.zero_()) if return_mask else idx.zero_()
     if B > 0:
         scratch = torch.empty((B, N), dtype=torch.float32, device=dev)
-        if dev.type == "cpu":
-            bd = 1
-        elif block_dim is None:
-            bd = 512 if N <= 8192 else 1024  # H100: fastest for 8192 / 16384 points (train/bench_kernels.py)
+        if block_dim is None:
+            cuda_bd = 512 if N <= 8192 else 1024  # H100: fastest for 8192 / 16384 points (train/bench_kernels.py)
         else:
-            bd = int(block_dim)
+            cuda_bd = int(block_dim)
+        bd = 1 if dev.type == "cpu" else cuda_bd
         U.launch(
             _fps_kernel,
             (B, bd),
@@ -137,6 +136,7 @@ def farthest_point_sample(points, num_samples: int, start: int = 0, valid_counts
             ],
             dev,
             block_dim=bd,
+            cuda_block_dim=cuda_bd,
         )
     return (idx, uniq) if return_mask else idx
 

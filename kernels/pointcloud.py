@@ -447,7 +447,8 @@ def policy_cloud(
         if tpp == "tile":
             # Warp's CPU tiles have one thread unless wp.config.enable_cpu_blocks (Warp >= 1.20) is on
             B = POLICY_CLOUD_TILE if dev.type == "cuda" or getattr(wp.config, "enable_cpu_blocks", False) else 1
-            U.launch_tiled(_policy_cloud_tiled_kernel, (E, -(-(N + 2 * F) // B)), [*obj, U.to_wp(out)], dev, B)
+            U.launch_tiled(_policy_cloud_tiled_kernel, (E, -(-(N + 2 * F) // B)), [*obj, U.to_wp(out)], dev, B,
+                           cuda_block_dim=POLICY_CLOUD_TILE)
         else:
             U.launch(_policy_cloud_kernel, (E, N + 2 * F, int(tpp)), [*obj, int(tpp), U.to_wp(out)], dev)
     return out
