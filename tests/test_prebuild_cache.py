@@ -59,9 +59,8 @@ def test_build_records_each_cuda_block_size_once_and_compiles_a_cubin(built):
     for r in rows:
         assert r["ident"] == mod.get_module_identifier(r["block_dim"])  # the name Warp looks up on a GPU
         assert r["file"] == f"{r['ident']}.sm90.cubin"
-        with open(out / "cubins" / r["ident"] / r["file"], "rb") as f:
-            assert f.read(4) == b"\x7fELF"  # a real device binary
     assert len({r["ident"] for r in rows}) == 3
+    assert sorted(os.listdir(out)) == [pb.MANIFEST] + m["parts"]  # only what travels
     on_disk = json.loads((out / pb.MANIFEST).read_text())
     assert on_disk["parts"] == m["parts"] and len(m["parts"]) > 1  # 10 KiB parts: several
 
@@ -71,6 +70,9 @@ def test_loaded_cache_is_a_hit_for_warps_own_compile(built, tmp_path):
     cache = tmp_path / "kernel_cache"
     names = pb.load(str(out), cache_dir=str(cache))
     assert len(names) == 2 * len(m["modules"])  # a cubin and a meta per variant, not the .cu source
+    for r in m["modules"]:
+        with open(cache / r["ident"] / r["file"], "rb") as f:
+            assert f.read(4) == b"\x7fELF"  # a real device binary
     mod = wp._src.context.get_module("__main__")
     for r in m["modules"]:
         bd = r["block_dim"]

@@ -47,6 +47,7 @@ import runpy
 import shutil
 import sys
 import tarfile
+import tempfile
 import time
 
 PART = "warpcache.part"
@@ -183,29 +184,32 @@ def build(out_dir: str, command: list[str], arch: int = 90, part_mib: float = 8.
 
     wp.init()
     os.makedirs(out_dir, exist_ok=True)
-    cubin_dir = os.path.join(out_dir, "cubins")
     earlier = _read_manifest(out_dir)
     if earlier and (earlier.get("warp_version"), earlier.get("arch")) != (wp.__version__, arch):
-        shutil.rmtree(cubin_dir, ignore_errors=True)  # another Warp or arch: start afresh
-        earlier = None
-    os.makedirs(cubin_dir, exist_ok=True)
-    rec = Recorder(cubin_dir, arch, known={r["ident"]: r for r in (earlier or {}).get("modules", [])})
-    rec.install()
-    argv, path0 = sys.argv, sys.path[0]
-    sys.argv = list(command)
-    sys.path[0] = os.path.dirname(os.path.abspath(script))
-    t0 = time.perf_counter()
-    status = 0
+        earlier = None  # another Warp or arch: start afresh
+    work = tempfile.mkdtemp(prefix="warpcache_")  # the cubins while they are built (OUT_DIR keeps only the parts)
     try:
-        runpy.run_path(script, run_name="__main__")
-    except SystemExit as e:
-        status = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if earlier:
+            load(out_dir, cache_dir=work)  # the earlier build's cubins, which this one adds to
+        rec = Recorder(work, arch, known={r["ident"]: r for r in (earlier or {}).get("modules", [])})
+        rec.install()
+        argv, path0 = sys.argv, sys.path[0]
+        sys.argv = list(command)
+        sys.path[0] = os.path.dirname(os.path.abspath(script))
+        t0 = time.perf_counter()
+        status = 0
+        try:
+            runpy.run_path(script, run_name="__main__")
+        except SystemExit as e:
+            status = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        finally:
+            rec.uninstall()
+            sys.argv, sys.path[0] = argv, path0
+        if status:
+            raise SystemExit(f"the recorded command {' '.join(command)!r} exited with status {status}")
+        parts = _pack(work, out_dir, part_mib)
     finally:
-        rec.uninstall()
-        sys.argv, sys.path[0] = argv, path0
-    if status:
-        raise SystemExit(f"the recorded command {' '.join(command)!r} exited with status {status}")
-    parts = _pack(cubin_dir, out_dir, part_mib)
+        shutil.rmtree(work, ignore_errors=True)
     new = {r["ident"] for r in rec.modules}
     kept = [r for r in (earlier or {}).get("modules", []) if r["ident"] not in new]
     manifest = {
