@@ -1,13 +1,15 @@
-"""Carry training runs from one device session to the next: every run's newest checkpoint, its
+"""Carry training runs from one device machine to the next: every run's newest checkpoint, its
 TensorBoard logs and run info, as a few numbered parts small enough for the device's transfer limits
-(a call returns at most 8 files of 16 MiB; a call carries at most 64 MiB).
+(a call returns at most 8 files of 16 MiB; a call carries at most 64 MiB). The parts live outside
+git, so they outlast a developer session only where that machine's files are kept (see
+``docs/results/README.md``, "Next GPU session", step 5).
 
     python train/pack_runs.py save RUNS_DIR OUT_DIR [--part-mib 15.5]   # OUT_DIR/runs.part00, part01, ...
     python train/pack_runs.py load PARTS_DIR RUNS_DIR                   # RUNS_DIR/<run>/latest.pt, logs
 
 A run resumed from the unpacked ``latest.pt`` (``train/run.py --resume``, or ``gpu_evidence.sh train``,
 which resumes every run it finds in its RUNS_DIR) continues exactly as from the original: long training
-budgets add up over several sessions whose device time comes in ten-minute calls.
+budgets add up over several device leases whose time comes in ten-minute calls.
 
 The checkpoints travel slimmed but lossless: a single-process checkpoint keeps its per-process state
 twice (at the top level and as ``ranks[0]``); the copy in ``ranks`` is dropped, and ``AffordRunner.load``
