@@ -28,6 +28,8 @@ import tarfile
 
 import torch
 
+from warp_afford.parts import join_parts, write_parts
+
 PART = "runs.part"
 
 
@@ -61,16 +63,7 @@ def save(runs_dir: str, out_dir: str, part_mib: float = 15.5) -> list[str]:
             for p in extras:
                 tar.add(p, arcname=f"{name}/{os.path.basename(p)}")
     blob = raw.getvalue()
-    step = int(part_mib * 2**20)
-    os.makedirs(out_dir, exist_ok=True)
-    for old in glob.glob(os.path.join(out_dir, PART + "*")):
-        os.remove(old)  # parts of an earlier save would join into a corrupt archive
-    parts = []
-    for i, at in enumerate(range(0, len(blob), step)):
-        p = os.path.join(out_dir, f"{PART}{i:02d}")
-        with open(p, "wb") as f:
-            f.write(blob[at : at + step])
-        parts.append(p)
+    parts = write_parts(blob, out_dir, PART, part_mib)
     print(f"packed {len(runs)} runs ({', '.join(runs)}) into {len(parts)} part(s) of <= {part_mib} MiB, "
           f"{len(blob) / 2**20:.1f} MiB in all: {out_dir}")
     return parts
@@ -90,7 +83,7 @@ def load(parts_dir: str, runs_dir: str) -> list[str]:
     missing = [f"{PART}{i:02d}" for i in range(max(nums) + 1) if i not in nums]
     if missing:
         raise SystemExit(f"parts missing from {parts_dir!r}: {', '.join(missing)}")
-    blob = b"".join(open(nums[i], "rb").read() for i in range(len(nums)))
+    blob = join_parts([nums[i] for i in range(len(nums))])
     try:
         with tarfile.open(fileobj=io.BytesIO(blob), mode="r:gz") as tar:
             members = tar.getmembers()

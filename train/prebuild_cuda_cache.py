@@ -38,7 +38,6 @@ ignores them and compiles as usual.
 from __future__ import annotations
 
 import argparse
-import glob
 import io
 import json
 import os
@@ -49,6 +48,8 @@ import sys
 import tarfile
 import tempfile
 import time
+
+from warp_afford.parts import join_parts, write_parts
 
 PART = "warpcache.part"
 MANIFEST = "warpcache.json"
@@ -155,17 +156,7 @@ def _pack(src_dir: str, out_dir: str, part_mib: float) -> list[str]:
             for f in sorted(os.listdir(d)):
                 if f.endswith((".cubin", ".meta")):  # not the generated .cu source
                     tar.add(os.path.join(d, f), arcname=f"{ident}/{f}")
-    data = raw.getvalue()
-    step = max(1, int(part_mib * 2**20))
-    for p in glob.glob(os.path.join(out_dir, PART + "*")):
-        os.remove(p)
-    parts = []
-    for i in range(0, max(len(data), 1), step):
-        path = os.path.join(out_dir, f"{PART}{len(parts):02d}")
-        with open(path, "wb") as f:
-            f.write(data[i : i + step])
-        parts.append(path)
-    return parts
+    return write_parts(raw.getvalue(), out_dir, PART, part_mib)
 
 
 def build(out_dir: str, command: list[str], arch: int = 90, part_mib: float = 8.5) -> dict:
@@ -254,7 +245,7 @@ def load(parts_dir: str, cache_dir: str | None = None) -> list[str]:
     if cache_dir is None:
         wp.init()
         cache_dir = wp.config.kernel_cache_dir
-    data = b"".join(open(os.path.join(parts_dir, p), "rb").read() for p in manifest["parts"])
+    data = join_parts([os.path.join(parts_dir, p) for p in manifest["parts"]])
     os.makedirs(cache_dir, exist_ok=True)
     names = []
     with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as tar:
