@@ -7,6 +7,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 
@@ -112,3 +113,57 @@ def test_gpu_evidence_script_parses_and_names_its_stages(tmp_path):
     assert listed == cases and {"ratio", "train", "eval-runs", "cache-save", "cache-load"} <= cases
     usage = set(re.findall(r"^#   bash train/gpu_evidence.sh ([a-z0-9-]+)", text, flags=re.M))
     assert usage == cases  # every stage is in the header's usage lines
+
+
+def test_gpu_evidence_background_stage_outlives_its_call_and_is_waited_for(tmp_path):
+    """`bg` starts a stage in a process session of its own and returns at once; `bg-wait` waits for
+    its exit status and returns a snapshot of its folder; a folder still running is reported as such;
+    misuse is refused with the reason."""
+    import tarfile
+
+    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
+    bg, snap = tmp_path / "bg", tmp_path / "snap"
+    env = dict(os.environ, SEEDS="0", PACK="1")  # PACK must not pack the running stage's folder away
+    # eval-runs on a runs folder with no checkpoints: both evals fail fast, the stage itself ends with 0.
+    # The caller is a process group of its own that is killed once `bg` has returned, as the device
+    # ends what a call leaves running.
+    import signal
+
+    caller = subprocess.Popen(["bash", "-c", 'bash "$0" bg "$1" eval-runs pull_drawer "$2" > "$3" 2>&1; sleep 60',
+                               script, str(bg), str(tmp_path / "no_runs"), str(tmp_path / "bg_call.txt")],
+                              env=env, cwd=ROOT, start_new_session=True)
+    call_log = tmp_path / "bg_call.txt"
+    for _ in range(300):  # until `bg` has returned (its line is printed after the stage has started)
+        if call_log.exists() and "started eval-runs in the background" in call_log.read_text():
+            break
+        time.sleep(0.1)
+    os.killpg(caller.pid, signal.SIGKILL)
+    caller.wait(timeout=30)
+    out = call_log.read_text()
+    assert "started eval-runs in the background" in out, out
+    pid = int((bg / "bg.pid").read_text())
+    assert bg.is_dir() and not (tmp_path / "bg.tgz").exists()
+    try:
+        assert os.getsid(pid) == pid != os.getsid(0)  # a session leader of its own, not this test's session
+    except ProcessLookupError:
+        pass  # already ended: the exit status below still tells
+    proc = subprocess.run(["bash", script, "bg-wait", str(snap), str(bg), "240"], capture_output=True, text=True,
+                          env=dict(env, PACK="0"), cwd=ROOT, timeout=300)
+    assert proc.returncode == 0 and (snap / "bg_status.txt").read_text().startswith("done rc=0")
+    assert "eval join failed" in (bg / "failures.txt").read_text()
+    with tarfile.open(snap / "bg.tgz") as tar:
+        names = set(tar.getnames())
+    assert {"bg/bg.rc", "bg/bg.log", "bg/failures.txt", "bg/eval_pull_drawer_ours_s0.log"} <= names
+
+    running = tmp_path / "running"
+    running.mkdir()
+    (running / "bg.pid").write_text("1\n")
+    proc = subprocess.run(["bash", script, "bg-wait", str(tmp_path / "s2"), str(running), "0"], capture_output=True,
+                          text=True, cwd=ROOT, timeout=30)
+    assert proc.returncode == 0 and (tmp_path / "s2" / "bg_status.txt").read_text().startswith("running after 0 s")
+
+    for args, why in ((["bg-wait", str(tmp_path / "s3"), str(tmp_path / "none"), "5"], "no bg.pid"),
+                      (["bg", str(tmp_path / "b2")], "no STAGE given"),
+                      (["bg", str(tmp_path / "b3"), "bg-wait"], "cannot run in the background")):
+        proc = subprocess.run(["bash", script, *args], capture_output=True, text=True, cwd=ROOT, timeout=30)
+        assert proc.returncode == 2 and why in proc.stdout, (args, proc.stdout)

@@ -18,6 +18,10 @@
 #   bash train/gpu_evidence.sh eval-runs OUT_DIR TASK RUNS_DIR   # SEEDS="0 1 2": ours + rl latest.pt of each seed, in parallel, joined
 #   bash train/gpu_evidence.sh cache-save OUT_DIR         # this machine's Warp + Inductor kernel caches as <= 15 MB parts
 #   bash train/gpu_evidence.sh cache-load DIR             # restore them on a fresh machine (DIR: the carried parts)
+#   bash train/gpu_evidence.sh bg      BG_DIR STAGE ARGS...  # STAGE (into BG_DIR) in a process session of its own: it outlives this call
+#   bash train/gpu_evidence.sh bg-wait OUT_DIR BG_DIR SECONDS  # wait for it up to SECONDS, then a snapshot of BG_DIR in OUT_DIR
+#        (a machine stays warm 30 s after a call: one long `train` runs through back-to-back calls of
+#         `bg-wait`, without the env build and resume of a second `train` call, and its eval follows at once)
 # Figures land in OUT_DIR as JSON lines / logs; the card is recorded in every bench row. PACK=1 leaves
 # one OUT_DIR.tgz instead (the device returns only a few files per call). `train` also copies every
 # run's TensorBoard logs to OUT_DIR/runs/ and writes OUT_DIR/curves_TASK.csv (train/curves.py).
@@ -262,7 +266,45 @@ PY
     # cache-load DIR: unpack the parts cache-save wrote (copied into DIR of the checkout, carried)
     cat "$out"/kcache.part* | tar xzf - -C / && echo "kernel caches restored from $out"
     ;;
-  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | memory | raycast | fused | smoke | train | share | eval | eval-runs | cache-save | cache-load)"; exit 2 ;;
+  bg)
+    # bg BG_DIR STAGE ARGS...: run `STAGE BG_DIR ARGS...` under setsid, detached from this call, so the
+    # device keeps it running after the call returns, for as long as the machine stays held (30 s
+    # idle after each call, 30 minutes at most). BG_DIR gets bg.pid, bg.log (the stage's own
+    # output), and bg.rc (its exit status) when it ends. PACK is off for both (bg-wait archives).
+    command -v setsid > /dev/null || { echo "bg needs setsid (util-linux), not found on PATH"; exit 2; }
+    [ $# -ge 1 ] || { echo "bg BG_DIR STAGE ARGS...: no STAGE given"; exit 2; }
+    case "$1" in bg|bg-wait) echo "bg: stage $1 cannot run in the background"; exit 2 ;; esac
+    rm -f "$out/bg.rc"
+    # The stage runs from a copy of the project in BG_DIR/src (the device lays the working tree anew
+    # at every call; a script or module read mid-run must not change or vanish under it).
+    root=$(cd "$(dirname "$0")/.." && pwd); out=$(cd "$out" && pwd); src="$out/src"
+    rm -rf "$src" && mkdir -p "$src"
+    for d in warp_afford kernels train assets_usd pyproject.toml; do cp -r "$root/$d" "$src/"; done
+    rm -f "$out/bg.pid"
+    (cd "$src" && exec env PACK=0 PYTHONPATH="$src${PYTHONPATH:+:$PYTHONPATH}" setsid bash -c \
+      'echo $$ > "$2/bg.pid"; bash "$0" "$1" "$2" "${@:3}"; echo $? > "$2/bg.rc"' \
+      "$src/train/gpu_evidence.sh" "$1" "$out" "${@:2}" > "$out/bg.log" 2>&1 < /dev/null) &
+    for _ in $(seq 50); do [ -s "$out/bg.pid" ] && break; sleep 0.2; done  # the session leader's pid
+    [ -s "$out/bg.pid" ] || { echo "bg: the background stage did not start (see $out/bg.log)"; exit 1; }
+    echo "started $1 in the background (pid $(cat "$out/bg.pid")): bash $0 bg-wait OUT $out SECONDS"
+    PACK=0  # the stage packs nothing here; bg-wait returns its snapshot
+    ;;
+  bg-wait)
+    # bg-wait OUT_DIR BG_DIR SECONDS: wait until BG_DIR/bg.rc exists (the stage ended) or SECONDS have
+    # passed, then put a snapshot of BG_DIR (the stage's logs and results so far, without src/; a train
+    # stage's checkpoints stay in its RUNS_DIR) into OUT_DIR as BG_NAME.tgz, and the state into
+    # bg_status.txt: "done rc=N" or "running after S s".
+    bgdir=${1:?bg-wait OUT_DIR BG_DIR SECONDS}; secs=${2:?bg-wait OUT_DIR BG_DIR SECONDS}
+    [ -f "$bgdir/bg.pid" ] || { echo "bg-wait: no background stage in $bgdir (no bg.pid: start one with bg)"; exit 2; }
+    t0=$SECONDS
+    while [ ! -f "$bgdir/bg.rc" ] && [ $((SECONDS - t0)) -lt "$secs" ]; do sleep 2; done
+    if [ -f "$bgdir/bg.rc" ]; then st="done rc=$(cat "$bgdir/bg.rc")"; else st="running after $((SECONDS - t0)) s"; fi
+    echo "$st" | tee "$out/bg_status.txt"
+    tar czf "$out/$(basename "$bgdir").tgz" --exclude="$(basename "$bgdir")/src" -C "$(dirname "$bgdir")" \
+      "$(basename "$bgdir")" 2>> "$out/bg_status.txt"
+    PACK=0  # already one archive (PACK would move OUT_DIR itself into an archive beside it)
+    ;;
+  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | memory | raycast | fused | smoke | train | share | eval | eval-runs | cache-save | cache-load | bg | bg-wait)"; exit 2 ;;
 esac
 # PACK=1: one archive OUT_DIR.tgz instead of the folder (the device returns a limited number of files
 # per call: session 7 lost four of six training logs to that limit).
