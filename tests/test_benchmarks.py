@@ -119,6 +119,7 @@ def test_gpu_evidence_background_stage_outlives_its_call_and_is_waited_for(tmp_p
     """`bg` starts a stage in a process session of its own and returns at once; `bg-wait` waits for
     its exit status and returns a snapshot of its folder; a folder still running is reported as such;
     misuse is refused with the reason."""
+    import signal
     import tarfile
 
     script = os.path.join(ROOT, "train", "gpu_evidence.sh")
@@ -127,8 +128,6 @@ def test_gpu_evidence_background_stage_outlives_its_call_and_is_waited_for(tmp_p
     # eval-runs on a runs folder with no checkpoints: both evals fail fast, the stage itself ends with 0.
     # The caller is a process group of its own that is killed once `bg` has returned, as the device
     # ends what a call leaves running.
-    import signal
-
     caller = subprocess.Popen(["bash", "-c", 'bash "$0" bg "$1" eval-runs pull_drawer "$2" > "$3" 2>&1; sleep 60',
                                script, str(bg), str(tmp_path / "no_runs"), str(tmp_path / "bg_call.txt")],
                               env=env, cwd=ROOT, start_new_session=True)

@@ -275,7 +275,7 @@ PY
     [ $# -ge 1 ] || { echo "bg BG_DIR STAGE ARGS...: no STAGE given"; exit 2; }
     case "$1" in bg|bg-wait) echo "bg: stage $1 cannot run in the background"; exit 2 ;; esac
     rm -f "$out/bg.rc"
-    # The stage runs from a copy of the project in BG_DIR/src (the device lays the working tree anew
+    # The stage runs from a copy of the project in BG_DIR/src (the device copies the working tree over
     # at every call; a script or module read mid-run must not change or vanish under it).
     root=$(cd "$(dirname "$0")/.." && pwd); out=$(cd "$out" && pwd); src="$out/src"
     rm -rf "$src" && mkdir -p "$src"
