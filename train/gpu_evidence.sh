@@ -274,15 +274,14 @@ PY
     command -v setsid > /dev/null || { echo "bg needs setsid (util-linux), not found on PATH"; exit 2; }
     [ $# -ge 1 ] || { echo "bg BG_DIR STAGE ARGS...: no STAGE given"; exit 2; }
     case "$1" in bg|bg-wait) echo "bg: stage $1 cannot run in the background"; exit 2 ;; esac
-    rm -f "$out/bg.rc"
+    rm -f "$out/bg.rc" "$out/bg.pid"
     # The stage runs from a copy of the project in BG_DIR/src (the device copies the working tree over
     # at every call; a script or module read mid-run must not change or vanish under it).
     root=$(cd "$(dirname "$0")/.." && pwd); out=$(cd "$out" && pwd); src="$out/src"
     rm -rf "$src" && mkdir -p "$src"
     for d in warp_afford kernels train assets_usd pyproject.toml; do cp -r "$root/$d" "$src/"; done
-    rm -f "$out/bg.pid"
     (cd "$src" && exec env PACK=0 PYTHONPATH="$src${PYTHONPATH:+:$PYTHONPATH}" setsid bash -c \
-      'echo $$ > "$2/bg.pid"; bash "$0" "$1" "$2" "${@:3}"; echo $? > "$2/bg.rc"' \
+      'echo $$ > "$2/bg.pid"; bash "$0" "$@"; echo $? > "$2/bg.rc"' \
       "$src/train/gpu_evidence.sh" "$1" "$out" "${@:2}" > "$out/bg.log" 2>&1 < /dev/null) &
     for _ in $(seq 50); do [ -s "$out/bg.pid" ] && break; sleep 0.2; done  # the session leader's pid
     [ -s "$out/bg.pid" ] || { echo "bg: the background stage did not start (see $out/bg.log)"; exit 1; }
