@@ -145,7 +145,8 @@ case "$stage" in
         || echo "smoke $v failed: $?" >> "$out/failures.txt"
       cp /tmp/smoke_$v/perf.json "$out/smoke_perf_$v.json" 2>/dev/null
     done
-    timeout 60 python train/eval.py --checkpoint /tmp/smoke_ours/latest.pt --num-objects 4 --episodes 1 --splits test \
+    v=${SMOKE_VARIANTS:-ours}; v=${v%% *}  # the eval scores the first variant's checkpoint
+    timeout 60 python train/eval.py --checkpoint /tmp/smoke_$v/latest.pt --num-objects 4 --episodes 1 --splits test \
       --out "$out/smoke_eval" > "$out/smoke_eval.log" 2>&1 || echo "smoke eval failed: $?" >> "$out/failures.txt"
     ;;
   train)
