@@ -139,14 +139,15 @@ case "$stage" in
     ;;
   smoke)
     # SMOKE_VARIANTS="ours" (default "ours rl") fits a smaller device budget; SMOKE_ITERS (default 3)
-    for v in ${SMOKE_VARIANTS:-ours rl}; do
+    variants=${SMOKE_VARIANTS:-ours rl}
+    for v in $variants; do
       timeout $([ $v = ours ] && echo 210 || echo 120) python train/run.py --task pull_drawer --variant $v --seed 0 --num-envs 4092 --max-iterations ${SMOKE_ITERS:-3} \
         --no-progress --profile --checkpoint-every 100 ${FLAGS:-} --overwrite --log-dir /tmp/smoke_$v > "$out/smoke_$v.log" 2>&1 \
         || echo "smoke $v failed: $?" >> "$out/failures.txt"
       cp /tmp/smoke_$v/perf.json "$out/smoke_perf_$v.json" 2>/dev/null
     done
-    v=${SMOKE_VARIANTS:-ours}; v=${v%% *}  # the eval scores the first variant's checkpoint
-    timeout 60 python train/eval.py --checkpoint /tmp/smoke_$v/latest.pt --num-objects 4 --episodes 1 --splits test \
+    # the eval scores the first variant's checkpoint
+    timeout 60 python train/eval.py --checkpoint /tmp/smoke_${variants%% *}/latest.pt --num-objects 4 --episodes 1 --splits test \
       --out "$out/smoke_eval" > "$out/smoke_eval.log" 2>&1 || echo "smoke eval failed: $?" >> "$out/failures.txt"
     ;;
   train)
