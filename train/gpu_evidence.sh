@@ -7,7 +7,7 @@
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
 #   bash train/gpu_evidence.sh raycast OUT_DIR            # ray-cast maps: score transfer vs per-env CP forward; env vs physics with the loop
 #   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
-#   bash train/gpu_evidence.sh smoke   OUT_DIR            # 2 profiled iterations of ours and rl at 4092 envs (FLAGS: extra run.py flags; SMOKE_VARIANTS, SMOKE_ITERS)
+#   bash train/gpu_evidence.sh smoke   OUT_DIR            # SMOKE_ITERS (3) profiled iterations of SMOKE_VARIANTS ("ours rl") at 4092 envs (FLAGS: extra run.py flags)
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
 #        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
 #         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call
