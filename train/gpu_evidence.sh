@@ -7,7 +7,7 @@
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
 #   bash train/gpu_evidence.sh raycast OUT_DIR            # ray-cast maps: score transfer vs per-env CP forward; env vs physics with the loop
 #   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
-#   bash train/gpu_evidence.sh smoke   OUT_DIR            # SMOKE_ITERS (3) profiled iterations of SMOKE_VARIANTS ("ours rl") at 4092 envs (FLAGS: extra run.py flags)
+#   bash train/gpu_evidence.sh smoke   OUT_DIR            # SMOKE_ITERS (3) profiled iterations of SMOKE_VARIANTS ("ours rl") at 4092 envs (FLAGS: extra run.py flags; SMOKE_TIMEOUT: s per run)
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
 #        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
 #         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call
@@ -138,10 +138,11 @@ case "$stage" in
       --out "$out/bench_env.jsonl" > "$out/bench_mem.log" 2>&1 || echo "memory failed: $?" >> "$out/failures.txt"
     ;;
   smoke)
-    # SMOKE_VARIANTS="ours" (default "ours rl") fits a smaller device budget; SMOKE_ITERS (default 3)
+    # SMOKE_VARIANTS="ours" (default "ours rl") fits a smaller device budget; SMOKE_ITERS (default 3);
+    # SMOKE_TIMEOUT (s per run; default 210 for ours, 120 otherwise) for more iterations or another CP
     variants=${SMOKE_VARIANTS:-ours rl}
     for v in $variants; do
-      timeout $([ $v = ours ] && echo 210 || echo 120) python train/run.py --task pull_drawer --variant $v --seed 0 --num-envs 4092 --max-iterations ${SMOKE_ITERS:-3} \
+      timeout ${SMOKE_TIMEOUT:-$([ $v = ours ] && echo 210 || echo 120)} python train/run.py --task pull_drawer --variant $v --seed 0 --num-envs 4092 --max-iterations ${SMOKE_ITERS:-3} \
         --no-progress --profile --checkpoint-every 100 ${FLAGS:-} --overwrite --log-dir /tmp/smoke_$v > "$out/smoke_$v.log" 2>&1 \
         || echo "smoke $v failed: $?" >> "$out/failures.txt"
       cp /tmp/smoke_$v/perf.json "$out/smoke_perf_$v.json" 2>/dev/null
