@@ -166,3 +166,54 @@ def test_gpu_evidence_background_stage_outlives_its_call_and_is_waited_for(tmp_p
                       (["bg", str(tmp_path / "b3"), "bg-wait"], "cannot run in the background")):
         proc = subprocess.run(["bash", script, *args], capture_output=True, text=True, cwd=ROOT, timeout=30)
         assert proc.returncode == 2 and why in proc.stdout, (args, proc.stdout)
+
+
+def test_gpu_evidence_runs_out_returns_one_packing_in_batches_of_four_parts(tmp_path):
+    """`runs-out` packs the runs once (batch 0) outside OUT_DIR and returns four parts per call; the
+    parts of every batch join into the runs again (`pack_runs.py load`); a batch past the last, one
+    before any packing and a non-numeric batch are refused with the reason."""
+    import torch
+
+    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
+    runs, pack = tmp_path / "runs", tmp_path / "pack"
+    g = torch.Generator().manual_seed(0)
+    for name, it in (("pull_drawer_ours_s0", 7), ("pull_drawer_rl_s0", 9)):
+        (runs / name).mkdir(parents=True)  # random weights do not compress: several 16 KiB parts
+        torch.save({"iter": it, "ranks": None, "w": torch.rand(12000, generator=g)}, runs / name / "latest.pt")
+        (runs / name / "run_info.json").write_text("{}")
+    env = dict(os.environ, RUNS_PACK=str(pack), RUNS_PART_MIB=str(16 / 1024))
+
+    def call(out, batch):
+        return subprocess.run(["bash", script, "runs-out", str(out), str(runs), str(batch)], capture_output=True,
+                              text=True, cwd=ROOT, env=env, timeout=300)
+
+    proc = call(tmp_path / "early", 1)
+    assert proc.returncode == 2 and "BATCH 0 packs the runs first" in proc.stdout, proc.stdout
+    proc = call(tmp_path / "o0", 0)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    n = len([p for p in os.listdir(pack) if p.startswith("runs.part")])
+    assert n > 4  # more than one batch at this part size
+    nb = (n + 3) // 4
+    got = []
+    for b in range(nb):
+        out = tmp_path / f"o{b}"
+        if b:
+            assert call(out, b).returncode == 0
+        parts = sorted(p for p in os.listdir(out) if p.startswith("runs.part"))
+        assert parts == [f"runs.part{i:02d}" for i in range(4 * b, min(4 * b + 4, n))]
+        assert f"batch {b} of {nb} (0 to {nb - 1}), {n} part(s) in all" in (out / "parts.txt").read_text()
+        got += [out / p for p in parts]
+    proc = call(tmp_path / "late", nb)
+    assert proc.returncode == 2 and "past the last one" in proc.stdout, proc.stdout
+    proc = call(tmp_path / "bad", "x")
+    assert proc.returncode == 2 and "BATCH must be 0, 1, 2" in proc.stdout, proc.stdout
+    joined = tmp_path / "joined"
+    joined.mkdir()
+    for p in got:
+        (joined / p.name).write_bytes(p.read_bytes())
+    back = tmp_path / "back"
+    _run("pack_runs.py", "load", str(joined), str(back))
+    for name, it in (("pull_drawer_ours_s0", 7), ("pull_drawer_rl_s0", 9)):
+        a = torch.load(back / name / "latest.pt", weights_only=False)
+        b = torch.load(runs / name / "latest.pt", weights_only=False)
+        assert a["iter"] == it and torch.equal(a["w"], b["w"])

@@ -16,6 +16,7 @@
 #   bash train/gpu_evidence.sh share   OUT_DIR [MINUTES]  # RUNS=6 runs at 352 envs sharing the card: time-sliced vs MPS (share.json)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
 #   bash train/gpu_evidence.sh eval-runs OUT_DIR TASK RUNS_DIR   # SEEDS="0 1 2": ours + rl latest.pt of each seed, in parallel, joined
+#   bash train/gpu_evidence.sh runs-out OUT_DIR RUNS_DIR BATCH   # BATCH 0 packs RUNS_DIR's runs (pack_runs.py) into RUNS_PACK; each BATCH returns 4 parts
 #   bash train/gpu_evidence.sh cache-save OUT_DIR         # this machine's Warp + Inductor kernel caches as <= 15 MB parts
 #   bash train/gpu_evidence.sh cache-load DIR             # restore them on a fresh machine (DIR: the carried parts)
 #   bash train/gpu_evidence.sh bg      BG_DIR STAGE ARGS...  # STAGE (into BG_DIR) in a process session of its own: it outlives this call
@@ -252,6 +253,29 @@ PY
     done
     wait
     ;;
+  runs-out)
+    # runs-out OUT_DIR RUNS_DIR BATCH: every run's latest.pt + logs back to the developer in calls of
+    # at most 4 parts (<= 15.5 MiB each; a call returns about 64 MiB). BATCH 0 packs RUNS_DIR once into
+    # RUNS_PACK (default /tmp/runs_pack: not under OUT_DIR, whose leftovers a later call does not keep,
+    # session 33) and returns parts 00-03; BATCH 1 returns 04-07 of the same packing, and so on, so the
+    # parts of all batches form one archive. OUT_DIR/parts.txt: every part's md5 and the batch count.
+    runs=${1:?runs-out OUT_DIR RUNS_DIR BATCH}; batch=${2:?runs-out OUT_DIR RUNS_DIR BATCH}
+    pack=${RUNS_PACK:-/tmp/runs_pack}
+    case "$batch" in *[!0-9]*) echo "runs-out: BATCH must be 0, 1, 2, ... (got '$batch')"; exit 2 ;; esac
+    if [ "$batch" = 0 ]; then
+      rm -rf "$pack" && python train/pack_runs.py save "$runs" "$pack" --part-mib "${RUNS_PART_MIB:-15.5}" || exit 1
+    elif [ ! -d "$pack" ]; then
+      echo "runs-out: no packing in $pack: BATCH 0 packs the runs first"; exit 2
+    fi
+    n=$(ls "$pack" | grep -c '^runs\.part[0-9][0-9]*$'); nb=$(( (n + 3) / 4 ))
+    [ "$batch" -lt "$nb" ] || { echo "runs-out: BATCH $batch is past the last one: $n part(s) in $pack make $nb batch(es)"; exit 2; }
+    for i in $(seq $((batch * 4)) $((batch * 4 + 3))); do
+      f=$(printf "%s/runs.part%02d" "$pack" "$i"); [ -f "$f" ] && cp "$f" "$out/"
+    done
+    (cd "$pack" && md5sum runs.part*) > "$out/parts.txt"
+    echo "batch $batch of $nb (0 to $((nb - 1))), $n part(s) in all" | tee -a "$out/parts.txt"
+    PACK=0  # the parts are the files to return
+    ;;
   cache-save)
     # The compiled-kernel caches of this machine (Warp's CUDA modules, Inductor's Triton kernels), as
     # parts of <= 15 MB in OUT_DIR: a fresh machine spends minutes compiling them. A later session
@@ -307,7 +331,7 @@ PY
       "$(basename "$bgdir")" 2>> "$out/bg_status.txt"
     PACK=0  # already one archive (PACK would move OUT_DIR itself into an archive beside it)
     ;;
-  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | memory | raycast | fused | smoke | train | share | eval | eval-runs | cache-save | cache-load | bg | bg-wait)"; exit 2 ;;
+  *) echo "unknown stage $stage (bench | bench2 | ab | ratio | memory | raycast | fused | smoke | train | share | eval | eval-runs | runs-out | cache-save | cache-load | bg | bg-wait)"; exit 2 ;;
 esac
 # PACK=1: one archive OUT_DIR.tgz instead of the folder (the device returns a limited number of files
 # per call: session 7 lost four of six training logs to that limit).
