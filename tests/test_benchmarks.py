@@ -168,6 +168,26 @@ def test_gpu_evidence_background_stage_outlives_its_call_and_is_waited_for(tmp_p
         assert proc.returncode == 2 and why in proc.stdout, (args, proc.stdout)
 
 
+def test_gpu_evidence_eval_runs_evaluates_each_kind_of_actions_asked(tmp_path):
+    """`eval-runs` with EVAL_ACTIONS="mean sample" starts an eval.py per checkpoint and kind, the
+    sampled ones with --actions sample into eval_*_sample, and joins each kind on its own (here no
+    checkpoint exists: every eval and both joins fail by name); an unknown kind is refused."""
+    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
+    out = tmp_path / "o"
+    env = dict(os.environ, SEEDS="0", EVAL_ACTIONS="mean sample", EVAL_TIMEOUT="200")
+    proc = subprocess.run(["bash", script, "eval-runs", str(out), "pull_drawer", str(tmp_path / "none")],
+                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    failures = (out / "failures.txt").read_text()
+    for name in ("ours_s0", "rl_s0", "ours_s0_sample", "rl_s0_sample"):
+        assert f"eval pull_drawer_{name} failed" in failures
+        assert "checkpoint not found" in (out / f"eval_pull_drawer_{name}.log").read_text()
+    assert "eval join failed" in failures and "eval join_sample failed" in failures
+    proc = subprocess.run(["bash", script, "eval-runs", str(tmp_path / "o2"), "pull_drawer", str(tmp_path / "none")],
+                          capture_output=True, text=True, cwd=ROOT, env=dict(env, EVAL_ACTIONS="mean mode"), timeout=60)
+    assert proc.returncode == 2 and "EVAL_ACTIONS holds 'mode': use mean and/or sample" in proc.stdout
+
+
 def test_gpu_evidence_runs_out_returns_one_packing_in_batches_of_four_parts(tmp_path):
     """`runs-out` packs the runs once (batch 0) outside OUT_DIR and returns four parts per call; the
     parts of every batch join into the runs again (`pack_runs.py load`); a batch past the last, one

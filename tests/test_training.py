@@ -297,7 +297,7 @@ def short_episodes(monkeypatch):
     monkeypatch.setitem(TASKS, "close_door", dataclasses.replace(TASKS["close_door"], episode_length=8))
 
 
-def test_eval_maps_and_export_commands(tmp_path, short_episodes):
+def test_eval_maps_and_export_commands(tmp_path, short_episodes, monkeypatch):
     """train/eval.py, train/affordance_maps.py and train/export_policy.py on a tiny checkpoint."""
     import affordance_maps
     import eval as eval_cmd
@@ -349,6 +349,34 @@ def test_eval_maps_and_export_commands(tmp_path, short_episodes):
         eval_cmd.main(one + ["--set", "no_such_field=1", "--out", str(tmp_path / "bad")])
     with pytest.raises(ValueError, match="expected KEY=VALUE"):
         eval_cmd.main(one + ["--set", "success_threshold", "--out", str(tmp_path / "bad")])
+    # --actions sample: actions drawn from the policy's Gaussian (seeded: the same draws each time), not
+    # its mean; a column of the tables, and a mean and a sample evaluation of one method never pool
+    from warp_afford.env import AffordEnv
+
+    seen = []
+    step = AffordEnv.step
+
+    def spy(self, actions):
+        seen.append(actions.clone())
+        return step(self, actions)
+
+    monkeypatch.setattr(AffordEnv, "step", spy)
+    runs = {}
+    for kind, run in (("mean", "a"), ("mean", "b"), ("sample", "a"), ("sample", "b")):
+        seen.clear()
+        rows = eval_cmd.main(one + ["--actions", kind, "--out", str(tmp_path / f"act_{kind}_{run}")])
+        assert rows[0]["actions"] == kind and len(seen) == 8  # one 8-step episode
+        runs[kind, run] = torch.stack(seen)
+    torch.testing.assert_close(runs["mean", "a"], runs["mean", "b"], rtol=0, atol=0)
+    torch.testing.assert_close(runs["sample", "a"], runs["sample", "b"], rtol=0, atol=0)
+    assert (runs["sample", "a"] - runs["mean", "a"]).abs().mean() > 0.3  # std 1.0 draws, far from the mean
+    monkeypatch.setattr(AffordEnv, "step", step)
+    assert ",sample," in (tmp_path / "act_sample_a" / "per_object.csv").read_text()
+    with pytest.raises(SystemExit, match="different task/variant/clouds/set/actions"):
+        eval_cmd.main(["--from-tables", str(tmp_path / "act_mean_a" / "per_object.csv"),
+                       str(tmp_path / "act_sample_a" / "per_object.csv"), "--out", str(tmp_path / "pooled2")])
+    with pytest.raises(SystemExit):
+        eval_cmd.main(one + ["--actions", "mode", "--out", str(tmp_path / "bad")])
     affordance_maps.main(["--checkpoint", ck, "--split", "test", "--num-objects", "2", "--device", "cpu",
                           "--out", str(tmp_path / "maps")])
     pngs = sorted((tmp_path / "maps").glob("*.png"))
@@ -822,6 +850,24 @@ def test_eval_refuses_to_pool_what_is_not_independent_or_alike(tmp_path, monkeyp
     assert "pull_drawer/no_mpo is not compared with rl: evaluated on presampled clouds" in capsys.readouterr().out
     comparison = (tmp_path / "c" / "comparison.csv").read_text()
     assert ",ours," in comparison and "no_mpo" not in comparison
+    # sampled actions: a column of their own, never pooled with or compared against mean-action evaluations
+    sampled = {"two_stage_s0": "sample", "ours_s0": "sample"}
+
+    def fake_actions(path, split, *a, **k):
+        rows, info = fake(path, split)
+        return rows, dict(info, eval_actions=sampled.get(path, "mean"))
+
+    monkeypatch.setattr(eval_cmd, "evaluate_checkpoint", fake_actions)
+    with pytest.raises(SystemExit, match="pull_drawer/ours: checkpoints evaluated with different clouds/maps/set/actions"):
+        eval_cmd.main(["--checkpoint", "ours_s0", "ours_s2", "--out", str(tmp_path / "d")])
+    how["two_stage_s0"] = ("raycast", "canonical")
+    rows = eval_cmd.main(["--checkpoint", "ours_s2", "two_stage_s0", "rl_s0", "rl_s1", "--out", str(tmp_path / "e")])
+    by = {r["method"]: r for r in rows}
+    assert (by["two_stage"]["actions"], by["ours"]["actions"], by["rl"]["actions"]) == ("sample", "mean", "mean")
+    assert "pull_drawer/two_stage is not compared with rl: evaluated on raycast clouds with --set (none) and " \
+           "sample actions" in capsys.readouterr().out
+    comparison = (tmp_path / "e" / "comparison.csv").read_text()
+    assert ",ours," in comparison and "two_stage" not in comparison
 
 
 def test_broken_transitions_never_train(tmp_path):

@@ -26,6 +26,11 @@ canonical cloud carried onto the observed points (``--raycast-scores canonical``
 on each env's partial cloud every step (``per_step``); the default ``train`` takes the maps the
 policy trained with (``canonical`` for a pre-sampled run, whose maps are the canonical ones).
 
+``--actions sample`` draws each action from the policy's Gaussian, as in training, instead of taking
+its mean (seeded by the run's seed): a policy whose stochastic success is far above its deterministic
+ASR leans on its noise (session 33's pull_drawer runs, std still 1.0). The paper's protocol is the
+default, ``mean``; the kind is a column of every table, and the two are neither pooled nor compared.
+
 ``--set KEY=VALUE`` (repeatable) changes a task field or env option for the evaluation, e.g.
 ``--set success_fraction=0.75`` (an open task then needs 75 % of the joint range), on top of the
 ``--set`` the run trained with (``run.py --set``, kept in its run_info). The overrides in use are
@@ -64,6 +69,8 @@ EVAL_OWNED = {key: f"not an evaluation override (set by {by})" for key, by in {
     "contact_source": "the evaluation (no contacts are collected)", "objects": "--splits / --num-objects",
     "seed": "the checkpoint's seed", "num_envs": "--replicas x the objects", "device": "--device",
     "task": "the checkpoint"}.items()}
+ACTIONS = ("mean", "sample")
+"""``--actions``: the policy's mean (deterministic, the paper's protocol) or samples of its Gaussian."""
 """``--set`` keys the evaluation sets itself, and what sets them (:func:`warp_afford.cli.refuse_owned`)."""
 
 
@@ -115,9 +122,11 @@ def build_policy_env(ck: dict, info: dict, objs: list, replicas: int, device: st
 
 def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
                         num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "train",
-                        overrides: dict | None = None):
+                        overrides: dict | None = None, actions: str = "mean"):
     """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split
-    (``overrides``: ``--set`` task fields / env options, recorded as ``info["eval_set"]``)."""
+    (``overrides``: ``--set`` task fields / env options, recorded as ``info["eval_set"]``; ``actions``:
+    ``"mean"``, the deterministic policy of the paper's protocol, or ``"sample"``, actions drawn from
+    the policy's Gaussian as in training, seeded by the run's seed: ``info["eval_actions"]``)."""
     import torch
 
     from warp_afford import resolve_device
@@ -125,6 +134,8 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     from warp_afford.metrics import episode_success_table
     from warp_afford.tasks import get_task
 
+    if actions not in ACTIONS:
+        raise ValueError(f"actions={actions!r}: use one of {', '.join(ACTIONS)}")
     overrides = dict(overrides or {})
     refuse_owned(overrides, EVAL_OWNED)
     device = resolve_device(device)
@@ -139,11 +150,15 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     if not objs:
         print(f"[eval] {path}: no {split} objects to evaluate: split skipped", flush=True)
         return [], dict(info, eval_cloud_mode=cloud_mode, eval_maps="", eval_set=format_set(used),
-                        iteration=int(ck.get("iter", -1)))
+                        eval_actions=actions, iteration=int(ck.get("iter", -1)))
     env, runner, maps = build_policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides)
     info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, eval_set=format_set(used),
-                iteration=int(ck.get("iter", -1)))
+                eval_actions=actions, iteration=int(ck.get("iter", -1)))
     policy = runner.get_inference_policy(device)
+    if actions == "sample":  # the training's stochastic policy (the env clips to [-1, 1] as in training)
+        torch.manual_seed(int(info.get("seed", 0)) + 2000)
+        actor = policy
+        policy = lambda obs: actor(obs, stochastic_output=True)  # noqa: E731
     env.reset()
     obs = env.get_observations()
     ids, succ = [], []
@@ -241,8 +256,9 @@ def pick_best(scores: list) -> int:
 
 def read_per_object_tables(paths) -> dict:
     """``{checkpoint: (ObjectSuccess rows, info)}`` from ``per_object.csv`` files written by this
-    command (columns object, split, episodes, successes, checkpoint, clouds, task, variant; maps, set and
-    seed where present: tables from before those columns leave them empty)."""
+    command (columns object, split, episodes, successes, checkpoint, clouds, task, variant; maps, set,
+    actions and seed where present: tables from before those columns leave them empty, or ``mean``
+    for actions, the only kind there was)."""
     import csv
 
     from warp_afford.metrics import ObjectSuccess
@@ -260,10 +276,12 @@ def read_per_object_tables(paths) -> dict:
                                                                    "eval_cloud_mode": r["clouds"],
                                                                    "eval_maps": r.get("maps") or "",
                                                                    "eval_set": r.get("set") or "",
+                                                                   "eval_actions": r.get("actions") or "mean",
                                                                    "seed": r.get("seed") or None}))
-                if ((info["task"], info["variant"], info["eval_cloud_mode"], info["eval_set"])
-                        != (r["task"], r["variant"], r["clouds"], r.get("set") or "")):
-                    raise SystemExit(f"{path}: checkpoint {r['checkpoint']} appears with different task/variant/clouds/set")
+                if ((info["task"], info["variant"], info["eval_cloud_mode"], info["eval_set"], info["eval_actions"])
+                        != (r["task"], r["variant"], r["clouds"], r.get("set") or "", r.get("actions") or "mean")):
+                    raise SystemExit(f"{path}: checkpoint {r['checkpoint']} appears with different "
+                                     "task/variant/clouds/set/actions")
                 if any(x.object_id == r["object"] and x.split == r["split"] for x in table):
                     raise SystemExit(f"{path}: object {r['object']} ({r['split']}) of {r['checkpoint']} appears twice "
                                      "(the same evaluation given twice?)")
@@ -292,6 +310,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="task field or env option for the evaluation, repeatable (e.g. success_fraction=0.75 for a "
                         "stricter success test, episode_length=96); a column of the tables: checkpoints evaluated "
                         "with different --set are neither pooled nor compared")
+    p.add_argument("--actions", default="mean", choices=list(ACTIONS),
+                   help="mean: the deterministic policy (the paper's protocol, default); sample: actions drawn from "
+                        "the policy's Gaussian as in training (seeded by the run's seed), to see how much a policy "
+                        "leans on its noise; a column of the tables: the two are neither pooled nor compared")
     p.add_argument("--baseline", default="rl",
                    help="method the others are compared with (difference of seed means, permutation p-value): "
                         "comparison.md / .csv when its checkpoints are among the given ones")
@@ -335,10 +357,11 @@ def main(argv=None):
 
     def add(ck, table, info):
         key = (info["task"], info["variant"])
-        how = (info["eval_cloud_mode"], info.get("eval_maps", ""), info.get("eval_set", ""))
+        how = (info["eval_cloud_mode"], info.get("eval_maps", ""), info.get("eval_set", ""),
+               info.get("eval_actions", "mean"))
         g = groups.setdefault(key, {"how": how, "checkpoints": [], "seeds": {}})
         if g["how"] != how:
-            raise SystemExit(f"{key[0]}/{key[1]}: checkpoints evaluated with different clouds/maps/set ({g['how']} vs "
+            raise SystemExit(f"{key[0]}/{key[1]}: checkpoints evaluated with different clouds/maps/set/actions ({g['how']} vs "
                              f"{how} for {ck}): their seeds cannot be pooled; evaluate them in separate calls")
         if ck in g["checkpoints"]:
             raise SystemExit(f"{ck} is given twice: each checkpoint counts as one seed")
@@ -352,7 +375,7 @@ def main(argv=None):
         m = seed_metrics(table)
         print(f"{ck}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items() if not k.endswith("objects")), flush=True)
         results.setdefault(info["task"], {}).setdefault(info["variant"], []).append(m)
-        per_object.extend(dict(r, checkpoint=ck, clouds=how[0], maps=how[1], set=how[2], task=info["task"],
+        per_object.extend(dict(r, checkpoint=ck, clouds=how[0], maps=how[1], set=how[2], actions=how[3], task=info["task"],
                                variant=info["variant"], seed="" if seed is None else seed) for r in object_rows(table))
 
     if args.from_tables:
@@ -365,7 +388,8 @@ def main(argv=None):
         for split in splits:
             rows, split_info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas,
                                                    args.num_objects, cloud_mode=args.cloud_mode,
-                                                   raycast_scores=args.raycast_scores, overrides=overrides)
+                                                   raycast_scores=args.raycast_scores, overrides=overrides,
+                                                   actions=args.actions)
             if rows or not info:  # a skipped (empty) split does not say how the others were evaluated
                 info = split_info
             table += rows
@@ -393,7 +417,7 @@ def main(argv=None):
                 table, info = table + more, more_info
         add(c, table, info)
     metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
-    rows = [dict(r, **dict(zip(("clouds", "maps", "set"), groups[(r["task"], r["method"])]["how"])))
+    rows = [dict(r, **dict(zip(("clouds", "maps", "set", "actions"), groups[(r["task"], r["method"])]["how"])))
             for r in summary_rows(results, metrics=metrics)]
     os.makedirs(args.out, exist_ok=True)
     md = write_markdown_table(os.path.join(args.out, "results.md"), rows)
@@ -403,17 +427,18 @@ def main(argv=None):
         write_csv_table(os.path.join(args.out, "selection.csv"), selection)
     print(md)
     print(f"[eval] wrote results.md, results.csv and per_object.csv to {os.path.abspath(args.out)}", flush=True)
-    comparable = {}  # a method is compared with the baseline only on the same clouds and --set
+    comparable = {}  # a method is compared with the baseline only on the same clouds, --set and actions
     for task, methods in results.items():
         if args.baseline not in methods:
             continue
         base = groups[(task, args.baseline)]["how"]
-        same = lambda v: (groups[(task, v)]["how"][0], groups[(task, v)]["how"][2]) == (base[0], base[2])  # noqa: E731
+        same = lambda v: tuple(groups[(task, v)]["how"][i] for i in (0, 2, 3)) == (base[0], base[2], base[3])  # noqa: E731
         comparable[task] = {v: m for v, m in methods.items() if same(v)}
         for v in sorted(set(methods) - set(comparable[task])):
             how = groups[(task, v)]["how"]
             print(f"[eval] {task}/{v} is not compared with {args.baseline}: evaluated on {how[0]} clouds with "
-                  f"--set {how[2] or '(none)'}, {args.baseline} on {base[0]} with --set {base[2] or '(none)'}", flush=True)
+                  f"--set {how[2] or '(none)'} and {how[3]} actions, {args.baseline} on {base[0]} with --set "
+                  f"{base[2] or '(none)'} and {base[3]} actions", flush=True)
     comps = compare_methods(comparable, baseline=args.baseline, metrics=metrics)
     if comps:
         write_csv_table(os.path.join(args.out, "comparison.csv"), comps)

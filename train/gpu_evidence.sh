@@ -16,6 +16,7 @@
 #   bash train/gpu_evidence.sh share   OUT_DIR [MINUTES]  # RUNS=6 runs at 352 envs sharing the card: time-sliced vs MPS (share.json)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
 #   bash train/gpu_evidence.sh eval-runs OUT_DIR TASK RUNS_DIR   # SEEDS="0 1 2": ours + rl latest.pt of each seed, in parallel, joined
+#        (EVAL_ACTIONS="mean sample": the stochastic policy as well, into eval_*_sample)
 #   bash train/gpu_evidence.sh runs-out OUT_DIR RUNS_DIR BATCH   # BATCH 0 packs RUNS_DIR's runs (pack_runs.py) into RUNS_PACK; each BATCH returns 4 parts
 #   bash train/gpu_evidence.sh cache-save OUT_DIR         # this machine's Warp + Inductor kernel caches as <= 15 MB parts
 #   bash train/gpu_evidence.sh cache-load DIR             # restore them on a fresh machine (DIR: the carried parts)
@@ -234,17 +235,28 @@ PY
     # object in EVAL_REPLICAS envs of EVAL_EPISODES episodes (default 4 x 4: the 16 episodes per
     # object of train/eval.py's default in a quarter of the steps); then the per-object tables are
     # joined. EVAL_FLAGS: more eval.py flags (e.g. --num-objects 2 --device cpu for a trial run).
+    # EVAL_ACTIONS="mean sample": also the stochastic policy (eval.py --actions sample), all processes at
+    # once, into eval_*_sample (the deterministic "mean", the paper's protocol, keeps the plain names).
     task=$1; runs=$2; seeds=${SEEDS:-0}
-    tables=()
-    for s in $seeds; do for v in ours rl; do
-      name="${task}_${v}_s${s}"; tables+=("$out/eval_$name/per_object.csv")
-      timeout ${EVAL_TIMEOUT:-300} python train/eval.py --checkpoint "$runs/$name/latest.pt" --cloud-mode train \
-        --replicas ${EVAL_REPLICAS:-4} --episodes ${EVAL_EPISODES:-4} ${EVAL_FLAGS:-} --out "$out/eval_$name" \
-        > "$out/eval_$name.log" 2>&1 || echo "eval $name failed: $?" >> "$out/failures.txt" &
-    done; done
+    for a in ${EVAL_ACTIONS:-mean}; do
+      case "$a" in mean|sample) ;; *) echo "eval-runs: EVAL_ACTIONS holds '$a': use mean and/or sample"; exit 2 ;; esac
+    done
+    for a in ${EVAL_ACTIONS:-mean}; do
+      sfx=$([ "$a" = mean ] || echo "_$a")
+      for s in $seeds; do for v in ours rl; do
+        name="${task}_${v}_s${s}"
+        timeout ${EVAL_TIMEOUT:-300} python train/eval.py --checkpoint "$runs/$name/latest.pt" --cloud-mode train \
+          --replicas ${EVAL_REPLICAS:-4} --episodes ${EVAL_EPISODES:-4} --actions "$a" ${EVAL_FLAGS:-} \
+          --out "$out/eval_$name$sfx" > "$out/eval_$name$sfx.log" 2>&1 || echo "eval $name$sfx failed: $?" >> "$out/failures.txt" &
+      done; done
+    done
     wait
-    python train/eval.py --from-tables "${tables[@]}" --out "$out/eval_${task}" > "$out/eval_${task}.log" 2>&1 \
-      || echo "eval join failed: $?" >> "$out/failures.txt"
+    for a in ${EVAL_ACTIONS:-mean}; do
+      sfx=$([ "$a" = mean ] || echo "_$a"); tables=()
+      for s in $seeds; do for v in ours rl; do tables+=("$out/eval_${task}_${v}_s${s}$sfx/per_object.csv"); done; done
+      python train/eval.py --from-tables "${tables[@]}" --out "$out/eval_${task}$sfx" > "$out/eval_${task}$sfx.log" 2>&1 \
+        || echo "eval join$sfx failed: $?" >> "$out/failures.txt"
+    done
     ;;
   eval)
     for ck in "$@"; do
