@@ -69,9 +69,9 @@ EVAL_OWNED = {key: f"not an evaluation override (set by {by})" for key, by in {
     "contact_source": "the evaluation (no contacts are collected)", "objects": "--splits / --num-objects",
     "seed": "the checkpoint's seed", "num_envs": "--replicas x the objects", "device": "--device",
     "task": "the checkpoint"}.items()}
+"""``--set`` keys the evaluation sets itself, and what sets them (:func:`warp_afford.cli.refuse_owned`)."""
 ACTIONS = ("mean", "sample")
 """``--actions``: the policy's mean (deterministic, the paper's protocol) or samples of its Gaussian."""
-"""``--set`` keys the evaluation sets itself, and what sets them (:func:`warp_afford.cli.refuse_owned`)."""
 
 
 def run_overrides(info: dict, overrides: dict | None = None) -> dict:
