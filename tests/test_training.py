@@ -870,6 +870,37 @@ def test_eval_refuses_to_pool_what_is_not_independent_or_alike(tmp_path, monkeyp
     assert ",ours," in comparison and "two_stage" not in comparison
 
 
+def test_ppo_reports_the_kl_the_schedule_sees_and_the_act_update_mismatch(tmp_path):
+    """AffordPPO.update returns ``kl_start`` (the first mini-batch's KL, before any optimiser step) and
+    ``kl_mean`` (over every mini-batch): with the same forward pass for acting and updating (CPU)
+    ``kl_start`` is 0 and the steps that follow move the policy; when the stored action means are off
+    by 0.1 in every dimension (std 1), ``kl_start`` is the Gaussian KL of that shift, 11 x 0.1^2 / 2."""
+    r = make_runner(tmp_path, "--task", "close_door", "--variant", "rl", "--steps-per-env", "4")
+    alg = r.alg
+
+    def rollout():
+        obs = r.env.get_observations()
+        with torch.inference_mode():
+            for _ in range(4):
+                obs, rew, dones, extras = r.env.step(alg.act(obs))
+                alg.process_env_step(obs, rew, dones, extras)
+            alg.compute_returns(obs)
+
+    rollout()
+    out = alg.update()
+    assert out["kl_start"] < 1e-9 < out["kl_mean"]
+    assert alg._kls is None  # nothing recorded outside an update
+    rollout()
+    st = alg.storage
+    mean, std = st.distribution_params
+    assert mean.shape[-1] == std.shape[-1] == 11
+    st.distribution_params = (mean + 0.1, std)
+    out = alg.update()
+    # KL(N(mu + 0.1, s) || N(mu, s)) summed over the 11 actions, averaged over the first mini-batch (one std for all)
+    want = float(((0.1 / std) ** 2 / 2).sum(-1).mean())
+    assert 0.05 < want < 0.06 and abs(out["kl_start"] - want) < 0.02 * want, (out["kl_start"], want)
+
+
 def test_broken_transitions_never_train(tmp_path):
     """A broken env's transition (reset, reported as a time-out with reward 0) ends its trajectory
     at s_t with V(s_t): zero advantage, return V(s_t); it is left out of the advantage

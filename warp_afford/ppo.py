@@ -14,6 +14,14 @@ transition ``(s_t, a_t, r = gamma * V(s_t))`` and learn from it: an advantage of
   batches) is kept, with zero advantages, so that every process runs the same number of steps.
 
 Nothing changes when no env broke in the rollout (one device -> host read per iteration).
+
+It also reports the KL divergence that the adaptive learning-rate schedule sees (``Loss/kl_mean``,
+over every mini-batch of the update) and the KL of the update's first mini-batch, computed before any
+optimiser step (``Loss/kl_start``): at identical parameters that one measures only how far the
+update's forward pass is from the one the actions were drawn with (0 when both are the same code;
+on CUDA the fused bf16 acting kernels and the compiled bf16 update round differently). A
+``kl_start`` near ``desired_kl / 2`` would keep the schedule from ever raising the learning rate.
+Two more device -> host reads per iteration.
 """
 
 from __future__ import annotations
@@ -42,6 +50,16 @@ class AffordPPO(PPO):
         self.num_invalid_last = 0
         """Broken transitions left out of the last update."""
         self._has_invalid = False
+        self._kls: list[torch.Tensor] | None = None  # mean KL of each mini-batch of the running update
+        kl_divergence = self.actor.get_kl_divergence
+
+        def recorded_kl(old, new):
+            kl = kl_divergence(old, new)
+            if self._kls is not None:
+                self._kls.append(kl.detach().float().mean())
+            return kl
+
+        self.actor.get_kl_divergence = recorded_kl  # this instance only: what PPO.update calls
 
     def process_env_step(self, obs, rewards, dones, extras) -> None:
         st = self.storage
@@ -72,6 +90,16 @@ class AffordPPO(PPO):
         st.advantages = torch.where(inv, torch.full_like(adv, float("nan")), adv)  # NaN marks a broken sample
 
     def update(self) -> dict:
+        self._kls = []
+        try:
+            out = self._update()
+        finally:
+            kls, self._kls = self._kls, None
+        if kls:  # the adaptive schedule computed them (desired_kl set)
+            out = dict(out, kl_start=float(kls[0]), kl_mean=float(torch.stack(kls).mean()))
+        return out
+
+    def _update(self) -> dict:
         if not self._has_invalid:
             return super().update()
         if self.actor.is_recurrent or self.critic.is_recurrent:
