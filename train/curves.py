@@ -15,7 +15,8 @@ import csv
 import glob
 import os
 
-DEFAULT_TAGS = ("Episode/success_rate", "Train/mean_reward", "Affordance/mean_success")
+DEFAULT_TAGS = ("Episode/success_rate", "Train/mean_reward", "Affordance/mean_success", "Loss/learning_rate",
+                "Loss/kl_start", "Loss/kl_mean")
 
 
 def read_run(run_dir: str, tags) -> dict[str, dict[int, float]]:
