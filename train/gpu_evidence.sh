@@ -238,11 +238,12 @@ PY
     # EVAL_ACTIONS="mean sample": also the stochastic policy (eval.py --actions sample), all processes at
     # once, into eval_*_sample (the deterministic "mean", the paper's protocol, keeps the plain names).
     task=$1; runs=$2; seeds=${SEEDS:-0}
+    suffix() { [ "$1" = mean ] || echo "_$1"; }  # the folder suffix of an action kind
     for a in ${EVAL_ACTIONS:-mean}; do
       case "$a" in mean|sample) ;; *) echo "eval-runs: EVAL_ACTIONS holds '$a': use mean and/or sample"; exit 2 ;; esac
     done
     for a in ${EVAL_ACTIONS:-mean}; do
-      sfx=$([ "$a" = mean ] || echo "_$a")
+      sfx=$(suffix "$a")
       for s in $seeds; do for v in ours rl; do
         name="${task}_${v}_s${s}"
         timeout ${EVAL_TIMEOUT:-300} python train/eval.py --checkpoint "$runs/$name/latest.pt" --cloud-mode train \
@@ -252,7 +253,7 @@ PY
     done
     wait
     for a in ${EVAL_ACTIONS:-mean}; do
-      sfx=$([ "$a" = mean ] || echo "_$a"); tables=()
+      sfx=$(suffix "$a"); tables=()
       for s in $seeds; do for v in ours rl; do tables+=("$out/eval_${task}_${v}_s${s}$sfx/per_object.csv"); done; done
       python train/eval.py --from-tables "${tables[@]}" --out "$out/eval_${task}$sfx" > "$out/eval_${task}$sfx.log" 2>&1 \
         || echo "eval join$sfx failed: $?" >> "$out/failures.txt"
