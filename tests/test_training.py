@@ -1034,3 +1034,93 @@ def test_pack_runs_carries_a_run_that_resumes_exactly(tmp_path):
         pack_runs.load(str(tmp_path / "parts"), str(tmp_path / "back2"))
     with pytest.raises(SystemExit, match="no run with a latest.pt under"):
         pack_runs.save(str(tmp_path / "parts"), str(tmp_path / "p2"))
+
+
+def test_probe_kl_measures_one_update_from_the_same_start(rl_checkpoint, capsys):
+    """train/probe_kl.py runs each setting's update from the checkpoint's weights on one rollout: a
+    rate of 0 moves nothing (KL exactly 0), the same setting twice gives the same KL (weights,
+    optimiser and storage restored, same mini-batch order), a larger rate moves the policy further,
+    and the adaptive row starts from the checkpoint's rate. Bad lists name the bad value."""
+    import probe_kl
+
+    res = probe_kl.main(["--checkpoint", rl_checkpoint, "--replicas", "1", "--warmup", "1",
+                         "--lrs", "0,1e-4,1e-4,1e-2", "--value-coefs", "2"])
+    rows = res[0]["rows"]
+    assert [r["name"] for r in rows] == ["adaptive", "fixed lr=0 vc=2", "fixed lr=0.0001 vc=2", "fixed lr=0.0001 vc=2",
+                                         "fixed lr=0.01 vc=2"]
+    assert rows[0]["lr"] == res[0]["checkpoint_lr"] and rows[0]["kl_start"] == 0.0
+    assert rows[1]["kl_mean"] < 1e-12 and rows[1]["dmu_mean"] < 1e-6  # float rounding of another batch size only
+    assert rows[2]["kl_mean"] == rows[3]["kl_mean"] > 0.0
+    assert rows[4]["kl_mean"] > 10 * rows[2]["kl_mean"]
+    assert rows[2]["samples"] == res[0]["num_envs"] * 4  # every sample of the 4-step rollout
+    steps = 2 * 2  # CPU: 2 epochs x 2 mini-batches
+    assert all(len(r["minibatch_lr"]) == steps for r in rows)
+    assert rows[4]["minibatch_lr"] == [pytest.approx(1e-2)] * steps  # fixed: every step at its rate
+    kls = rows[0]["minibatch_kl"]
+    assert kls[0] < 1e-9 < kls[-1]  # adaptive: the first decision sees the rollout's own weights
+    assert "| fixed lr=0.01 vc=2 |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="'x' is not a number"):
+        probe_kl.parse_floats("1e-5,x", "--lrs")
+    with pytest.raises(SystemExit, match="'-1' must be a finite number >= 0"):
+        probe_kl.parse_floats("-1", "--value-coefs")
+
+
+def _step_lrs(runner, updates: int) -> list[float]:
+    """The learning rates the optimiser stepped with over ``updates`` rollouts + PPO updates of a
+    schedule that always sees too large a KL (desired_kl 1e-12): the rate falls 1.5x per mini-batch."""
+    alg = runner.alg
+    alg.desired_kl = 1e-12
+    seen: list[float] = []
+    alg.optimizer.register_step_pre_hook(lambda opt, a, k: seen.append(opt.param_groups[0]["lr"]))  # after AffordPPO's
+    for _ in range(updates):
+        obs = runner.env.get_observations()
+        with torch.inference_mode():
+            for _ in range(4):
+                obs, rew, dones, extras = runner.env.step(alg.act(obs))
+                alg.process_env_step(obs, rew, dones, extras)
+            alg.compute_returns(obs)
+        alg.update()
+    return seen
+
+
+def test_lr_min_lowers_the_schedules_floor_and_resumes_with_it(tmp_path):
+    """``--lr-min`` lets the adaptive schedule step below rsl-rl's hard-coded 1e-5 and stop at the
+    given floor; without it the floor stays rsl-rl's (and no optimiser hooks are added). The rate
+    logged and checkpointed is the one the optimiser stepped with, a resumed run continues from it,
+    and a resume keeps the run's floor unless --lr-min is given. Bad floors are refused by name."""
+    import run
+
+    plain = make_runner(tmp_path / "plain", "--task", "close_door", "--variant", "rl")
+    assert plain.alg.lr_scale == 1.0 and not plain.alg.optimizer._optimizer_step_pre_hooks
+    lrs = _step_lrs(plain, 8)  # 8 updates x 2 mini-batches: 3e-4 / 1.5^k reaches 1e-5
+    assert min(lrs) == pytest.approx(1e-5) and lrs[-1] == pytest.approx(1e-5)
+
+    low = make_runner(tmp_path / "low", "--task", "close_door", "--variant", "rl", "--lr-min", "1e-6")
+    assert low.alg.step_learning_rate == pytest.approx(3e-4) and low.alg.lr_scale == pytest.approx(0.1)
+    lrs = _step_lrs(low, 8)
+    assert 1e-4 < lrs[0] <= 3e-4  # the first step starts from the start rate (at most one 1.5x cut before it)
+    assert min(lrs) == pytest.approx(1e-6) and lrs[-1] == pytest.approx(1e-6)
+    assert all(b <= a * (1 + 1e-9) for a, b in zip(lrs, lrs[1:]))  # only ever lowered here
+    assert sum(1e-6 * 1.01 < x < 1e-5 * 0.99 for x in lrs) >= 3  # rates between the two floors were used
+    assert low.alg.optimizer.param_groups[0]["lr"] == pytest.approx(low.alg.learning_rate)  # between steps: unscaled
+
+    low.save(str(tmp_path / "low" / "model_x.pt"))
+    ck = torch.load(tmp_path / "low" / "latest.pt", weights_only=False)
+    assert ck["learning_rate"] == pytest.approx(1e-6) and ck["run_info"]["lr_min"] == pytest.approx(1e-6)
+    again = make_runner(tmp_path / "again", "--task", "close_door", "--variant", "rl", "--lr-min", "1e-6")
+    again.load(str(tmp_path / "low" / "latest.pt"))
+    assert again.alg.step_learning_rate == pytest.approx(1e-6)
+    assert _step_lrs(again, 1)[0] == pytest.approx(1e-6)  # it steps on from the run's rate
+    to_plain = make_runner(tmp_path / "to_plain", "--task", "close_door", "--variant", "rl")
+    to_plain.load(str(tmp_path / "low" / "latest.pt"))
+    assert to_plain.alg.step_learning_rate == pytest.approx(1e-6)  # rsl-rl's floor applies from its next change
+
+    args = run.parse_args(["--resume", str(tmp_path / "low" / "latest.pt"), "--device", "cpu"])
+    run.check_args(args)
+    assert args.lr_min == pytest.approx(1e-6)  # kept from the run
+    args = run.parse_args(["--resume", str(tmp_path / "low" / "latest.pt"), "--device", "cpu", "--lr-min", "3e-6"])
+    run.check_args(args)
+    assert args.lr_min == pytest.approx(3e-6)  # given: the floor changes from here on
+    for bad in ("0", "-1e-6", "1e-3", "nan"):
+        with pytest.raises(SystemExit, match=r"--lr-min \S+: give a rate > 0 and at most the initial learning rate"):
+            run.runner_cfg(args_for(tmp_path, f"--lr-min={bad}"), 2, True)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -103,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="samples per PPO minibatch at most: raises num_mini_batches above the reference's 8 when "
                         "a minibatch would hold more (its per-point activations must fit the card: about 4.4 GB "
                         "per 1000 samples of 2112 points in bf16); two runs sharing an 80 GB card: 4096")
+    p.add_argument("--lr-min", type=float, default=None,
+                   help="floor of the adaptive learning-rate schedule (default rsl-rl's 1e-5; the ceiling scales with "
+                        "it, 1e-2 x lr_min / 1e-5). A resumed run keeps its own unless this is given; given, the "
+                        "run continues from its current rate with the new floor")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="task field or env option, repeatable (e.g. success_fraction=0.75, episode_length=96, "
                         "robot__finger_effort=10); recorded in run_info: a resumed run keeps them and train/eval.py "
@@ -150,6 +155,12 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     from warp_afford.models import default_train_cfg
 
     train_cfg = default_train_cfg(num_steps_per_env=args.steps_per_env, save_interval=args.checkpoint_every)
+    lr_min = getattr(args, "lr_min", None)
+    if lr_min is not None:
+        if not (math.isfinite(lr_min) and 0 < lr_min <= train_cfg["algorithm"]["learning_rate"]):
+            raise SystemExit(f"--lr-min {lr_min:g}: give a rate > 0 and at most the initial learning rate "
+                             f"{train_cfg['algorithm']['learning_rate']:g}")
+        train_cfg["algorithm"]["learning_rate_min"] = float(lr_min)
     precision = "fp32" if cpu else (args.precision or "bf16")
     if cpu:
         train_cfg["algorithm"]["num_mini_batches"] = 2
@@ -275,6 +286,8 @@ def apply_resume(args) -> None:
                          "the run as it was, or start a new run")
     for d, v in wanted.items():
         setattr(args, d, v)
+    if "lr_min" in info and not given("lr_min"):  # the run's floor, unless --lr-min is given (then it changes)
+        args.lr_min = float(info["lr_min"])
     if args.raycast_scores is None:  # the maps its policy trained with, unless --raycast-scores is given
         from warp_afford.affordance.loop import trained_raycast_scores
 
@@ -381,7 +394,8 @@ def build(args):
                 cp_precision=acfg.cp_precision, buffer_capacity=acfg.buffer_capacity, success_gate=acfg.success_gate,
                 raycast_scores=acfg.raycast_scores,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
-                num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides))
+                num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides),
+                lr_min=float(train_cfg["algorithm"].get("learning_rate_min", 1e-5)))
     info["run_objects"] = list(vocab)  # every process's objects: eval.py's train split
     info["objects_source"] = [os.path.abspath(x) for x in args.objects] if args.objects else None
     if args.variant == "multitask":

@@ -22,13 +22,29 @@ update's forward pass is from the one the actions were drawn with (0 when both a
 on CUDA the fused bf16 acting kernels and the compiled bf16 update round differently). A
 ``kl_start`` near ``desired_kl / 2`` would keep the schedule from ever raising the learning rate.
 Two more device -> host reads per iteration.
+
+Its adaptive schedule can go lower than rsl-rl's: rsl-rl clamps the rate to [1e-5, 1e-2] inside
+``PPO.update`` (hard-coded), and session 34's pull_drawer runs sat at that floor for 16-54 % of their
+iterations with a KL of about twice ``desired_kl`` there (``train/probe_kl.py``). With
+``learning_rate_min`` (``train/run.py --lr-min``) the schedule runs unchanged on a rate scaled by
+``learning_rate_min / 1e-5``: the ``x 1.5`` / ``/ 1.5`` steps are scale-free, so the rate the optimiser
+steps with (:attr:`AffordPPO.step_learning_rate`, logged and checkpointed) is clamped to
+``[learning_rate_min, 1e-2 * learning_rate_min / 1e-5]``. rsl-rl's own ``learning_rate`` attribute is then
+the schedule's unscaled value; optimiser hooks apply the scale for each step only. At the default
+(1e-5) nothing changes.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 from rsl_rl.algorithms import PPO
 from rsl_rl.storage import RolloutStorage
+
+
+RSL_LR_MIN = 1e-5
+"""The floor of rsl-rl's adaptive schedule (hard-coded in ``rsl_rl.algorithms.PPO.update``)."""
 
 
 def _select(v, keep: torch.Tensor):
@@ -43,8 +59,19 @@ def _select(v, keep: torch.Tensor):
 class AffordPPO(PPO):
     """PPO whose updates never see a transition of a broken env (see the module docstring)."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, learning_rate_min: float = RSL_LR_MIN, **kwargs):
         super().__init__(*args, **kwargs)
+        lr_min = float(learning_rate_min)
+        if not (math.isfinite(lr_min) and lr_min > 0):
+            raise ValueError(f"learning_rate_min={learning_rate_min!r}: give a rate > 0 (rsl-rl's floor is {RSL_LR_MIN:g})")
+        self.lr_scale = lr_min / RSL_LR_MIN
+        """The optimiser's rate over rsl-rl's ``learning_rate`` (1 at rsl-rl's floor: no hooks)."""
+        if self.lr_scale != 1.0:
+            self.learning_rate = self.learning_rate / self.lr_scale  # the schedule's value
+            for g in self.optimizer.param_groups:
+                g["lr"] = self.learning_rate
+            self.optimizer.register_step_pre_hook(lambda opt, args, kwargs: self._set_group_lr(self.step_learning_rate))
+            self.optimizer.register_step_post_hook(lambda opt, args, kwargs: self._set_group_lr(self.learning_rate))
         self.invalid: torch.Tensor | None = None
         """bool [T, E, 1]: the rollout's transitions of broken envs (rewritten every rollout)."""
         self.num_invalid_last = 0
@@ -60,6 +87,20 @@ class AffordPPO(PPO):
             return kl
 
         self.actor.get_kl_divergence = recorded_kl  # this instance only: what PPO.update calls
+
+    @property
+    def step_learning_rate(self) -> float:
+        """The rate the optimiser steps with: rsl-rl's ``learning_rate`` x :attr:`lr_scale`."""
+        return self.learning_rate * self.lr_scale
+
+    def set_step_learning_rate(self, lr: float) -> None:
+        """Set the rate the optimiser steps with (e.g. from a checkpoint)."""
+        self.learning_rate = float(lr) / self.lr_scale
+        self._set_group_lr(self.learning_rate)
+
+    def _set_group_lr(self, lr: float) -> None:
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
 
     def process_env_step(self, obs, rewards, dones, extras) -> None:
         st = self.storage

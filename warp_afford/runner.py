@@ -86,6 +86,11 @@ def randomize_episode_phase(env) -> None:
     buf.copy_(torch.randint(0, int(env.max_episode_length), tuple(buf.shape), device=buf.device))
 
 
+def _step_lr(alg) -> float:
+    """The rate the optimiser steps with (AffordPPO's ``step_learning_rate``; rsl-rl's otherwise)."""
+    return float(getattr(alg, "step_learning_rate", alg.learning_rate))
+
+
 def _finished(dones: torch.Tensor, extras: dict) -> torch.Tensor:
     """bool [E]: episodes that ended this step, without those cut short by broken physics."""
     d = dones.bool()
@@ -232,7 +237,7 @@ class AffordRunner(OnPolicyRunner):
             self.completed_iterations = it + 1
             self.last_stats = dict(stats)
             self.logger.log(it=it, start_it=start_it, total_it=total_it, collect_time=collect_time,
-                            learn_time=learn_time, loss_dict=loss_dict, learning_rate=self.alg.learning_rate,
+                            learn_time=learn_time, loss_dict=loss_dict, learning_rate=_step_lr(self.alg),
                             action_std=self.alg.get_policy().output_std, rnd_weight=None, print_minimal=bar is not None)
             if self.logger.writer is not None:
                 for k, v in stats.items():
@@ -344,7 +349,7 @@ class AffordRunner(OnPolicyRunner):
         d = self.alg.save()
         d.update(
             iter=self.completed_iterations,
-            learning_rate=self.alg.learning_rate,
+            learning_rate=_step_lr(self.alg),  # the rate of the optimiser's steps (AffordPPO's floor applied)
             world_size=self.gpu_world_size,
             ranks=ranks,
             train_cfg=self.cfg,
@@ -369,9 +374,13 @@ class AffordRunner(OnPolicyRunner):
             raise FileNotFoundError(f"checkpoint not found: {path}")
         d = torch.load(path, weights_only=False, map_location=map_location or self.device)
         self.alg.load(d, load_cfg, strict)
-        self.alg.learning_rate = d.get("learning_rate", self.alg.learning_rate)
-        for g in self.alg.optimizer.param_groups:
-            g["lr"] = self.alg.learning_rate
+        lr = d.get("learning_rate", _step_lr(self.alg))
+        if hasattr(self.alg, "set_step_learning_rate"):  # the schedule continues from the run's step rate
+            self.alg.set_step_learning_rate(lr)
+        else:
+            self.alg.learning_rate = lr
+            for g in self.alg.optimizer.param_groups:
+                g["lr"] = lr
         self.completed_iterations = int(d["iter"])
         self.current_learning_iteration = self.completed_iterations
         ranks = d.get("ranks") or [{"env": d.get("env"), "rng": d.get("rng"), "affordance": d.get("affordance")}]

@@ -1,0 +1,220 @@
+"""How far one PPO update moves a trained policy, per learning rate and loss: the KL that the
+adaptive schedule (desired_kl 0.008, floor 1e-5) tries to hold.
+
+Session 34's resumed pull_drawer runs sat at rsl-rl's learning-rate floor (1e-5) for 16-54 % of
+their iterations while the mean KL the schedule saw there was ~0.015, higher than at larger rates
+(~0.008). One update at the floor moving the policy that far means that the floor does not bound
+the step; this probe measures it directly. From one checkpoint it builds the envs (the run's train
+objects x ``--replicas``, the checkpoint's Contact Predictor scoring them, frozen), lets the policy
+act for ``--warmup`` rollouts (no update) so that the envs leave their reset states, collects one
+rollout of the run's length, and then runs the run's PPO update on that same rollout from the same
+weights and optimiser state once per setting:
+
+- ``adaptive``: the run's own schedule from the checkpoint's learning rate (what training did);
+- ``fixed`` at each of ``--lrs`` with each ``--value-coefs`` (0 takes the critic's loss out, so it
+  shows how much of the move comes through the encoder the actor and critic share).
+
+For each it reports the KL between the rollout's action distributions and the updated policy's over
+every sample (mean and p95), the mean |delta mu| of the action means, the learning rate of every
+optimiser step (``minibatch_lr``), and for ``adaptive`` the KL each mini-batch's schedule decision saw
+(``minibatch_kl``, cumulative since the rollout) and the learning rate it ended at. Every setting sees the same mini-batch order
+(torch's RNG is re-seeded before each). Figures go to ``--out`` as JSON and Markdown.
+
+    python train/probe_kl.py --checkpoint runs/pull_drawer_rl_s3/latest.pt --device cpu --replicas 2 \\
+        --lrs 1e-5,1e-4,3e-4 --value-coefs 2,0 --out probe_kl/rl_s3
+
+On the CPU the policy runs in float32 (the bf16 paths are CUDA only), and with fewer envs than the
+run's (``--replicas``; the mini-batch count stays the run's, so mini-batches are smaller): the probe
+measures the update's step, not the training's throughput.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+
+def parse_floats(text: str, name: str) -> list[float]:
+    """``"1e-5,3e-4"`` -> [1e-05, 0.0003]; an error naming ``name`` for anything else."""
+    out = []
+    for part in str(text).split(","):
+        part = part.strip()
+        try:
+            v = float(part)
+        except ValueError:
+            raise SystemExit(f"{name} {text!r}: {part!r} is not a number (give a comma-separated list, e.g. 1e-5,3e-4)")
+        if not math.isfinite(v) or v < 0:
+            raise SystemExit(f"{name} {text!r}: {part!r} must be a finite number >= 0")
+        out.append(v)
+    return out
+
+
+def settings(ck_lr: float, lrs: list[float], value_coefs: list[float], run_value_coef: float) -> list[dict]:
+    """The updates to run: the run's adaptive one, then fixed rates x value-loss coefficients."""
+    out = [dict(name="adaptive", schedule="adaptive", lr=float(ck_lr), value_coef=float(run_value_coef))]
+    for vc in value_coefs:
+        for lr in lrs:
+            out.append(dict(name=f"fixed lr={lr:g} vc={vc:g}", schedule="fixed", lr=float(lr), value_coef=float(vc)))
+    return out
+
+
+def distribution_kl(alg, storage, chunk: int = 256) -> dict:
+    """KL(rollout distribution || current policy) over every stored sample, and mean |delta mu|."""
+    import torch
+
+    obs = storage.observations.flatten(0, 1)
+    old = tuple(p.flatten(0, 1) for p in storage.distribution_params)
+    kls, dmu = [], []
+    with torch.no_grad():
+        for s in range(0, obs.batch_size[0], chunk):
+            alg.actor(obs[s : s + chunk], stochastic_output=True)
+            new = tuple(p.float() for p in alg.actor.output_distribution_params)
+            o = tuple(p[s : s + chunk].float() for p in old)
+            kls.append(alg.actor.get_kl_divergence(o, new).reshape(-1).float())
+            dmu.append((new[0] - o[0]).abs().mean(dim=-1))
+    kl = torch.cat(kls)
+    d = torch.cat(dmu)
+    return dict(kl_mean=float(kl.mean()), kl_p95=float(torch.quantile(kl, 0.95)), kl_max=float(kl.max()),
+                dmu_mean=float(d.mean()), samples=int(kl.numel()))
+
+
+def probe_checkpoint(path: str, device: str = "cpu", replicas: int = 2, warmup: int = 2, lrs=(1e-5, 1e-4, 3e-4),
+                     value_coefs=(2.0, 0.0), seed: int = 0, num_objects: int | None = None) -> dict:
+    """Run the probe on one checkpoint (see the module docstring); returns its figures."""
+    import torch
+
+    from warp_afford import resolve_device
+    from warp_afford.runner import randomize_episode_phase
+    from warp_afford.tasks import get_task
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from eval import build_policy_env, load_checkpoint, split_objects
+
+    if replicas < 1:
+        raise SystemExit(f"--replicas {replicas}: give at least 1 env per object")
+    if warmup < 0:
+        raise SystemExit(f"--warmup {warmup}: give 0 or more rollouts")
+    device = resolve_device(device)
+    ck, info = load_checkpoint(path, device)
+    task = get_task(info["task"])
+    objs = split_objects(info, task.category, "train", path)
+    if num_objects:
+        objs = objs[:num_objects]
+    env, runner, _ = build_policy_env(ck, info, objs, replicas, device, info.get("cloud_mode", "presampled"))
+    alg = runner.alg
+    alg.load(ck, {"actor": True, "critic": True, "optimizer": True}, strict=True)
+    run_alg = (ck.get("train_cfg") or {}).get("algorithm", {})
+    ck_lr = float(alg.step_learning_rate)  # the rate the run's optimiser stepped with (its --lr-min applied)
+    plan = settings(ck_lr, list(lrs), list(value_coefs), float(run_alg.get("value_loss_coef", alg.value_loss_coef)))
+
+    torch.manual_seed(seed)
+    env.reset()
+    randomize_episode_phase(env)
+    orig_update = alg.update
+    rows: list[dict] = []
+    calls = {"n": 0}
+
+    def probing_update():
+        calls["n"] += 1
+        if calls["n"] <= warmup:  # warm-up rollouts: the policy acts, nothing is learned
+            alg.storage.clear()
+            return {}
+        snap = dict(actor=copy.deepcopy(alg._raw_actor.state_dict()), critic=copy.deepcopy(alg._raw_critic.state_dict()),
+                    optim=copy.deepcopy(alg.optimizer.state_dict()), storage=copy.deepcopy(alg.storage),
+                    has_invalid=getattr(alg, "_has_invalid", False), schedule=alg.schedule, vc=alg.value_loss_coef)
+        for s in plan:
+            alg._raw_actor.load_state_dict(snap["actor"])
+            alg._raw_critic.load_state_dict(snap["critic"])
+            alg.optimizer.load_state_dict(copy.deepcopy(snap["optim"]))  # it keeps the given tensors: Adam would step them
+            alg.storage = copy.deepcopy(snap["storage"])
+            alg._has_invalid = snap["has_invalid"]
+            alg.schedule, alg.value_loss_coef = s["schedule"], s["value_coef"]
+            alg.set_step_learning_rate(s["lr"])
+            torch.manual_seed(seed + 1)  # the same mini-batch order for every setting
+            trace: list[tuple[float, float]] = []  # per optimiser step: the mini-batch's KL (adaptive only), the rate
+            hook = alg.optimizer.register_step_pre_hook(lambda opt, a, k: trace.append(
+                (float(alg._kls[-1]) if alg._kls else float("nan"), float(opt.param_groups[0]["lr"]))))
+            try:
+                out = orig_update()
+            finally:
+                hook.remove()
+            row = dict(s, **distribution_kl(alg, snap["storage"]), lr_end=float(alg.step_learning_rate),
+                       minibatch_kl=[t[0] for t in trace], minibatch_lr=[t[1] for t in trace])
+            if "kl_start" in out:
+                row["kl_start"] = out["kl_start"]
+                row["kl_minibatch_mean"] = out["kl_mean"]
+            row["value_loss"] = float(out.get("value", out.get("value_function", float("nan"))))
+            rows.append(row)
+            print(f"[probe] {os.path.basename(os.path.dirname(path))}: {s['name']}: KL {row['kl_mean']:.2e} "
+                  f"(p95 {row['kl_p95']:.2e}), |dmu| {row['dmu_mean']:.3e}, lr at the end {row['lr_end']:.1e}", flush=True)
+        alg._raw_actor.load_state_dict(snap["actor"])  # the checkpoint's weights again, as loaded
+        alg._raw_critic.load_state_dict(snap["critic"])
+        alg.optimizer.load_state_dict(copy.deepcopy(snap["optim"]))
+        alg.schedule, alg.value_loss_coef = snap["schedule"], snap["vc"]
+        alg.set_step_learning_rate(ck_lr)
+        alg.storage.clear()
+        return {}
+
+    alg.update = probing_update
+    try:
+        runner.learn(warmup + 1)
+    finally:
+        alg.update = orig_update
+    return dict(checkpoint=os.path.abspath(path), iteration=int(ck.get("iter", -1)), run=info.get("variant"),
+                seed=int(info.get("seed", 0)), device=str(device), num_envs=env.num_envs, objects=len(objs),
+                warmup=warmup, checkpoint_lr=ck_lr, desired_kl=alg.desired_kl, rows=rows)
+
+
+def markdown(results: list[dict]) -> str:
+    lines = ["| checkpoint | iteration | setting | lr | value coef | KL mean | KL p95 | mean abs dmu | lr at end |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        name = os.path.basename(os.path.dirname(r["checkpoint"])) or r["checkpoint"]
+        for row in r["rows"]:
+            lines.append(f"| {name} | {r['iteration']} | {row['name']} | {row['lr']:.1e} | {row['value_coef']:g} | "
+                         f"{row['kl_mean']:.2e} | {row['kl_p95']:.2e} | {row['dmu_mean']:.2e} | {row['lr_end']:.1e} |")
+    return "\n".join(lines) + "\n"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", nargs="+", required=True, help="checkpoints of train/run.py")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--replicas", type=int, default=2, help="envs per train object")
+    p.add_argument("--num-objects", type=int, default=None, help="only the first N train objects")
+    p.add_argument("--warmup", type=int, default=2, help="rollouts acted (no update) before the probed one")
+    p.add_argument("--lrs", default="1e-5,1e-4,3e-4", help="fixed learning rates to try")
+    p.add_argument("--value-coefs", default="2,0", help="value-loss coefficients to try at each fixed rate")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="directory for probe_kl.json and probe_kl.md")
+    return p
+
+
+def main(argv=None) -> list[dict]:
+    args = build_parser().parse_args(argv)
+    lrs = parse_floats(args.lrs, "--lrs")
+    vcs = parse_floats(args.value_coefs, "--value-coefs")
+    import warp as wp
+
+    wp.config.quiet = True
+    results = [probe_checkpoint(c, args.device, args.replicas, args.warmup, lrs, vcs, args.seed, args.num_objects)
+               for c in args.checkpoint]
+    md = markdown(results)
+    print(md)
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "probe_kl.json"), "w") as f:
+            json.dump(results, f, indent=1)
+        with open(os.path.join(args.out, "probe_kl.md"), "w") as f:
+            f.write(md)
+    return results
+
+
+if __name__ == "__main__":
+    main()
