@@ -186,6 +186,29 @@ def test_gpu_evidence_eval_runs_evaluates_each_kind_of_actions_asked(tmp_path):
     proc = subprocess.run(["bash", script, "eval-runs", str(tmp_path / "o2"), "pull_drawer", str(tmp_path / "none")],
                           capture_output=True, text=True, cwd=ROOT, env=dict(env, EVAL_ACTIONS="mean mode"), timeout=60)
     assert proc.returncode == 2 and "EVAL_ACTIONS holds 'mode': use mean and/or sample" in proc.stdout
+    assert "_best" not in failures  # no selection unless EVAL_SELECT_EVERY is given
+
+
+def test_gpu_evidence_eval_runs_selects_the_best_checkpoint_when_asked(tmp_path):
+    """EVAL_SELECT_EVERY=N adds one `eval.py --select-best --select-every N` per run directory (mean
+    actions) into eval_*_best, joined on its own into eval_TASK_best (here no run exists: each fails by
+    name); a bad N is refused before anything starts."""
+    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
+    out = tmp_path / "o"
+    env = dict(os.environ, SEEDS="0", EVAL_SELECT_EVERY="2", EVAL_TIMEOUT="200", EVAL_SELECT_TIMEOUT="200")
+    proc = subprocess.run(["bash", script, "eval-runs", str(out), "pull_drawer", str(tmp_path / "none")],
+                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    failures = (out / "failures.txt").read_text()
+    for name in ("ours_s0_best", "rl_s0_best"):
+        assert f"eval pull_drawer_{name} failed" in failures
+        log = (out / f"eval_pull_drawer_{name}.log").read_text()
+        assert "checkpoint or run directory not found" in log and str(tmp_path / "none" / f"pull_drawer_{name[:-5]}") in log
+    assert "eval join_best failed" in failures and "eval join failed" in failures
+    for bad in ("0", "x", "1.5"):
+        proc = subprocess.run(["bash", script, "eval-runs", str(tmp_path / f"b{bad}"), "pull_drawer", str(tmp_path)],
+                              capture_output=True, text=True, cwd=ROOT, env=dict(env, EVAL_SELECT_EVERY=bad), timeout=60)
+        assert proc.returncode == 2 and f"EVAL_SELECT_EVERY must be a whole number >= 1 (got '{bad}')" in proc.stdout
 
 
 def test_gpu_evidence_runs_out_returns_one_packing_in_batches_of_four_parts(tmp_path):

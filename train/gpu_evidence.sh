@@ -16,7 +16,8 @@
 #   bash train/gpu_evidence.sh share   OUT_DIR [MINUTES]  # RUNS=6 runs at 352 envs sharing the card: time-sliced vs MPS (share.json)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
 #   bash train/gpu_evidence.sh eval-runs OUT_DIR TASK RUNS_DIR   # SEEDS="0 1 2": ours + rl latest.pt of each seed, in parallel, joined
-#        (EVAL_ACTIONS="mean sample": the stochastic policy as well, into eval_*_sample)
+#        (EVAL_ACTIONS="mean sample": the stochastic policy as well, into eval_*_sample;
+#         EVAL_SELECT_EVERY=N: also each run's best checkpoint on train ASR, the paper's protocol, into eval_*_best)
 #   bash train/gpu_evidence.sh runs-out OUT_DIR RUNS_DIR BATCH   # BATCH 0 packs RUNS_DIR's runs (pack_runs.py) into RUNS_PACK; each BATCH returns 4 parts
 #   bash train/gpu_evidence.sh cache-save OUT_DIR         # this machine's Warp + Inductor kernel caches as <= 15 MB parts
 #   bash train/gpu_evidence.sh cache-load DIR             # restore them on a fresh machine (DIR: the carried parts)
@@ -237,11 +238,17 @@ PY
     # joined. EVAL_FLAGS: more eval.py flags (e.g. --num-objects 2 --device cpu for a trial run).
     # EVAL_ACTIONS="mean sample": also the stochastic policy (eval.py --actions sample), all processes at
     # once, into eval_*_sample (the deterministic "mean", the paper's protocol, keeps the plain names).
+    # EVAL_SELECT_EVERY=N: also the paper's protocol over each run's own checkpoints (eval.py
+    # --select-best --select-every N on the run directory: every N-th model_<iteration>.pt of this
+    # machine's rounds and latest.pt, each on the train objects, the best then on the test ones too),
+    # mean actions, one process per run, EVAL_SELECT_TIMEOUT s each (default 900), into eval_*_best.
     task=$1; runs=$2; seeds=${SEEDS:-0}
     suffix() { [ "$1" = mean ] || echo "_$1"; }  # the folder suffix of an action kind
     for a in ${EVAL_ACTIONS:-mean}; do
       case "$a" in mean|sample) ;; *) echo "eval-runs: EVAL_ACTIONS holds '$a': use mean and/or sample"; exit 2 ;; esac
     done
+    sel=${EVAL_SELECT_EVERY:-}
+    case "$sel" in ''|*[!0-9]*|0) [ -z "$sel" ] || { echo "eval-runs: EVAL_SELECT_EVERY must be a whole number >= 1 (got '$sel')"; exit 2; } ;; esac
     for a in ${EVAL_ACTIONS:-mean}; do
       sfx=$(suffix "$a")
       for s in $seeds; do for v in ours rl; do
@@ -251,8 +258,17 @@ PY
           --out "$out/eval_$name$sfx" > "$out/eval_$name$sfx.log" 2>&1 || echo "eval $name$sfx failed: $?" >> "$out/failures.txt" &
       done; done
     done
+    if [ -n "$sel" ]; then
+      for s in $seeds; do for v in ours rl; do
+        name="${task}_${v}_s${s}"
+        timeout ${EVAL_SELECT_TIMEOUT:-900} python train/eval.py --checkpoint "$runs/$name" --select-best \
+          --select-every "$sel" --cloud-mode train --replicas ${EVAL_REPLICAS:-4} --episodes ${EVAL_EPISODES:-4} \
+          ${EVAL_FLAGS:-} --out "$out/eval_${name}_best" > "$out/eval_${name}_best.log" 2>&1 \
+          || echo "eval ${name}_best failed: $?" >> "$out/failures.txt" &
+      done; done
+    fi
     wait
-    for a in ${EVAL_ACTIONS:-mean}; do
+    for a in ${EVAL_ACTIONS:-mean} ${sel:+best}; do
       sfx=$(suffix "$a"); tables=()
       for s in $seeds; do for v in ours rl; do tables+=("$out/eval_${task}_${v}_s${s}$sfx/per_object.csv"); done; done
       python train/eval.py --from-tables "${tables[@]}" --out "$out/eval_${task}$sfx" > "$out/eval_${task}$sfx.log" 2>&1 \
