@@ -1124,3 +1124,55 @@ def test_lr_min_lowers_the_schedules_floor_and_resumes_with_it(tmp_path):
     for bad in ("0", "-1e-6", "1e-3", "nan"):
         with pytest.raises(SystemExit, match=r"--lr-min \S+: give a rate > 0 and at most the initial learning rate"):
             run.runner_cfg(args_for(tmp_path, f"--lr-min={bad}"), 2, True)
+
+
+def test_kl_schedule_update_keeps_one_rate_per_update_and_adapts_it_once(tmp_path):
+    """``--kl-schedule update``: every optimiser step of an update uses the same rate, and the rate
+    changes once after it by the rsl-rl rule on the update's KL (too large: / 1.5 down to the floor;
+    too small: x 1.5), which ``kl_mean`` reports (no ``kl_start``); the setting is in run_info, and a
+    resume keeps it unless given."""
+    import run
+
+    r = make_runner(tmp_path / "u", "--task", "close_door", "--variant", "rl", "--kl-schedule", "update")
+    alg = r.alg
+    assert alg.kl_schedule == "update" and alg.schedule == "per_update"
+    seen: list[float] = []
+    alg.optimizer.register_step_pre_hook(lambda opt, a, k: seen.append(opt.param_groups[0]["lr"]))
+
+    def one_update():
+        obs = r.env.get_observations()
+        with torch.inference_mode():
+            for _ in range(4):
+                obs, rew, dones, extras = r.env.step(alg.act(obs))
+                alg.process_env_step(obs, rew, dones, extras)
+            alg.compute_returns(obs)
+        seen.clear()
+        return alg.update()
+
+    alg.desired_kl = 1e-12  # every update's KL is too large
+    rates = [alg.step_learning_rate]
+    for _ in range(10):
+        out = one_update()
+        assert len(seen) == 4 and all(x == seen[0] for x in seen) and seen[0] == pytest.approx(rates[-1])
+        assert out["kl_mean"] > 0 and "kl_start" not in out
+        rates.append(alg.step_learning_rate)
+    assert rates[1] == pytest.approx(3e-4 / 1.5) and rates[-1] == pytest.approx(1e-5)  # 3e-4 / 1.5^9 < 1e-5
+    alg.desired_kl = 1e3  # far too small
+    one_update()
+    assert alg.step_learning_rate == pytest.approx(1.5e-5)
+
+    r.save(str(tmp_path / "u" / "model_x.pt"))
+    ck = torch.load(tmp_path / "u" / "latest.pt", weights_only=False)
+    assert ck["run_info"]["kl_schedule"] == "update" and ck["train_cfg"]["algorithm"]["kl_schedule"] == "update"
+    args = run.parse_args(["--resume", str(tmp_path / "u" / "latest.pt"), "--device", "cpu"])
+    run.check_args(args)
+    assert args.kl_schedule == "update"
+    args = run.parse_args(["--resume", str(tmp_path / "u" / "latest.pt"), "--device", "cpu", "--kl-schedule", "minibatch"])
+    run.check_args(args)
+    assert args.kl_schedule == "minibatch"
+    plain = make_runner(tmp_path / "p", "--task", "close_door", "--variant", "rl")
+    assert plain.alg.kl_schedule == "minibatch" and plain.alg.schedule == "adaptive"
+    from warp_afford.ppo import AffordPPO
+
+    with pytest.raises(ValueError, match="kl_schedule='epoch': use one of minibatch, update"):
+        AffordPPO(alg.actor, alg.critic, alg.storage, kl_schedule="epoch")

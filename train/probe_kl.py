@@ -10,7 +10,8 @@ act for ``--warmup`` rollouts (no update) so that the envs leave their reset sta
 rollout of the run's length, and then runs the run's PPO update on that same rollout from the same
 weights and optimiser state once per setting:
 
-- ``adaptive``: the run's own schedule from the checkpoint's learning rate (what training did);
+- ``adaptive``: the run's own schedule (rsl-rl's per mini-batch, or ``--kl-schedule update``) from
+  the checkpoint's learning rate (what training did);
 - ``fixed`` at each of ``--lrs`` with each ``--value-coefs`` (0 takes the critic's loss out, so it
   shows how much of the move comes through the encoder the actor and critic share).
 
@@ -57,7 +58,7 @@ def parse_floats(text: str, name: str) -> list[float]:
 
 def settings(ck_lr: float, lrs: list[float], value_coefs: list[float], run_value_coef: float) -> list[dict]:
     """The updates to run: the run's adaptive one, then fixed rates x value-loss coefficients."""
-    out = [dict(name="adaptive", schedule="adaptive", lr=float(ck_lr), value_coef=float(run_value_coef))]
+    out = [dict(name="adaptive", schedule="adaptive", lr=float(ck_lr), value_coef=float(run_value_coef))]  # the run's
     for vc in value_coefs:
         for lr in lrs:
             out.append(dict(name=f"fixed lr={lr:g} vc={vc:g}", schedule="fixed", lr=float(lr), value_coef=float(vc)))
@@ -127,14 +128,17 @@ def probe_checkpoint(path: str, device: str = "cpu", replicas: int = 2, warmup: 
             return {}
         snap = dict(actor=copy.deepcopy(alg._raw_actor.state_dict()), critic=copy.deepcopy(alg._raw_critic.state_dict()),
                     optim=copy.deepcopy(alg.optimizer.state_dict()), storage=copy.deepcopy(alg.storage),
-                    has_invalid=getattr(alg, "_has_invalid", False), schedule=alg.schedule, vc=alg.value_loss_coef)
+                    has_invalid=getattr(alg, "_has_invalid", False), schedule=alg.schedule, vc=alg.value_loss_coef,
+                    per_update=alg._per_update)
         for s in plan:
             alg._raw_actor.load_state_dict(snap["actor"])
             alg._raw_critic.load_state_dict(snap["critic"])
             alg.optimizer.load_state_dict(copy.deepcopy(snap["optim"]))  # it keeps the given tensors: Adam would step them
             alg.storage = copy.deepcopy(snap["storage"])
             alg._has_invalid = snap["has_invalid"]
-            alg.schedule, alg.value_loss_coef = s["schedule"], s["value_coef"]
+            own = s["schedule"] == "adaptive"  # the run's own schedule (per mini-batch or per update)
+            alg.schedule, alg._per_update = (snap["schedule"], snap["per_update"]) if own else ("fixed", False)
+            alg.value_loss_coef = s["value_coef"]
             alg.set_step_learning_rate(s["lr"])
             torch.manual_seed(seed + 1)  # the same mini-batch order for every setting
             trace: list[tuple[float, float]] = []  # per optimiser step: the mini-batch's KL (adaptive only), the rate
@@ -156,7 +160,7 @@ def probe_checkpoint(path: str, device: str = "cpu", replicas: int = 2, warmup: 
         alg._raw_actor.load_state_dict(snap["actor"])  # the checkpoint's weights again, as loaded
         alg._raw_critic.load_state_dict(snap["critic"])
         alg.optimizer.load_state_dict(copy.deepcopy(snap["optim"]))
-        alg.schedule, alg.value_loss_coef = snap["schedule"], snap["vc"]
+        alg.schedule, alg.value_loss_coef, alg._per_update = snap["schedule"], snap["vc"], snap["per_update"]
         alg.set_step_learning_rate(ck_lr)
         alg.storage.clear()
         return {}

@@ -108,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="floor of the adaptive learning-rate schedule (default rsl-rl's 1e-5; the ceiling scales with "
                         "it, 1e-2 x lr_min / 1e-5). A resumed run keeps its own unless this is given; given, the "
                         "run continues from its current rate with the new floor")
+    p.add_argument("--kl-schedule", choices=("minibatch", "update"), default=None,
+                   help="when the adaptive learning rate changes: after every mini-batch (rsl-rl's, the default) or "
+                        "once per PPO update on the whole update's KL (warp_afford.ppo). A resumed run keeps its own "
+                        "unless this is given")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="task field or env option, repeatable (e.g. success_fraction=0.75, episode_length=96, "
                         "robot__finger_effort=10); recorded in run_info: a resumed run keeps them and train/eval.py "
@@ -161,6 +165,8 @@ def runner_cfg(args, num_envs: int, cpu: bool):
             raise SystemExit(f"--lr-min {lr_min:g}: give a rate > 0 and at most the initial learning rate "
                              f"{train_cfg['algorithm']['learning_rate']:g}")
         train_cfg["algorithm"]["learning_rate_min"] = float(lr_min)
+    if getattr(args, "kl_schedule", None) is not None:
+        train_cfg["algorithm"]["kl_schedule"] = args.kl_schedule
     precision = "fp32" if cpu else (args.precision or "bf16")
     if cpu:
         train_cfg["algorithm"]["num_mini_batches"] = 2
@@ -288,6 +294,8 @@ def apply_resume(args) -> None:
         setattr(args, d, v)
     if "lr_min" in info and not given("lr_min"):  # the run's floor, unless --lr-min is given (then it changes)
         args.lr_min = float(info["lr_min"])
+    if "kl_schedule" in info and not given("kl_schedule"):  # likewise the run's schedule
+        args.kl_schedule = info["kl_schedule"]
     if args.raycast_scores is None:  # the maps its policy trained with, unless --raycast-scores is given
         from warp_afford.affordance.loop import trained_raycast_scores
 
@@ -395,7 +403,8 @@ def build(args):
                 raycast_scores=acfg.raycast_scores,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides),
-                lr_min=float(train_cfg["algorithm"].get("learning_rate_min", 1e-5)))
+                lr_min=float(train_cfg["algorithm"].get("learning_rate_min", 1e-5)),
+                kl_schedule=train_cfg["algorithm"].get("kl_schedule", "minibatch"))
     info["run_objects"] = list(vocab)  # every process's objects: eval.py's train split
     info["objects_source"] = [os.path.abspath(x) for x in args.objects] if args.objects else None
     if args.variant == "multitask":

@@ -32,6 +32,17 @@ steps with (:attr:`AffordPPO.step_learning_rate`, logged and checkpointed) is cl
 ``[learning_rate_min, 1e-2 * learning_rate_min / 1e-5]``. rsl-rl's own ``learning_rate`` attribute is then
 the schedule's unscaled value; optimiser hooks apply the scale for each step only. At the default
 (1e-5) nothing changes.
+
+rsl-rl adapts the rate after every mini-batch, on the KL accumulated since the rollout: the first
+mini-batches of each update see a KL near 0 (the weights have barely moved) and raise the rate, and
+it is cut only once that KL passes ``2 x desired_kl``, so every update swings its rate and overshoots
+(session 34, ``train/probe_kl.py``: one update went 7.6e-5 -> 2.6e-4 -> 1e-5 and ended at a KL of 1.5x
+desired_kl, where a fixed 1e-5 gave 0.1x). ``kl_schedule="update"`` (``train/run.py --kl-schedule
+update``) instead keeps one rate through the update and adapts it once afterwards, by the same rule
+and bounds, on the KL between the rollout's action distributions and the updated policy over every
+``num_mini_batches``-th transition (one extra forward pass over a mini-batch's worth of samples,
+without gradients; all-reduced across processes). ``Loss/kl_mean`` is then that KL, and there is no
+``kl_start``.
 """
 
 from __future__ import annotations
@@ -45,6 +56,10 @@ from rsl_rl.storage import RolloutStorage
 
 RSL_LR_MIN = 1e-5
 """The floor of rsl-rl's adaptive schedule (hard-coded in ``rsl_rl.algorithms.PPO.update``)."""
+RSL_LR_MAX = 1e-2
+"""Its ceiling."""
+KL_SCHEDULES = ("minibatch", "update")
+"""When the adaptive learning rate changes: after every mini-batch (rsl-rl's) or once per update."""
 
 
 def _select(v, keep: torch.Tensor):
@@ -59,8 +74,15 @@ def _select(v, keep: torch.Tensor):
 class AffordPPO(PPO):
     """PPO whose updates never see a transition of a broken env (see the module docstring)."""
 
-    def __init__(self, *args, learning_rate_min: float = RSL_LR_MIN, **kwargs):
+    def __init__(self, *args, learning_rate_min: float = RSL_LR_MIN, kl_schedule: str = "minibatch", **kwargs):
         super().__init__(*args, **kwargs)
+        if kl_schedule not in KL_SCHEDULES:
+            raise ValueError(f"kl_schedule={kl_schedule!r}: use one of {', '.join(KL_SCHEDULES)}")
+        self.kl_schedule = kl_schedule
+        """``"minibatch"`` (rsl-rl's: the rate adapts after every mini-batch) or ``"update"`` (once per update)."""
+        self._per_update = kl_schedule == "update" and self.schedule == "adaptive" and self.desired_kl is not None
+        if self._per_update:
+            self.schedule = "per_update"  # not "adaptive": rsl-rl's mini-batch loop leaves the rate alone
         lr_min = float(learning_rate_min)
         if not (math.isfinite(lr_min) and lr_min > 0):
             raise ValueError(f"learning_rate_min={learning_rate_min!r}: give a rate > 0 (rsl-rl's floor is {RSL_LR_MIN:g})")
@@ -138,7 +160,34 @@ class AffordPPO(PPO):
             kls, self._kls = self._kls, None
         if kls:  # the adaptive schedule computed them (desired_kl set)
             out = dict(out, kl_start=float(kls[0]), kl_mean=float(torch.stack(kls).mean()))
+        if self._per_update:
+            kl = self._update_kl()
+            if kl > 2.0 * self.desired_kl:
+                self.learning_rate = max(RSL_LR_MIN, self.learning_rate / 1.5)
+            elif 0.0 < kl < self.desired_kl / 2.0:
+                self.learning_rate = min(RSL_LR_MAX, self.learning_rate * 1.5)
+            self._set_group_lr(self.learning_rate)
+            out = dict(out, kl_mean=kl)
         return out
+
+    def _update_kl(self) -> float:
+        """Mean KL(rollout's action distribution || updated policy) over every ``num_mini_batches``-th
+        stored transition (broken ones left out), averaged over processes."""
+        st = self.storage
+        obs = st.observations.flatten(0, 1)
+        idx = torch.arange(0, obs.batch_size[0], max(1, self.num_mini_batches), device=st.rewards.device)
+        if self.invalid is not None and self.invalid.shape == st.rewards.shape:
+            keep = ~self.invalid.flatten(0, 1).view(-1)[idx]
+            idx = idx[keep] if bool(keep.any()) else idx
+        old = tuple(p.flatten(0, 1)[idx] for p in st.distribution_params)
+        with torch.inference_mode():
+            self.actor(obs[idx], stochastic_output=True)
+            new = tuple(p.float() for p in self.actor.output_distribution_params)
+            kl = self.actor.get_kl_divergence(tuple(p.float() for p in old), new).float().mean()
+            if self.is_multi_gpu:
+                torch.distributed.all_reduce(kl, op=torch.distributed.ReduceOp.SUM)
+                kl /= self.gpu_world_size
+        return float(kl)
 
     def _update(self) -> dict:
         if not self._has_invalid:
