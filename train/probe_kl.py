@@ -1,12 +1,12 @@
 """How far one PPO update moves a trained policy, per learning rate and loss: the KL that the
 adaptive schedule (desired_kl 0.008, floor 1e-5) tries to hold.
 
-Session 34's resumed pull_drawer runs sat at rsl-rl's learning-rate floor (1e-5) for 16-54 % of
-their iterations while the mean KL the schedule saw there was ~0.015, higher than at larger rates
-(~0.008). One update at the floor moving the policy that far means that the floor does not bound
-the step; this probe measures it directly. From one checkpoint it builds the envs (the run's train
-objects x ``--replicas``, the checkpoint's Contact Predictor scoring them, frozen), lets the policy
-act for ``--warmup`` rollouts (no update) so that the envs leave their reset states, collects one
+Session 34's resumed pull_drawer runs ended 16-54 % of their updates at rsl-rl's learning-rate floor
+(1e-5) while the mean KL the schedule saw there was ~0.015, higher than at larger rates (~0.008).
+This probe measures one update directly (it found that the rate rises within each update before
+the schedule cuts it back to the floor: docs/results, session 34). From one checkpoint it builds
+the envs (the run's train objects x ``--replicas``, the checkpoint's Contact Predictor scoring
+them, frozen), lets the policy act for ``--warmup`` rollouts (no update) so that the envs leave their reset states, collects one
 rollout of the run's length, and then runs the run's PPO update on that same rollout from the same
 weights and optimiser state once per setting:
 
