@@ -6,9 +6,9 @@ Session 34's resumed pull_drawer runs ended 16-54 % of their updates at rsl-rl's
 This probe measures one update directly (it found that the rate rises within each update before
 the schedule cuts it back to the floor: docs/results, session 34). From one checkpoint it builds
 the envs (the run's train objects x ``--replicas``, the checkpoint's Contact Predictor scoring
-them, frozen), lets the policy act for ``--warmup`` rollouts (no update) so that the envs leave their reset states, collects one
-rollout of the run's length, and then runs the run's PPO update on that same rollout from the same
-weights and optimiser state once per setting:
+them, frozen), lets the policy act for ``--warmup`` rollouts (no update) so that the envs leave
+their reset states, collects one rollout of the run's length, and then runs the run's PPO update
+on that same rollout from the same weights and optimiser state once per setting:
 
 - ``adaptive``: the run's own schedule (rsl-rl's per mini-batch, or ``--kl-schedule update``) from
   the checkpoint's learning rate (what training did);
@@ -18,8 +18,8 @@ weights and optimiser state once per setting:
 For each it reports the KL between the rollout's action distributions and the updated policy's over
 every sample (mean and p95), the mean |delta mu| of the action means, the learning rate of every
 optimiser step (``minibatch_lr``), and for ``adaptive`` the KL each mini-batch's schedule decision saw
-(``minibatch_kl``, cumulative since the rollout) and the learning rate it ended at. Every setting sees the same mini-batch order
-(torch's RNG is re-seeded before each). Figures go to ``--out`` as JSON and Markdown.
+(``minibatch_kl``, cumulative since the rollout) and the learning rate it ended at. Every setting
+sees the same mini-batch order (torch's RNG is re-seeded before each). Figures go to ``--out`` as JSON and Markdown.
 
     python train/probe_kl.py --checkpoint runs/pull_drawer_rl_s3/latest.pt --device cpu --replicas 2 \\
         --lrs 1e-5,1e-4,3e-4 --value-coefs 2,0 --out probe_kl/rl_s3
