@@ -260,3 +260,22 @@ def test_gpu_evidence_runs_out_returns_one_packing_in_batches_of_four_parts(tmp_
         a = torch.load(back / name / "latest.pt", weights_only=False)
         b = torch.load(runs / name / "latest.pt", weights_only=False)
         assert a["iter"] == it and torch.equal(a["w"], b["w"])
+
+
+def test_gpu_evidence_train_passes_train_flags_to_every_run(tmp_path):
+    """The `train` stage hands TRAIN_FLAGS to every run.py it starts (here a one-iteration CPU run of
+    ours and rl with --kl-schedule update): both runs record the flag in their run_info."""
+    import json
+
+    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
+    flags = ("--device cpu --num-objects 2 --num-points 64 --steps-per-env 2 --max-iterations 1 "
+             "--kl-schedule update --success-gate 0")
+    env = dict(os.environ, SEEDS="0", NUM_ENVS="2", TRAIN_FLAGS=flags, TRAIN_TIMEOUT="500")
+    proc = subprocess.run(["bash", script, "train", str(tmp_path / "o"), "0.5", "pull_drawer", "0", str(tmp_path / "runs")],
+                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    for v in ("ours", "rl"):
+        log = (tmp_path / "o" / f"train_pull_drawer_{v}_s0.log").read_text()
+        assert "done: 1 iterations" in log, log[-2000:]
+        info = json.loads((tmp_path / "runs" / f"pull_drawer_{v}_s0" / "run_info.json").read_text())
+        assert info["kl_schedule"] == "update"

@@ -12,7 +12,8 @@
 #        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
 #         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call
 #         (the eval-runs stage: one process per checkpoint, EVAL_TIMEOUT each, default 300 s; TRAIN_TIMEOUT bounds each run);
-#         MPS=1 shares the card through an MPS daemon instead of time slices)
+#         MPS=1 shares the card through an MPS daemon instead of time slices;
+#         TRAIN_FLAGS: more run.py flags for every run, e.g. "--kl-schedule update")
 #   bash train/gpu_evidence.sh share   OUT_DIR [MINUTES]  # RUNS=6 runs at 352 envs sharing the card: time-sliced vs MPS (share.json)
 #   bash train/gpu_evidence.sh eval    OUT_DIR CKPT...
 #   bash train/gpu_evidence.sh eval-runs OUT_DIR TASK RUNS_DIR   # SEEDS="0 1 2": ours + rl latest.pt of each seed, in parallel, joined
@@ -175,7 +176,7 @@ case "$stage" in
       # TRAIN_TIMEOUT (s): a bound on each run's process, its env build and first compile included
       timeout ${TRAIN_TIMEOUT:-$(( ${minutes%.*} * 60 + 150 ))} python train/run.py --task "$task" --variant "$v" --seed "$s" \
         --num-envs "$nenv" --max-minutes "$minutes" --max-iterations 1000000 --no-progress --profile \
-        --checkpoint-every "$ckpt" --log-dir "$dir" "${resume[@]}" >> "$out/train_${task}_${v}_s${s}.log" 2>&1 &
+        --checkpoint-every "$ckpt" --log-dir "$dir" "${resume[@]}" ${TRAIN_FLAGS:-} >> "$out/train_${task}_${v}_s${s}.log" 2>&1 &
     done; done
     wait
     [ "$mps_on" = 1 ] && mps_stop

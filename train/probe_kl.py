@@ -12,8 +12,8 @@ on that same rollout from the same weights and optimiser state once per setting:
 
 - ``adaptive``: the run's own schedule (rsl-rl's per mini-batch, or ``--kl-schedule update``) from
   the checkpoint's learning rate (what training did);
-- ``fixed`` at each of ``--lrs`` with each ``--value-coefs`` (0 takes the critic's loss out, so it
-  shows how much of the move comes through the encoder the actor and critic share).
+- ``fixed`` at each of ``--lrs`` with each ``--value-coefs`` (0 takes the critic's loss out: what
+  its gradients through the encoder the actor and critic share do to the policy's move).
 
 For each it reports the KL between the rollout's action distributions and the updated policy's over
 every sample (mean and p95), the mean |delta mu| of the action means, the learning rate of every
