@@ -24,8 +24,8 @@ on CUDA the fused bf16 acting kernels and the compiled bf16 update round differe
 Two more device -> host reads per iteration.
 
 Its adaptive schedule can go lower than rsl-rl's: rsl-rl clamps the rate to [1e-5, 1e-2] inside
-``PPO.update`` (hard-coded), and session 34's pull_drawer runs sat at that floor for 16-54 % of their
-iterations with a KL of about twice ``desired_kl`` there (``train/probe_kl.py``). With
+``PPO.update`` (hard-coded), and session 34's pull_drawer runs ended 16-54 % of their updates at that
+floor (why: the next paragraph). With
 ``learning_rate_min`` (``train/run.py --lr-min``) the schedule runs unchanged on a rate scaled by
 ``learning_rate_min / 1e-5``: the ``x 1.5`` / ``/ 1.5`` steps are scale-free, so the rate the optimiser
 steps with (:attr:`AffordPPO.step_learning_rate`, logged and checkpointed) is clamped to
