@@ -1176,3 +1176,39 @@ def test_kl_schedule_update_keeps_one_rate_per_update_and_adapts_it_once(tmp_pat
 
     with pytest.raises(ValueError, match="kl_schedule='epoch': use one of minibatch, update"):
         AffordPPO(alg.actor, alg.critic, alg.storage, kl_schedule="epoch")
+
+
+def test_curves_schedule_stats_count_the_updates_that_end_at_the_floor(tmp_path, capsys):
+    """curves.py's schedule line: the share of updates whose logged rate is the floor (the run's
+    lr_min from run_info.json, else 1e-5) and the median kl_mean at / above it, and kl_start's median."""
+    import json
+    import sys
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "train"))
+    import curves
+
+    def run(name, lrs, kls, lr_min=None):
+        d = tmp_path / name
+        w = SummaryWriter(str(d))
+        for i, (lr, kl) in enumerate(zip(lrs, kls)):
+            w.add_scalar("Loss/learning_rate", lr, i)
+            w.add_scalar("Loss/kl_mean", kl, i)
+            w.add_scalar("Loss/kl_start", 1e-6 * (i + 1), i)
+        w.close()
+        if lr_min is not None:
+            (d / "run_info.json").write_text(json.dumps({"lr_min": lr_min}))
+        return str(d)
+
+    a = run("a", [1e-5, 1e-5, 3e-5, 1e-4], [0.02, 0.016, 0.008, 0.006])
+    b = run("b", [1e-5, 1e-6, 1e-6], [0.01, 0.03, 0.02], lr_min=1e-6)  # its floor is 1e-6: 1e-5 is above it
+    out = tmp_path / "c.csv"
+    stats = tmp_path / "s.csv"
+    curves.main([a, b, "--out", str(out), "--stats-out", str(stats)])
+    printed = capsys.readouterr().out
+    assert "a: schedule: 50% of 4 updates ended at the floor; median kl_mean 0.0180 there, 0.0070 above" in printed
+    assert "b: schedule: 67% of 3 updates ended at the floor; median kl_mean 0.0250 there, 0.0100 above" in printed
+    rows = stats.read_text().splitlines()
+    assert rows[0] == "run,updates,floor_share,kl_mean_at_floor,kl_mean_above_floor,kl_start" and rows[1].startswith("a,4,0.5,")
+    assert curves.schedule_stats({"Loss/learning_rate": {0: 1e-4}}) is None  # no KL logged: no line

@@ -5,7 +5,10 @@
 Each RUN_DIR is a ``train/run.py --log-dir`` (every ``events.out.tfevents.*`` in it is read, so a
 run continued with ``--resume`` over several processes is one curve). The CSV has one row per
 iteration and one column per run and tag; the printed summary gives each run's mean over windows
-of ``--window`` iterations (what the results tables quote).
+of ``--window`` iterations (what the results tables quote), and for runs that log the learning
+rate and ``Loss/kl_mean`` a schedule line: the share of updates that ended at the schedule's floor
+(the run's ``--lr-min`` from its ``run_info.json``, else rsl-rl's 1e-5), the median ``kl_mean`` of
+those and of the others, and the median ``kl_start`` (``--stats-out`` writes them as CSV).
 """
 
 from __future__ import annotations
@@ -37,6 +40,34 @@ def read_run(run_dir: str, tags) -> dict[str, dict[int, float]]:
     return out
 
 
+def schedule_stats(run: dict[str, dict[int, float]], lr_min: float = 1e-5) -> dict | None:
+    """Where a run's adaptive schedule ended its updates: ``updates`` (with a logged rate and KL),
+    ``floor_share`` (rate <= 1.01 x ``lr_min``), the median ``kl_mean`` of the updates at the floor and
+    of the rest (NaN for none), and the median ``kl_start`` (NaN when not logged); None without both tags."""
+    import statistics
+
+    lr, kl = run.get("Loss/learning_rate") or {}, run.get("Loss/kl_mean") or {}
+    steps = sorted(set(lr) & set(kl))
+    if not steps:
+        return None
+    at = [kl[s] for s in steps if lr[s] <= 1.01 * lr_min]
+    above = [kl[s] for s in steps if lr[s] > 1.01 * lr_min]
+    med = lambda v: statistics.median(v) if v else float("nan")  # noqa: E731
+    return dict(updates=len(steps), floor_share=len(at) / len(steps), kl_mean_at_floor=med(at),
+                kl_mean_above_floor=med(above), kl_start=med(list((run.get("Loss/kl_start") or {}).values())))
+
+
+def run_lr_min(run_dir: str) -> float:
+    """The run's schedule floor from its run_info.json (``lr_min``, since session 34), else rsl-rl's 1e-5."""
+    import json
+
+    try:
+        with open(os.path.join(run_dir, "run_info.json")) as fh:
+            return float(json.load(fh).get("lr_min", 1e-5))
+    except (OSError, ValueError):
+        return 1e-5
+
+
 def window_means(values: dict[int, float], window: int) -> list[float]:
     steps = sorted(values)
     return [sum(values[s] for s in steps[i:i + window]) / len(steps[i:i + window]) for i in range(0, len(steps), window)]
@@ -48,12 +79,14 @@ def main(argv=None):
     p.add_argument("--out", required=True, help="CSV path")
     p.add_argument("--tag", action="append", default=None, help=f"scalar tags (default: {', '.join(DEFAULT_TAGS)})")
     p.add_argument("--window", type=int, default=50, help="iterations per summary window")
+    p.add_argument("--stats-out", default=None, help="CSV of each run's schedule statistics (see above)")
     args = p.parse_args(argv)
     if args.window < 1:
         raise SystemExit(f"--window must be >= 1, got {args.window}")
     tags = tuple(args.tag or DEFAULT_TAGS)
     names = [os.path.basename(os.path.normpath(r)) for r in args.runs]
     data = {n: read_run(r, tags) for n, r in zip(names, args.runs)}
+    stats = {n: schedule_stats(data[n], run_lr_min(r)) for n, r in zip(names, args.runs)}
     cols = [(n, t) for n in names for t in tags if data[n][t]]
     last = max((max(v) for n in names for v in data[n].values() if v), default=-1)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
@@ -66,6 +99,19 @@ def main(argv=None):
     for n in names:
         v = data[n][t0]
         print(f"{n}: {len(v)} iterations; {t0} per {args.window}: " + " ".join(f"{m:.3f}" for m in window_means(v, args.window)))
+    for n in names:
+        st = stats[n]
+        if st is not None:
+            print(f"{n}: schedule: {st['floor_share']:.0%} of {st['updates']} updates ended at the floor; median kl_mean "
+                  f"{st['kl_mean_at_floor']:.4f} there, {st['kl_mean_above_floor']:.4f} above; median kl_start "
+                  f"{st['kl_start']:.1e}")
+    if args.stats_out:
+        rows = [dict(run=n, **st) for n, st in stats.items() if st is not None]
+        with open(args.stats_out, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=["run", "updates", "floor_share", "kl_mean_at_floor", "kl_mean_above_floor",
+                                                "kl_start"])
+            w.writeheader()
+            w.writerows(rows)
     print(f"wrote {args.out}")
     return data
 
