@@ -45,6 +45,17 @@ def params(runner):
     return out
 
 
+def collect_rollout(runner, steps: int = 4) -> None:
+    """One rollout of ``steps`` steps into the runner's PPO storage, and its returns (no update)."""
+    alg = runner.alg
+    obs = runner.env.get_observations()
+    with torch.inference_mode():
+        for _ in range(steps):
+            obs, rew, dones, extras = runner.env.step(alg.act(obs))
+            alg.process_env_step(obs, rew, dones, extras)
+        alg.compute_returns(obs)
+
+
 @pytest.mark.parametrize("task,mode", [("pull_drawer", "presampled"), ("open_door", "raycast")])
 def test_checkpoint_resume_reproduces_uninterrupted_run(tmp_path, task, mode):
     """(ray-cast clouds: a resumed run's first observation repeats the sampling of the uninterrupted
@@ -878,19 +889,11 @@ def test_ppo_reports_the_kl_the_schedule_sees_and_the_act_update_mismatch(tmp_pa
     r = make_runner(tmp_path, "--task", "close_door", "--variant", "rl", "--steps-per-env", "4")
     alg = r.alg
 
-    def rollout():
-        obs = r.env.get_observations()
-        with torch.inference_mode():
-            for _ in range(4):
-                obs, rew, dones, extras = r.env.step(alg.act(obs))
-                alg.process_env_step(obs, rew, dones, extras)
-            alg.compute_returns(obs)
-
-    rollout()
+    collect_rollout(r)
     out = alg.update()
     assert out["kl_start"] < 1e-9 < out["kl_mean"]
     assert alg._kls is None  # nothing recorded outside an update
-    rollout()
+    collect_rollout(r)
     st = alg.storage
     mean, std = st.distribution_params
     assert mean.shape[-1] == std.shape[-1] == 11
@@ -1073,12 +1076,7 @@ def _step_lrs(runner, updates: int) -> list[float]:
     seen: list[float] = []
     alg.optimizer.register_step_pre_hook(lambda opt, a, k: seen.append(opt.param_groups[0]["lr"]))  # after AffordPPO's
     for _ in range(updates):
-        obs = runner.env.get_observations()
-        with torch.inference_mode():
-            for _ in range(4):
-                obs, rew, dones, extras = runner.env.step(alg.act(obs))
-                alg.process_env_step(obs, rew, dones, extras)
-            alg.compute_returns(obs)
+        collect_rollout(runner)
         alg.update()
     return seen
 
@@ -1140,12 +1138,7 @@ def test_kl_schedule_update_keeps_one_rate_per_update_and_adapts_it_once(tmp_pat
     alg.optimizer.register_step_pre_hook(lambda opt, a, k: seen.append(opt.param_groups[0]["lr"]))
 
     def one_update():
-        obs = r.env.get_observations()
-        with torch.inference_mode():
-            for _ in range(4):
-                obs, rew, dones, extras = r.env.step(alg.act(obs))
-                alg.process_env_step(obs, rew, dones, extras)
-            alg.compute_returns(obs)
+        collect_rollout(r)
         seen.clear()
         return alg.update()
 
