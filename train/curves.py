@@ -40,12 +40,15 @@ def read_run(run_dir: str, tags) -> dict[str, dict[int, float]]:
     return out
 
 
-def schedule_stats(run: dict[str, dict[int, float]], lr_min: float = 1e-5) -> dict | None:
+def schedule_stats(run: dict[str, dict[int, float]], lr_min: float | None = None) -> dict | None:
     """Where a run's adaptive schedule ended its updates: ``updates`` (with a logged rate and KL),
     ``floor_share`` (rate <= 1.01 x ``lr_min``), the median ``kl_mean`` of the updates at the floor and
     of the rest (NaN for none), and the median ``kl_start`` (NaN when not logged); None without both tags."""
     import statistics
 
+    from warp_afford.ppo import RSL_LR_MIN
+
+    lr_min = RSL_LR_MIN if lr_min is None else lr_min
     lr, kl = run.get("Loss/learning_rate") or {}, run.get("Loss/kl_mean") or {}
     steps = sorted(set(lr) & set(kl))
     if not steps:
@@ -57,15 +60,16 @@ def schedule_stats(run: dict[str, dict[int, float]], lr_min: float = 1e-5) -> di
                 kl_mean_above_floor=med(above), kl_start=med(list((run.get("Loss/kl_start") or {}).values())))
 
 
-def run_lr_min(run_dir: str) -> float:
-    """The run's schedule floor from its run_info.json (``lr_min``, since session 34), else rsl-rl's 1e-5."""
+def run_lr_min(run_dir: str) -> float | None:
+    """The run's schedule floor from its run_info.json (``lr_min``, since session 34); None (rsl-rl's) else."""
     import json
 
     try:
         with open(os.path.join(run_dir, "run_info.json")) as fh:
-            return float(json.load(fh).get("lr_min", 1e-5))
+            v = json.load(fh).get("lr_min")
+        return None if v is None else float(v)
     except (OSError, ValueError):
-        return 1e-5
+        return None
 
 
 def window_means(values: dict[int, float], window: int) -> list[float]:

@@ -66,21 +66,15 @@ def settings(ck_lr: float, lrs: list[float], value_coefs: list[float], run_value
 
 
 def distribution_kl(alg, storage, chunk: int = 256) -> dict:
-    """KL(rollout distribution || current policy) over every stored sample, and mean |delta mu|."""
+    """KL(rollout distribution || current policy) over every stored sample (``AffordPPO.rollout_divergence``
+    in chunks), and mean |delta mu|."""
     import torch
 
-    obs = storage.observations.flatten(0, 1)
-    old = tuple(p.flatten(0, 1) for p in storage.distribution_params)
-    kls, dmu = [], []
-    with torch.no_grad():
-        for s in range(0, obs.batch_size[0], chunk):
-            alg.actor(obs[s : s + chunk], stochastic_output=True)
-            new = tuple(p.float() for p in alg.actor.output_distribution_params)
-            o = tuple(p[s : s + chunk].float() for p in old)
-            kls.append(alg.actor.get_kl_divergence(o, new).reshape(-1).float())
-            dmu.append((new[0] - o[0]).abs().mean(dim=-1))
-    kl = torch.cat(kls)
-    d = torch.cat(dmu)
+    n = storage.rewards.numel()
+    parts = [alg.rollout_divergence(torch.arange(s, min(s + chunk, n), device=storage.rewards.device), storage)
+             for s in range(0, n, chunk)]
+    kl = torch.cat([p[0] for p in parts])
+    d = torch.cat([p[1] for p in parts])
     return dict(kl_mean=float(kl.mean()), kl_p95=float(torch.quantile(kl, 0.95)), kl_max=float(kl.max()),
                 dmu_mean=float(d.mean()), samples=int(kl.numel()))
 

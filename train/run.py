@@ -319,6 +319,7 @@ def build(args):
     from warp_afford import make_env, resolve_device
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
     from warp_afford.assets import load_objects, shipped_split
+    from warp_afford.ppo import RSL_LR_MIN
     from warp_afford.tasks import get_task
 
     check_args(args)
@@ -403,7 +404,7 @@ def build(args):
                 raycast_scores=acfg.raycast_scores,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides),
-                lr_min=float(train_cfg["algorithm"].get("learning_rate_min", 1e-5)),
+                lr_min=float(train_cfg["algorithm"].get("learning_rate_min", RSL_LR_MIN)),
                 kl_schedule=train_cfg["algorithm"].get("kl_schedule", "minibatch"))
     info["run_objects"] = list(vocab)  # every process's objects: eval.py's train split
     info["objects_source"] = [os.path.abspath(x) for x in args.objects] if args.objects else None

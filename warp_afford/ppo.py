@@ -170,23 +170,30 @@ class AffordPPO(PPO):
             out = dict(out, kl_mean=kl)
         return out
 
+    def rollout_divergence(self, idx: torch.Tensor, storage: RolloutStorage | None = None):
+        """(KL(rollout's action distribution || current policy), mean |delta mu| over the actions), both
+        float32 [len(idx)], at the flat (step-major) transitions ``idx`` of ``storage`` (default: this
+        algorithm's), without gradients."""
+        st = storage if storage is not None else self.storage
+        old = tuple(p.flatten(0, 1)[idx].float() for p in st.distribution_params)
+        with torch.inference_mode():
+            self.actor(st.observations.flatten(0, 1)[idx], stochastic_output=True)
+            new = tuple(p.float() for p in self.actor.output_distribution_params)
+            kl = self.actor.get_kl_divergence(old, new).reshape(-1).float()
+        return kl, (new[0] - old[0]).abs().mean(dim=-1)
+
     def _update_kl(self) -> float:
         """Mean KL(rollout's action distribution || updated policy) over every ``num_mini_batches``-th
         stored transition (broken ones left out), averaged over processes."""
         st = self.storage
-        obs = st.observations.flatten(0, 1)
-        idx = torch.arange(0, obs.batch_size[0], max(1, self.num_mini_batches), device=st.rewards.device)
+        idx = torch.arange(0, st.rewards.numel(), max(1, self.num_mini_batches), device=st.rewards.device)
         if self.invalid is not None and self.invalid.shape == st.rewards.shape:
             keep = ~self.invalid.flatten(0, 1).view(-1)[idx]
             idx = idx[keep] if bool(keep.any()) else idx
-        old = tuple(p.flatten(0, 1)[idx] for p in st.distribution_params)
-        with torch.inference_mode():
-            self.actor(obs[idx], stochastic_output=True)
-            new = tuple(p.float() for p in self.actor.output_distribution_params)
-            kl = self.actor.get_kl_divergence(tuple(p.float() for p in old), new).float().mean()
-            if self.is_multi_gpu:
-                torch.distributed.all_reduce(kl, op=torch.distributed.ReduceOp.SUM)
-                kl /= self.gpu_world_size
+        kl = self.rollout_divergence(idx)[0].mean()
+        if self.is_multi_gpu:
+            torch.distributed.all_reduce(kl, op=torch.distributed.ReduceOp.SUM)
+            kl /= self.gpu_world_size
         return float(kl)
 
     def _update(self) -> dict:
