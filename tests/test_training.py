@@ -1205,3 +1205,112 @@ def test_curves_schedule_stats_count_the_updates_that_end_at_the_floor(tmp_path,
     rows = stats.read_text().splitlines()
     assert rows[0] == "run,updates,floor_share,kl_mean_at_floor,kl_mean_above_floor,kl_start" and rows[1].startswith("a,4,0.5,")
     assert curves.schedule_stats({"Loss/learning_rate": {0: 1e-4}}) is None  # no KL logged: no line
+
+
+def test_value_normalizer_matches_numpy_over_batches():
+    """The normaliser's cumulative mean / variance equal NumPy's over every batch merged so far (one
+    value, an empty batch, a constant batch included); normalize and denormalize are inverses; the
+    std never falls below its floor."""
+    import numpy as np
+
+    from warp_afford.models.value_norm import ValueNormalizer
+
+    vn = ValueNormalizer()
+    assert float(vn.count) == 0 and float(vn.std) == pytest.approx(1.0)  # identity before any data
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(50.0, 30.0, size=(16, 3, 1)), np.array([7.5]), np.zeros(0), np.full(5, -2.0),
+               rng.normal(-1.0, 0.1, size=40)]
+    seen = []
+    for b in batches:
+        vn.update(torch.as_tensor(b, dtype=torch.float32))
+        seen.append(np.asarray(b, dtype=np.float32).reshape(-1).astype(np.float64))
+        allv = np.concatenate(seen)
+        assert float(vn.count) == allv.size
+        if allv.size:
+            assert float(vn.mean) == pytest.approx(allv.mean(), rel=1e-9, abs=1e-9)
+            assert float(vn.var) == pytest.approx(allv.var(), rel=1e-7, abs=1e-9)
+    x = torch.linspace(-100, 300, 7).view(-1, 1)
+    assert torch.allclose(vn.denormalize(vn.normalize(x)), x, atol=1e-4)
+    assert torch.allclose(vn.normalize(x), ((x.double() - vn.mean) / vn.var.sqrt()).float(), atol=1e-5)
+    assert vn.denormalize(torch.zeros(2, 1, dtype=torch.bfloat16)).dtype == torch.float32  # no bf16 returns
+    flat = ValueNormalizer()
+    flat.update(torch.full((10,), 3.0))
+    assert float(flat.std) == pytest.approx(1e-2) and float(flat.mean) == pytest.approx(3.0)
+
+
+def test_value_norm_trains_the_critic_on_normalised_targets_and_resumes_with_it(tmp_path):
+    """``--value-norm``: the critic returns denormalised values (so GAE and the advantages keep the
+    returns' scale), every rollout's returns enter the statistics, and the update's mini-batches hold
+    the rollout's values normalised with the statistics they were made with and the returns with the
+    updated ones (the critic's head output, ``raw``, is what the value loss sees). The statistics are
+    in the checkpoint and a resume restores identical values; the setting is in run_info and a run
+    cannot switch it on resume. The plain run has no normaliser."""
+    import copy
+
+    import run
+
+    plain = make_runner(tmp_path / "plain", "--task", "close_door", "--variant", "rl")
+    assert plain.alg.value_normalizer is None and plain.alg.critic.value_normalizer is None
+
+    r = make_runner(tmp_path / "vn", "--task", "close_door", "--variant", "rl", "--value-norm")
+    alg = r.alg
+    vn = alg.value_normalizer
+    assert vn is not None and alg.actor.value_normalizer is None
+    vn.update(torch.tensor([40.0, 60.0, 80.0]))  # a scale far from the head's init, so the test can tell
+    mean0, std0 = vn.mean.clone(), vn.std.clone()
+    collect_rollout(r)
+    st = alg.storage
+    values_real, returns_real = st.values.clone(), st.returns.clone()
+    obs = r.env.get_observations()
+    with torch.inference_mode():
+        v = alg.critic(obs)
+        vn.raw = True
+        h = alg.critic(obs)
+        vn.raw = False
+    assert torch.allclose(v, h * vn.std.float() + vn.mean.float(), atol=1e-4)  # denormalised outside updates
+    assert float(values_real.mean()) == pytest.approx(60.0, abs=15.0)  # the rollout's values are on that scale
+    allv = torch.cat([torch.tensor([40.0, 60.0, 80.0]), returns_real.reshape(-1)]).double()
+    assert float(vn.count) == allv.numel() and float(vn.mean) == pytest.approx(float(allv.mean()), rel=1e-6)
+    assert float(vn.var) == pytest.approx(float(allv.var(unbiased=False)), rel=1e-5)
+
+    batches = []
+    plain_gen = st.mini_batch_generator
+
+    def recording(*a, **k):
+        for b in plain_gen(*a, **k):
+            batches.append((b.values.clone(), b.returns.clone(), vn.raw))
+            yield b
+
+    st.mini_batch_generator = recording
+    try:
+        out = alg.update()
+    finally:
+        del st.mini_batch_generator
+    assert batches and all(raw for _, _, raw in batches) and not vn.raw
+    got_v = torch.cat([b[0] for b in batches[:alg.num_mini_batches]]).reshape(-1).sort().values  # one epoch
+    got_r = torch.cat([b[1] for b in batches[:alg.num_mini_batches]]).reshape(-1).sort().values
+    want_v = ((values_real.double() - mean0) / std0).float().reshape(-1).sort().values
+    want_r = vn.normalize(returns_real).reshape(-1).sort().values
+    assert torch.allclose(got_v, want_v, atol=1e-5) and torch.allclose(got_r, want_r, atol=1e-5)
+    assert out["value_target_std"] == pytest.approx(float(vn.std)) and out["value_target_mean"] == pytest.approx(float(vn.mean))
+
+    r.save(str(tmp_path / "vn" / "model_x.pt"))
+    ck = torch.load(tmp_path / "vn" / "latest.pt", weights_only=False)
+    assert ck["run_info"]["value_norm"] is True and ck["train_cfg"]["critic"]["value_normalization"] is True
+    assert float(ck["critic_state_dict"]["value_normalizer.count"]) == float(vn.count)
+    again = make_runner(tmp_path / "again", "--task", "close_door", "--variant", "rl", "--value-norm")
+    again.load(str(tmp_path / "vn" / "latest.pt"))
+    with torch.inference_mode():
+        assert torch.equal(again.alg.critic(copy.deepcopy(obs)), alg.critic(obs))
+    args = run.parse_args(["--resume", str(tmp_path / "vn" / "latest.pt"), "--device", "cpu"])
+    run.check_args(args)
+    assert args.value_norm is True  # kept from the run
+    plain.save(str(tmp_path / "plain" / "model_x.pt"))
+    args = run.parse_args(["--resume", str(tmp_path / "plain" / "latest.pt"), "--device", "cpu", "--value-norm"])
+    with pytest.raises(SystemExit, match=r"--value-norm True \(the run: False\)"):
+        run.check_args(args)
+    from warp_afford.models.actor_critic import PointNetModel
+
+    with pytest.raises(ValueError, match="value_normalization is for the critic"):
+        PointNetModel(obs, {"actor": ["policy", "points"]}, "actor", 3, value_normalization=True,
+                      distribution_cfg={"class_name": "rsl_rl.modules.distribution:GaussianDistribution"})

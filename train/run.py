@@ -112,6 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="when the adaptive learning rate changes: after every mini-batch (rsl-rl's, the default) or "
                         "once per PPO update on the whole update's KL (warp_afford.ppo). A resumed run keeps its own "
                         "unless this is given")
+    p.add_argument("--value-norm", action="store_true",
+                   help="train the critic on normalised returns (running mean / std; warp_afford.models.value_norm): "
+                        "the clipped value loss is then in units of the returns' std instead of raw returns of up to "
+                        "hundreds (off by default: the reference trains on raw returns). Fixed for a run: a resumed "
+                        "run keeps its own")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="task field or env option, repeatable (e.g. success_fraction=0.75, episode_length=96, "
                         "robot__finger_effort=10); recorded in run_info: a resumed run keeps them and train/eval.py "
@@ -167,6 +172,8 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg["algorithm"]["learning_rate_min"] = float(lr_min)
     if getattr(args, "kl_schedule", None) is not None:
         train_cfg["algorithm"]["kl_schedule"] = args.kl_schedule
+    if getattr(args, "value_norm", False):
+        train_cfg["critic"]["value_normalization"] = True
     precision = "fp32" if cpu else (args.precision or "bf16")
     if cpu:
         train_cfg["algorithm"]["num_mini_batches"] = 2
@@ -263,6 +270,7 @@ def apply_resume(args) -> None:
         wanted["small_cp"] = bool(info["cp_small"])
     if "success_gate" in info:
         wanted["success_gate"] = float(info["success_gate"])
+    wanted["value_norm"] = bool(info.get("value_norm", False))  # the critic's state dict holds its normaliser or not
     world_run, world_now = int(info.get("world_size", 1)), int(os.environ.get("WORLD_SIZE", "1"))
     if world_run != world_now:
         raise SystemExit(f"--resume {args.resume}: the run had {world_run} process(es), this one {world_now}: "
@@ -405,7 +413,8 @@ def build(args):
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides),
                 lr_min=float(train_cfg["algorithm"].get("learning_rate_min", RSL_LR_MIN)),
-                kl_schedule=train_cfg["algorithm"].get("kl_schedule", "minibatch"))
+                kl_schedule=train_cfg["algorithm"].get("kl_schedule", "minibatch"),
+                value_norm=bool(train_cfg["critic"].get("value_normalization", False)))
     info["run_objects"] = list(vocab)  # every process's objects: eval.py's train split
     info["objects_source"] = [os.path.abspath(x) for x in args.objects] if args.objects else None
     if args.variant == "multitask":

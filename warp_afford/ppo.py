@@ -23,6 +23,14 @@ on CUDA the fused bf16 acting kernels and the compiled bf16 update round differe
 ``kl_start`` near ``desired_kl / 2`` would keep the schedule from ever raising the learning rate.
 Two more device -> host reads per iteration.
 
+With a value normaliser on the critic (``train/run.py --value-norm``,
+:mod:`warp_afford.models.value_norm`) it adds every rollout's (valid) returns to the normaliser's
+statistics in :meth:`AffordPPO.compute_returns` (the advantages are computed first, from the
+denormalised values), and its update trains the critic's head on normalised targets: the rollout's
+values are normalised with the statistics they were produced with, the returns with the updated ones,
+so rsl-rl's clipped value loss (and ``Loss/value``) is in units of the returns' std.
+``Loss/value_target_mean`` and ``Loss/value_target_std`` log the statistics (two more host reads).
+
 Its adaptive schedule can go lower than rsl-rl's: rsl-rl clamps the rate to [1e-5, 1e-2] inside
 ``PPO.update`` (hard-coded), and session 34's pull_drawer runs ended 16-54 % of their updates at that
 floor (why: the next paragraph). With
@@ -99,6 +107,7 @@ class AffordPPO(PPO):
         self.num_invalid_last = 0
         """Broken transitions left out of the last update."""
         self._has_invalid = False
+        self._value_stats_rollout = None  # (mean, std) of the value normaliser when the rollout was collected
         self._kls: list[torch.Tensor] | None = None  # mean KL of each mini-batch of the running update
         kl_divergence = self.actor.get_kl_divergence
 
@@ -138,11 +147,22 @@ class AffordPPO(PPO):
         self.invalid[step] = b
         st.rewards[step] = torch.where(b, values, st.rewards[step])  # delta_t = V(s_t) - V(s_t) = 0
 
+    @property
+    def value_normalizer(self):
+        """The critic's :class:`~warp_afford.models.value_norm.ValueNormalizer` (``train/run.py
+        --value-norm``), or None."""
+        return getattr(self._raw_critic, "value_normalizer", None)
+
     def compute_returns(self, obs) -> None:
         super().compute_returns(obs)
         inv = self.invalid
         self._has_invalid = inv is not None and bool(inv.any())  # the one host read per iteration
         self.num_invalid_last = int(inv.sum()) if self._has_invalid else 0
+        vn = self.value_normalizer
+        if vn is not None:  # the rollout's values came out of the critic with these statistics
+            self._value_stats_rollout = (vn.mean.clone(), vn.std.clone())
+            returns = self.storage.returns[~inv] if self._has_invalid else self.storage.returns
+            vn.update(returns, self.gpu_world_size if self.is_multi_gpu else 1)
         if not self._has_invalid:
             return
         st = self.storage
@@ -154,10 +174,21 @@ class AffordPPO(PPO):
 
     def update(self) -> dict:
         self._kls = []
+        vn = self.value_normalizer
+        if vn is not None:  # the critic's head learns (R - mean) / std; its clip is in those units
+            st = self.storage
+            mean, std = self._value_stats_rollout or (vn.mean.clone(), vn.std.clone())
+            st.values.copy_(((st.values.double() - mean) / std).to(st.values.dtype))  # the head's own outputs
+            st.returns.copy_(vn.normalize(st.returns))  # the targets, with the statistics that include them
+            vn.raw = True
         try:
             out = self._update()
         finally:
             kls, self._kls = self._kls, None
+            if vn is not None:
+                vn.raw = False
+        if vn is not None:
+            out = dict(out, value_target_mean=float(vn.mean), value_target_std=float(vn.std))
         if kls:  # the adaptive schedule computed them (desired_kl set)
             out = dict(out, kl_start=float(kls[0]), kl_mean=float(torch.stack(kls).mean()))
         if self._per_update:

@@ -36,6 +36,7 @@ from rsl_rl.models import MLPModel
 from rsl_rl.modules import HiddenState
 
 from .pointnet import PlainPointNetEncoder, PointNetEncoder
+from .value_norm import ValueNormalizer
 
 __all__ = ["PointNetModel", "default_train_cfg", "export_policy", "DEFAULT_POINTNET_CFG"]
 
@@ -66,6 +67,10 @@ class PointNetModel(MLPModel):
         pointnet_cfg: :class:`PointNetEncoder` kwargs, either one dict for all point-cloud groups or
             ``{group: dict}``; defaults to :data:`DEFAULT_POINTNET_CFG`.
         cnns: encoders to share (passed by rsl-rl when ``share_cnn_encoders`` is set); not registered here.
+        value_normalization: (critic) predict normalised values through a
+            :class:`~warp_afford.models.value_norm.ValueNormalizer` (``self.value_normalizer``, saved in the
+            state dict): the forward pass returns denormalised values unless its ``raw`` flag is set
+            (``train/run.py --value-norm``; :class:`warp_afford.ppo.AffordPPO` updates it).
     """
 
     def __init__(
@@ -80,6 +85,7 @@ class PointNetModel(MLPModel):
         distribution_cfg: dict | None = None,
         pointnet_cfg: dict[str, Any] | None = None,
         cnns: nn.ModuleDict | dict[str, nn.Module] | None = None,
+        value_normalization: bool = False,
     ) -> None:
         # Split the active groups into 1-D and point-cloud groups (sets self.obs_groups_pc & co.).
         self._get_obs_dim(obs, obs_groups, obs_set)
@@ -121,6 +127,19 @@ class PointNetModel(MLPModel):
             self._shared_encoders = [encoders]
         else:
             self.encoders = encoders
+        if value_normalization and distribution_cfg is not None:
+            raise ValueError("value_normalization is for the critic (a model without a distribution)")
+        self.value_normalizer = ValueNormalizer() if value_normalization else None
+
+    def forward(self, obs: TensorDict, masks: torch.Tensor | None = None, hidden_state: HiddenState = None,
+                stochastic_output: bool = False) -> torch.Tensor:
+        """rsl-rl's forward pass; with a value normaliser (critic), the denormalised value ``[E, 1]``
+        unless ``value_normalizer.raw`` is set (then the head's normalised output)."""
+        out = super().forward(obs, masks, hidden_state, stochastic_output)
+        vn = self.value_normalizer
+        if vn is not None and not vn.raw:
+            out = vn.denormalize(out)
+        return out
 
     # ------------------------------------------------------------------ rsl-rl hooks
     @property

@@ -1,0 +1,82 @@
+"""Running normalisation of the critic's value targets (``train/run.py --value-norm``).
+
+The reference trains the critic on raw returns with rsl-rl's clipped value loss, whose clip (0.2,
+the policy's ``clip_param``) is in value units. pull_drawer's returns are O(1) while nothing opens and
+O(100) once drawers do (10 x joint progress, x2 for drawers, every step): session 34's runs logged
+value losses of 100-1300 (``Loss/value``), so the clip lets a value move at most 0.2 per update
+towards targets that are tens away, and the value loss (x 2.0) dominates the gradient of the
+PointNet that actor and critic share.
+
+With a :class:`ValueNormalizer` on the critic (``PointNetModel(value_normalization=True)``) the
+critic's head predicts ``(V - mean) / std`` of the returns seen so far, and its forward pass returns
+``V`` (denormalised) everywhere rsl-rl uses values (GAE, time-out bootstrapping), so the advantages
+keep their scale. :class:`warp_afford.ppo.AffordPPO` updates the statistics with every rollout's
+returns and trains the head on normalised targets (values and returns are normalised for the update,
+and the clip is then in units of the returns' std). The same idea as rl_games' ``normalize_value`` and
+MAPPO's ``ValueNorm`` (cumulative statistics, no output-preserving rescale as in PopArt).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+__all__ = ["ValueNormalizer"]
+
+
+class ValueNormalizer(nn.Module):
+    """Cumulative mean and variance of value targets (float64 buffers, saved with the critic)."""
+
+    def __init__(self, eps: float = 1e-8, min_std: float = 1e-2) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros((), dtype=torch.float64))
+        """float64 []: mean of every target seen."""
+        self.register_buffer("var", torch.ones((), dtype=torch.float64))
+        """float64 []: their (population) variance; 1 before the first update."""
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        """float64 []: how many targets the statistics hold."""
+        self.eps = float(eps)
+        self.min_std = float(min_std)
+        """The std never goes below this (returns that are all equal would otherwise divide by ~0)."""
+        self.raw = False
+        """While True the critic returns its normalised output (set by AffordPPO during an update)."""
+
+    @property
+    def std(self) -> torch.Tensor:
+        """float64 []: ``max(sqrt(var + eps), min_std)``."""
+        return torch.sqrt(self.var + self.eps).clamp_min(self.min_std)
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor, world_size: int = 1) -> None:
+        """Merge the targets ``x`` (any shape; non-finite entries are an error of the caller) into the
+        statistics (Chan et al.'s parallel update). With ``world_size > 1`` the batch's count, sum and
+        sum of squares are all-reduced first, so every process holds the same statistics."""
+        x = x.detach().reshape(-1).to(torch.float64)
+        stats = torch.stack([torch.tensor(float(x.numel()), dtype=torch.float64, device=x.device), x.sum(),
+                             (x * x).sum()])
+        if world_size > 1:
+            torch.distributed.all_reduce(stats, op=torch.distributed.ReduceOp.SUM)
+        n_b = stats[0].to(self.count.device)
+        if float(n_b) == 0:
+            return
+        mean_b = stats[1].to(self.mean.device) / n_b
+        var_b = (stats[2].to(self.var.device) / n_b - mean_b * mean_b).clamp_min(0.0)
+        n = self.count + n_b
+        delta = mean_b - self.mean
+        m2 = self.var * self.count + var_b * n_b + delta * delta * self.count * n_b / n
+        self.mean.copy_(self.mean + delta * n_b / n)
+        self.var.copy_(m2 / n)
+        self.count.copy_(n)
+
+    def normalize(self, v: torch.Tensor) -> torch.Tensor:
+        """``(v - mean) / std`` in ``v``'s dtype."""
+        return ((v.double() - self.mean) / self.std).to(v.dtype)
+
+    def denormalize(self, y: torch.Tensor) -> torch.Tensor:
+        """``y * std + mean`` (the inverse of :meth:`normalize`), in float32 at least: a bf16 head
+        output would lose the returns' digits."""
+        dt = torch.promote_types(y.dtype, torch.float32)
+        return y.to(dt) * self.std.to(dt) + self.mean.to(dt)
+
+    def extra_repr(self) -> str:
+        return f"count={float(self.count):.0f}, mean={float(self.mean):.4g}, std={float(self.std):.4g}"
