@@ -1314,3 +1314,51 @@ def test_value_norm_trains_the_critic_on_normalised_targets_and_resumes_with_it(
     with pytest.raises(ValueError, match="value_normalization is for the critic"):
         PointNetModel(obs, {"actor": ["policy", "points"]}, "actor", 3, value_normalization=True,
                       distribution_cfg={"class_name": "rsl_rl.modules.distribution:GaussianDistribution"})
+
+
+@pytest.mark.parametrize("value_norm", [False, True])
+def test_probe_update_start_splits_the_gradients_by_loss_and_group(tmp_path, value_norm):
+    """probe_kl.update_start: the policy loss has no gradient on the critic's head and the value loss
+    none on the actor's head, both reach the shared encoder; the clip factor is the one torch's
+    clip_grad_norm_ gives the actor's parameters under the summed loss; the value error and the share
+    beyond the clip are those of the storage (normalised with --value-norm), which is left untouched."""
+    import copy
+
+    import probe_kl
+
+    r = make_runner(tmp_path, "--task", "close_door", "--variant", "rl", *(["--value-norm"] if value_norm else []))
+    alg = r.alg
+    collect_rollout(r)
+    st0 = copy.deepcopy(alg.storage)
+    torch.manual_seed(3)
+    out = probe_kl.update_start(alg, alg.storage)
+    assert torch.equal(alg.storage.returns, st0.returns) and torch.equal(alg.storage.values, st0.values)
+    assert out["grad_critic_head_policy"] == 0.0 and out["grad_actor_head_value"] == 0.0
+    assert out["grad_encoder_policy"] > 0.0 and out["grad_encoder_value"] > 0.0 and out["grad_critic_head_value"] > 0.0
+    st = copy.deepcopy(st0)
+    alg.normalize_value_targets(st)
+    err = (st.returns - st.values).double()
+    assert out["value_rmse"] == pytest.approx(float(err.pow(2).mean().sqrt()), rel=1e-6)
+    assert out["beyond_clip"] == pytest.approx(float((err.abs() > alg.clip_param).double().mean()))
+    assert out["value_normalized"] is value_norm
+    if value_norm:
+        assert out["return_mean"] == pytest.approx(0.0, abs=1e-4)  # one rollout: the statistics are its own
+        assert out["return_std"] == pytest.approx(1.0, rel=0.1)
+
+    torch.manual_seed(3)  # the same first mini-batch
+    batch = next(iter(st.mini_batch_generator(alg.num_mini_batches, 1)))
+    vn = alg.value_normalizer
+    if vn is not None:
+        vn.raw = True
+    alg.optimizer.zero_grad()
+    alg.actor(batch.observations, stochastic_output=True)
+    ratio = torch.exp(alg.actor.get_output_log_prob(batch.actions) - batch.old_actions_log_prob.squeeze(-1))
+    adv = batch.advantages.squeeze(-1)
+    surrogate = torch.max(-adv * ratio, -adv * ratio.clamp(0.8, 1.2)).mean()
+    loss = surrogate + alg.value_loss_coef * (alg.critic(batch.observations) - batch.returns).pow(2).mean()
+    if vn is not None:
+        vn.raw = False
+    loss.backward()
+    total = float(torch.nn.utils.clip_grad_norm_(alg.actor.parameters(), float("inf")))
+    assert out["actor_clip_factor"] == pytest.approx(min(1.0, alg.max_grad_norm / total), rel=1e-4)
+    alg.optimizer.zero_grad()

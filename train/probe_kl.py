@@ -15,7 +15,12 @@ on that same rollout from the same weights and optimiser state once per setting:
 - ``fixed`` at each of ``--lrs`` with each ``--value-coefs`` (0 takes the critic's loss out: what
   its gradients through the encoder the actor and critic share do to the policy's move).
 
-For each it reports the KL between the rollout's action distributions and the updated policy's over
+Before the settings it reports what the update starts from (:func:`update_start`): the value
+targets' scale, the critic's error against them and the share of samples beyond the clipped value
+loss's clip, and the gradient norms of the policy and value losses on the shared encoder and on
+each head, with the factor rsl-rl's gradient clipping scales the actor's group by.
+
+For each setting it reports the KL between the rollout's action distributions and the updated policy's over
 every sample (mean and p95), the mean |delta mu| of the action means, the learning rate of every
 optimiser step (``minibatch_lr``), and for ``adaptive`` the KL each mini-batch's schedule decision saw
 (``minibatch_kl``, cumulative since the rollout) and the learning rate it ended at. Every setting
@@ -79,6 +84,66 @@ def distribution_kl(alg, storage, chunk: int = 256) -> dict:
                 dmu_mean=float(d.mean()), samples=int(kl.numel()))
 
 
+def update_start(alg, storage) -> dict:
+    """What an update of ``alg`` starts from on ``storage`` (a copy is used; no optimiser step):
+
+    - the value targets over every valid transition, in the units the critic learns (normalised with
+      ``--value-norm``): ``return_mean``, ``return_std``, ``return_absmax``, the critic's error
+      ``value_rmse`` = RMS(returns - values), and ``beyond_clip``, the share of samples whose error
+      exceeds the clipped value loss's clip (rsl-rl moves a value at most that far per update towards
+      its target before the clipped term takes over);
+    - on the update's first mini-batch, the gradient norms of the policy loss (surrogate) and of the
+      weighted value loss, each on the encoder that actor and critic share, the actor's head (with
+      its std) and the critic's head; and ``actor_clip_factor``, the factor rsl-rl's
+      ``clip_grad_norm_(actor.parameters(), max_grad_norm)`` scales that group's summed gradient by
+      (the value loss's gradient through the shared encoder counts in it)."""
+    import torch
+
+    st = copy.deepcopy(storage)
+    alg.normalize_value_targets(st)
+    valid = torch.isfinite(st.advantages) if st.advantages is not None else torch.ones_like(st.returns, dtype=torch.bool)
+    err = (st.returns - st.values)[valid].double()
+    ret = st.returns[valid].double()
+    out = dict(return_mean=float(ret.mean()), return_std=float(ret.std()), return_absmax=float(ret.abs().max()),
+               value_rmse=float(err.pow(2).mean().sqrt()), beyond_clip=float((err.abs() > alg.clip_param).double().mean()),
+               clip_param=float(alg.clip_param), value_normalized=alg.value_normalizer is not None)
+    batch = next(iter(st.mini_batch_generator(alg.num_mini_batches, 1)))
+    vn = alg.value_normalizer
+    if vn is not None:
+        vn.raw = True
+    try:
+        alg.actor(batch.observations, stochastic_output=True)
+        logp = alg.actor.get_output_log_prob(batch.actions)
+        values = alg.critic(batch.observations)
+    finally:
+        if vn is not None:
+            vn.raw = False
+    adv = batch.advantages.squeeze(-1)
+    keep = torch.isfinite(adv)
+    ratio = torch.exp(logp - batch.old_actions_log_prob.squeeze(-1))
+    surrogate = torch.max(-adv * ratio, -adv * ratio.clamp(1 - alg.clip_param, 1 + alg.clip_param))[keep].mean()
+    value_loss = (values - batch.returns).pow(2).squeeze(-1)[keep].mean()  # = the clipped loss before any step
+    enc = [p for p in alg.actor.cnns.parameters() if p.requires_grad]
+    enc_ids = {id(p) for p in enc}
+    groups = dict(encoder=enc, actor_head=[p for p in alg.actor.parameters() if id(p) not in enc_ids and p.requires_grad],
+                  critic_head=[p for p in alg.critic.parameters() if id(p) not in enc_ids and p.requires_grad])
+    params = [p for g in groups.values() for p in g]
+    grads = {}
+    for name, loss in (("policy", surrogate), ("value", alg.value_loss_coef * value_loss)):
+        g = torch.autograd.grad(loss, params, allow_unused=True, retain_graph=True)
+        grads[name] = [torch.zeros_like(p) if x is None else x for p, x in zip(params, g)]
+    i = 0
+    for gname, ps in groups.items():
+        for name in ("policy", "value"):
+            out[f"grad_{gname}_{name}"] = float(torch.sqrt(sum((x.double() ** 2).sum() for x in grads[name][i:i + len(ps)])))
+        i += len(ps)
+    n_actor = len(groups["encoder"]) + len(groups["actor_head"])
+    total = float(torch.sqrt(sum(((a + b).double() ** 2).sum() for a, b in zip(grads["policy"][:n_actor], grads["value"][:n_actor]))))
+    out["actor_clip_factor"] = min(1.0, alg.max_grad_norm / (total + 1e-6))
+    out.update(surrogate=float(surrogate), value_loss=float(value_loss))
+    return out
+
+
 def probe_checkpoint(path: str, device: str = "cpu", replicas: int = 2, warmup: int = 2, lrs=(1e-5, 1e-4, 3e-4),
                      value_coefs=(2.0, 0.0), seed: int = 0, num_objects: int | None = None) -> dict:
     """Run the probe on one checkpoint (see the module docstring); returns its figures."""
@@ -113,6 +178,7 @@ def probe_checkpoint(path: str, device: str = "cpu", replicas: int = 2, warmup: 
     randomize_episode_phase(env)
     orig_update = alg.update
     rows: list[dict] = []
+    start: dict = {}
     calls = {"n": 0}
 
     def probing_update():
@@ -124,6 +190,9 @@ def probe_checkpoint(path: str, device: str = "cpu", replicas: int = 2, warmup: 
                     optim=copy.deepcopy(alg.optimizer.state_dict()), storage=copy.deepcopy(alg.storage),
                     has_invalid=getattr(alg, "_has_invalid", False), schedule=alg.schedule, vc=alg.value_loss_coef,
                     per_update=alg._per_update)
+        start.update(update_start(alg, snap["storage"]))
+        print(f"[probe] {os.path.basename(os.path.dirname(path))}: start: " + ", ".join(
+            f"{k} {v:.3g}" for k, v in start.items() if isinstance(v, float)), flush=True)
         for s in plan:
             alg._raw_actor.load_state_dict(snap["actor"])
             alg._raw_critic.load_state_dict(snap["critic"])
@@ -166,7 +235,7 @@ def probe_checkpoint(path: str, device: str = "cpu", replicas: int = 2, warmup: 
         alg.update = orig_update
     return dict(checkpoint=os.path.abspath(path), iteration=int(ck.get("iter", -1)), run=info.get("variant"),
                 seed=int(info.get("seed", 0)), device=str(device), num_envs=env.num_envs, objects=len(objs),
-                warmup=warmup, checkpoint_lr=ck_lr, desired_kl=alg.desired_kl, rows=rows)
+                warmup=warmup, checkpoint_lr=ck_lr, desired_kl=alg.desired_kl, start=start, rows=rows)
 
 
 def markdown(results: list[dict]) -> str:
@@ -177,6 +246,19 @@ def markdown(results: list[dict]) -> str:
         for row in r["rows"]:
             lines.append(f"| {name} | {r['iteration']} | {row['name']} | {row['lr']:.1e} | {row['value_coef']:g} | "
                          f"{row['kl_mean']:.2e} | {row['kl_p95']:.2e} | {row['dmu_mean']:.2e} | {row['lr_end']:.1e} |")
+    lines += ["", "What each update starts from (value targets in the units the critic learns; gradient norms on the "
+              "first mini-batch):", "",
+              "| checkpoint | return mean | return std | value RMSE | share beyond clip | encoder grad policy / value | "
+              "actor head policy / value | critic head value | actor clip factor |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        name = os.path.basename(os.path.dirname(r["checkpoint"])) or r["checkpoint"]
+        st = r.get("start") or {}
+        if st:
+            lines.append(f"| {name} | {st['return_mean']:.3g} | {st['return_std']:.3g} | {st['value_rmse']:.3g} | "
+                         f"{st['beyond_clip']:.2f} | {st['grad_encoder_policy']:.2e} / {st['grad_encoder_value']:.2e} | "
+                         f"{st['grad_actor_head_policy']:.2e} / {st['grad_actor_head_value']:.2e} | "
+                         f"{st['grad_critic_head_value']:.2e} | {st['actor_clip_factor']:.3g} |")
     return "\n".join(lines) + "\n"
 
 

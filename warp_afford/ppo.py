@@ -176,10 +176,7 @@ class AffordPPO(PPO):
         self._kls = []
         vn = self.value_normalizer
         if vn is not None:  # the critic's head learns (R - mean) / std; its clip is in those units
-            st = self.storage
-            mean, std = self._value_stats_rollout or (vn.mean.clone(), vn.std.clone())
-            st.values.copy_(((st.values.double() - mean) / std).to(st.values.dtype))  # the head's own outputs
-            st.returns.copy_(vn.normalize(st.returns))  # the targets, with the statistics that include them
+            self.normalize_value_targets()
             vn.raw = True
         try:
             out = self._update()
@@ -200,6 +197,19 @@ class AffordPPO(PPO):
             self._set_group_lr(self.learning_rate)
             out = dict(out, kl_mean=kl)
         return out
+
+    def normalize_value_targets(self, storage: RolloutStorage | None = None) -> None:
+        """With a value normaliser, rewrite ``storage``'s (default: this algorithm's) values and returns
+        in place into the units the critic's head learns: the values with the statistics they were
+        produced with (so they are the head's own outputs), the returns with the statistics that
+        include them. Nothing without a normaliser."""
+        vn = self.value_normalizer
+        if vn is None:
+            return
+        st = storage if storage is not None else self.storage
+        mean, std = self._value_stats_rollout or (vn.mean.clone(), vn.std.clone())
+        st.values.copy_(((st.values.double() - mean) / std).to(st.values.dtype))
+        st.returns.copy_(vn.normalize(st.returns))
 
     def rollout_divergence(self, idx: torch.Tensor, storage: RolloutStorage | None = None):
         """(KL(rollout's action distribution || current policy), mean |delta mu| over the actions), both
