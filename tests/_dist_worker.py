@@ -8,7 +8,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "train"))
 
 
-def main(out_dir: str, iterations: int, resume: str | None):
+def main(out_dir: str, iterations: int, resume: str | None, extra: list[str]):
     import run
 
     from warp_afford.runner import AffordRunner
@@ -16,6 +16,7 @@ def main(out_dir: str, iterations: int, resume: str | None):
     args = run.build_parser().parse_args([
         "--device", "cpu", "--task", "close_door", "--num-objects", "4", "--replicas", "1", "--steps-per-env", "4",
         "--num-points", "128", "--no-progress", "--log-dir", out_dir, "--checkpoint-every", "1", "--distributed",
+        *extra,
     ])
     env, loop, cfg, info = run.build(args)
     loop.trainer.success_gate = -1.0
@@ -29,6 +30,8 @@ def main(out_dir: str, iterations: int, resume: str | None):
     rank = int(os.environ["RANK"])
     torch.save({
         "actor": runner.alg.get_policy().state_dict(),
+        "critic": runner.alg._raw_critic.state_dict(),
+        "num_samples": int(runner.alg.storage.rewards.numel()),
         "cp": loop.predictor.state_dict(),
         "objects": [o.name for o in env.scene.objects],
         "buffer": loop.buffer.state_dict(),
@@ -39,4 +42,6 @@ def main(out_dir: str, iterations: int, resume: str | None):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], int(sys.argv[2]), sys.argv[3] if len(sys.argv) > 3 else None)
+    # argv: OUT_DIR ITERATIONS [RESUME|-] [run.py flags...]
+    resume = sys.argv[3] if len(sys.argv) > 3 and sys.argv[3] != "-" else None
+    main(sys.argv[1], int(sys.argv[2]), resume, sys.argv[4:])

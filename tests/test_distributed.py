@@ -51,3 +51,15 @@ def test_two_processes_shard_objects_share_weights_and_resume(tmp_path):
         for k in r0[part]:
             torch.testing.assert_close(q0[part][k], r0[part][k], rtol=0, atol=0, msg=f"resume {part}.{k}")
     torch.testing.assert_close(q0["buffer"]["positions"], r0["buffer"]["positions"], rtol=0, atol=0)
+
+
+def test_value_norm_statistics_are_shared_across_processes(tmp_path):
+    """``--value-norm`` under two processes: both ranks hold the same normaliser (and critic), whose
+    statistics count every rank's returns (all-reduced), after two iterations."""
+    out = tmp_path / "vn"
+    torchrun(out, 2, "-", "--value-norm")
+    r0, r1 = (torch.load(out / f"rank{i}.pt", weights_only=False) for i in (0, 1))
+    for k in r0["critic"]:
+        torch.testing.assert_close(r0["critic"][k], r1["critic"][k], rtol=0, atol=0, msg=f"critic.{k}")
+    assert float(r0["critic"]["value_normalizer.count"]) == 2 * (r0["num_samples"] + r1["num_samples"])
+    assert float(r0["critic"]["value_normalizer.var"]) > 0.0

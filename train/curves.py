@@ -19,7 +19,7 @@ import glob
 import os
 
 DEFAULT_TAGS = ("Episode/success_rate", "Train/mean_reward", "Affordance/mean_success", "Loss/learning_rate",
-                "Loss/kl_start", "Loss/kl_mean")
+                "Loss/kl_start", "Loss/kl_mean", "Loss/value", "Policy/mean_std", "Loss/value_target_std")
 
 
 def read_run(run_dir: str, tags) -> dict[str, dict[int, float]]:
