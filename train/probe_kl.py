@@ -140,7 +140,7 @@ def update_start(alg, storage) -> dict:
     n_actor = len(groups["encoder"]) + len(groups["actor_head"])
     total = float(torch.sqrt(sum(((a + b).double() ** 2).sum() for a, b in zip(grads["policy"][:n_actor], grads["value"][:n_actor]))))
     out["actor_clip_factor"] = min(1.0, alg.max_grad_norm / (total + 1e-6))
-    out.update(surrogate=float(surrogate), value_loss=float(value_loss))
+    out.update(surrogate=float(surrogate.detach()), value_loss=float(value_loss.detach()))
     return out
 
 
