@@ -258,6 +258,10 @@ def test_two_stage_checks_the_pretrained_checkpoint(tmp_path):
     r.save(str(tmp_path / "ours.pt"))
     with pytest.raises(SystemExit, match="trained with --task close_door --variant ours; two_stage needs a --variant rl"):
         run.main(TWO_STAGE + ["--pretrained", str(tmp_path / "ours.pt"), "--log-dir", str(tmp_path / "ts")])
+    rl = make_runner(tmp_path / "rl", "--task", "close_door", "--variant", "rl")
+    rl.save(str(tmp_path / "rl.pt"))
+    with pytest.raises(SystemExit, match="trained without --value-norm and this two_stage run is with it"):
+        run.main(TWO_STAGE + ["--pretrained", str(tmp_path / "rl.pt"), "--log-dir", str(tmp_path / "ts"), "--value-norm"])
 
 
 def test_stage1_obs_zeroes_only_the_affordance_channel_of_a_copy():

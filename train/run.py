@@ -459,7 +459,7 @@ def main(argv=None):
 
     two_stage = args.variant == "two_stage" and args.resume is None
     if two_stage:
-        pretrained = _load_pretrained(args.pretrained, args.task, info["device"])
+        pretrained = _load_pretrained(args.pretrained, args.task, info["device"], bool(info.get("value_norm")))
         stage1 = _stage1_path(log_dir)
         if not _restore_stage1(stage1, env, loop, args, info, train_cfg):
             _two_stage_collect(env, loop, train_cfg, args, pretrained)
@@ -480,8 +480,9 @@ def main(argv=None):
     return runner
 
 
-def _load_pretrained(path, task: str, device: str) -> dict:
-    """The two-stage variant's pretrained checkpoint: a ``--variant rl`` policy of the same task."""
+def _load_pretrained(path, task: str, device: str, value_norm: bool = False) -> dict:
+    """The two-stage variant's pretrained checkpoint: a ``--variant rl`` policy of the same task, with
+    the same ``--value-norm`` setting (its critic is fine-tuned: normalised or raw outputs)."""
     import torch
 
     if not path:
@@ -494,6 +495,10 @@ def _load_pretrained(path, task: str, device: str) -> dict:
     if ri.get("variant", "rl") != "rl" or ri.get("task", task) != task:
         raise SystemExit(f"--pretrained {path} was trained with --task {ri.get('task')} --variant {ri.get('variant')}; "
                          f"two_stage needs a --variant rl policy of --task {task}")
+    if bool(ri.get("value_norm", False)) != value_norm:
+        have, want = ("with" if ri.get("value_norm") else "without"), ("with" if value_norm else "without")
+        raise SystemExit(f"--pretrained {path} was trained {have} --value-norm and this two_stage run is {want} it: "
+                         "its critic is fine-tuned, so give --value-norm to both runs or to neither")
     return d
 
 
