@@ -29,7 +29,8 @@ statistics in :meth:`AffordPPO.compute_returns` (the advantages are computed fir
 denormalised values), and its update trains the critic's head on normalised targets: the rollout's
 values are normalised with the statistics they were produced with, the returns with the updated ones,
 so rsl-rl's clipped value loss (and ``Loss/value``) is in units of the returns' std.
-``Loss/value_target_mean`` and ``Loss/value_target_std`` log the statistics (two more host reads).
+The statistics update reads nothing back to the host; ``Loss/value_target_mean`` and
+``Loss/value_target_std`` log them (two more host reads per iteration).
 
 Its adaptive schedule can go lower than rsl-rl's: rsl-rl clamps the rate to [1e-5, 1e-2] inside
 ``PPO.update`` (hard-coded), and session 34's pull_drawer runs ended 16-54 % of their updates at that

@@ -56,16 +56,16 @@ class ValueNormalizer(nn.Module):
                              (x * x).sum()])
         if world_size > 1:
             torch.distributed.all_reduce(stats, op=torch.distributed.ReduceOp.SUM)
-        n_b = stats[0].to(self.count.device)
-        if float(n_b) == 0:
-            return
-        mean_b = stats[1].to(self.mean.device) / n_b
-        var_b = (stats[2].to(self.var.device) / n_b - mean_b * mean_b).clamp_min(0.0)
+        stats = stats.to(self.count.device)
+        n_b = stats[0]
+        some = n_b > 0  # an empty batch (on every rank) changes nothing; no host read to find out
+        mean_b = stats[1] / n_b.clamp_min(1.0)
+        var_b = (stats[2] / n_b.clamp_min(1.0) - mean_b * mean_b).clamp_min(0.0)
         n = self.count + n_b
         delta = mean_b - self.mean
-        m2 = self.var * self.count + var_b * n_b + delta * delta * self.count * n_b / n
-        self.mean.copy_(self.mean + delta * n_b / n)
-        self.var.copy_(m2 / n)
+        m2 = self.var * self.count + var_b * n_b + delta * delta * self.count * n_b / n.clamp_min(1.0)
+        self.mean.copy_(torch.where(some, self.mean + delta * n_b / n.clamp_min(1.0), self.mean))
+        self.var.copy_(torch.where(some, m2 / n.clamp_min(1.0), self.var))
         self.count.copy_(n)
 
     def normalize(self, v: torch.Tensor) -> torch.Tensor:
