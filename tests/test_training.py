@@ -260,7 +260,7 @@ def test_two_stage_checks_the_pretrained_checkpoint(tmp_path):
         run.main(TWO_STAGE + ["--pretrained", str(tmp_path / "ours.pt"), "--log-dir", str(tmp_path / "ts")])
     rl = make_runner(tmp_path / "rl", "--task", "close_door", "--variant", "rl")
     rl.save(str(tmp_path / "rl.pt"))
-    with pytest.raises(SystemExit, match="trained without --value-norm and this two_stage run is with it"):
+    with pytest.raises(SystemExit, match="trained without --value-norm and this two_stage run is with --value-norm popart"):
         run.main(TWO_STAGE + ["--pretrained", str(tmp_path / "rl.pt"), "--log-dir", str(tmp_path / "ts"), "--value-norm"])
 
 
@@ -1066,6 +1066,10 @@ def test_probe_kl_measures_one_update_from_the_same_start(rl_checkpoint, capsys)
     kls = rows[0]["minibatch_kl"]
     assert kls[0] < 1e-9 < kls[-1]  # adaptive: the first decision sees the rollout's own weights
     assert "| fixed lr=0.01 vc=2 |" in capsys.readouterr().out
+    assert res[0]["value_norm_converted"] is False and res[0]["start"]["value_normalized"] is False
+    conv = probe_kl.main(["--checkpoint", rl_checkpoint, "--replicas", "1", "--warmup", "1", "--lrs", "1e-4",
+                          "--value-coefs", "2", "--value-norm"])[0]  # as if resumed with --value-norm
+    assert conv["value_norm_converted"] is True and conv["start"]["value_normalized"] is True
     with pytest.raises(SystemExit, match="'x' is not a number"):
         probe_kl.parse_floats("1e-5,x", "--lrs")
     with pytest.raises(SystemExit, match="'-1' must be a finite number >= 0"):
@@ -1247,8 +1251,8 @@ def test_value_norm_trains_the_critic_on_normalised_targets_and_resumes_with_it(
     returns' scale), every rollout's returns enter the statistics, and the update's mini-batches hold
     the rollout's values normalised with the statistics they were made with and the returns with the
     updated ones (the critic's head output, ``raw``, is what the value loss sees). The statistics are
-    in the checkpoint and a resume restores identical values; the setting is in run_info and a run
-    cannot switch it on resume. The plain run has no normaliser."""
+    in the checkpoint and a resume restores identical values; the setting is in run_info and a resumed
+    run keeps it. The plain run has no normaliser."""
     import copy
 
     import run
@@ -1256,7 +1260,7 @@ def test_value_norm_trains_the_critic_on_normalised_targets_and_resumes_with_it(
     plain = make_runner(tmp_path / "plain", "--task", "close_door", "--variant", "rl")
     assert plain.alg.value_normalizer is None and plain.alg.critic.value_normalizer is None
 
-    r = make_runner(tmp_path / "vn", "--task", "close_door", "--variant", "rl", "--value-norm")
+    r = make_runner(tmp_path / "vn", "--task", "close_door", "--variant", "rl", "--value-norm", "cumulative")
     alg = r.alg
     vn = alg.value_normalizer
     assert vn is not None and alg.actor.value_normalizer is None
@@ -1300,24 +1304,184 @@ def test_value_norm_trains_the_critic_on_normalised_targets_and_resumes_with_it(
 
     r.save(str(tmp_path / "vn" / "model_x.pt"))
     ck = torch.load(tmp_path / "vn" / "latest.pt", weights_only=False)
-    assert ck["run_info"]["value_norm"] is True and ck["train_cfg"]["critic"]["value_normalization"] is True
+    assert ck["run_info"]["value_norm"] == "cumulative" == ck["train_cfg"]["critic"]["value_normalization"]
     assert float(ck["critic_state_dict"]["value_normalizer.count"]) == float(vn.count)
-    again = make_runner(tmp_path / "again", "--task", "close_door", "--variant", "rl", "--value-norm")
+    again = make_runner(tmp_path / "again", "--task", "close_door", "--variant", "rl", "--value-norm", "cumulative")
     again.load(str(tmp_path / "vn" / "latest.pt"))
     with torch.inference_mode():
         assert torch.equal(again.alg.critic(copy.deepcopy(obs)), alg.critic(obs))
     args = run.parse_args(["--resume", str(tmp_path / "vn" / "latest.pt"), "--device", "cpu"])
     run.check_args(args)
-    assert args.value_norm is True  # kept from the run
-    plain.save(str(tmp_path / "plain" / "model_x.pt"))
-    args = run.parse_args(["--resume", str(tmp_path / "plain" / "latest.pt"), "--device", "cpu", "--value-norm"])
-    with pytest.raises(SystemExit, match=r"--value-norm True \(the run: False\)"):
+    assert args.value_norm == "cumulative"  # kept from the run
+    args = run.parse_args(["--resume", str(tmp_path / "vn" / "latest.pt"), "--device", "cpu", "--value-norm", "popart"])
+    with pytest.raises(SystemExit, match=r"--value-norm popart \(the run: cumulative\)"):
         run.check_args(args)
+    assert r.run_info["value_norm_from"] == 0 and "value_norm_from" not in plain.run_info
     from warp_afford.models.actor_critic import PointNetModel
 
     with pytest.raises(ValueError, match="value_normalization is for the critic"):
         PointNetModel(obs, {"actor": ["policy", "points"]}, "actor", 3, value_normalization=True,
                       distribution_cfg={"class_name": "rsl_rl.modules.distribution:GaussianDistribution"})
+
+
+def test_preserve_outputs_keeps_the_denormalised_outputs():
+    """PopArt's rescale: after it, the layer's outputs denormalised with the new statistics equal its old
+    outputs denormalised with the old ones (NumPy reference), for any input; a layer without a bias
+    can only absorb a change of the scale."""
+    import numpy as np
+
+    from warp_afford.models.value_norm import preserve_outputs
+
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(5, 1)
+    x = torch.randn(9, 5)
+    w, b = lin.weight.detach().double().numpy().copy(), lin.bias.detach().double().numpy().copy()
+    old, new = (torch.tensor(0.0, dtype=torch.float64), torch.tensor(1.0, dtype=torch.float64)), \
+        (torch.tensor(57.3, dtype=torch.float64), torch.tensor(31.2, dtype=torch.float64))
+    y_old = x.double().numpy() @ w.T + b
+    preserve_outputs(lin, old, new)
+    with torch.no_grad():
+        y_new = lin(x).double().numpy()
+    assert np.allclose(y_new * 31.2 + 57.3, y_old * 1.0 + 0.0, atol=1e-4)
+    assert np.allclose(lin.weight.detach().double().numpy(), w / 31.2, rtol=1e-6)
+    assert not np.allclose(y_new, y_old)  # the head's own outputs did change
+    nob = torch.nn.Linear(3, 1, bias=False)
+    x3 = torch.randn(4, 3)
+    with torch.no_grad():
+        y0 = nob(x3).clone()
+        preserve_outputs(nob, (torch.tensor(2.0), torch.tensor(1.0)), (torch.tensor(2.0), torch.tensor(4.0)))
+        assert torch.allclose(nob(x3) * 4.0 + 2.0, y0 + 2.0, atol=1e-5)
+    with pytest.raises(ValueError, match="without a bias cannot absorb a change of the mean"):
+        preserve_outputs(nob, (torch.tensor(0.0), torch.tensor(1.0)), (torch.tensor(3.0), torch.tensor(1.0)))
+
+
+def test_value_norm_converts_a_raw_critic_on_resume_keeping_its_values(tmp_path, rl_checkpoint):
+    """A run on raw returns resumed with ``--value-norm``: its critic gets a fresh normaliser and gives
+    the raw critic's values exactly; the first statistics update rescales the head so that the values
+    stay (to float32 rounding) while the statistics jump to the returns' scale; the update then sees
+    the rollout's values in the rescaled head's units, and later rollouts rescale nothing. Through
+    run.main: the resume says so, and the new checkpoint records value_norm and the iteration it
+    began at; a resume of that keeps both."""
+    import shutil
+
+    import run
+
+    d = tmp_path / "raw"
+    d.mkdir()
+    shutil.copy(rl_checkpoint, d / "latest.pt")
+    ck = torch.load(d / "latest.pt", weights_only=False)
+    out_bias = [k for k in ck["critic_state_dict"] if k.startswith("mlp.") and k.endswith(".bias")][-1]
+    ck["critic_state_dict"][out_bias] = ck["critic_state_dict"][out_bias] + 60.0  # raw values ~60
+    torch.save(ck, d / "latest.pt")
+    raw = make_runner(tmp_path / "a", "--task", "close_door", "--variant", "rl")
+    raw.load(str(d / "latest.pt"))
+    assert not raw.alg.value_norm_converted
+    conv = make_runner(tmp_path / "b", "--task", "close_door", "--variant", "rl", "--value-norm", "cumulative")
+    conv.load(str(d / "latest.pt"))
+    alg, vn = conv.alg, conv.alg.value_normalizer
+    assert alg.value_norm_converted and vn.preserve_next and float(vn.count) == 0
+    obs = conv.env.get_observations()
+    with torch.inference_mode():
+        v_raw = raw.alg.critic(obs.clone())
+        assert torch.equal(alg.critic(obs.clone()), v_raw)  # mean 0, std 1: the raw values, exactly
+    head = alg._critic_head_out()
+    w0 = head.weight.detach().clone()
+    with torch.inference_mode():  # the rollout, then its values at the observation before the returns
+        for _ in range(4):
+            obs, rew, dones, extras = conv.env.step(alg.act(obs))
+            alg.process_env_step(obs, rew, dones, extras)
+        v_before = alg.critic(obs.clone())
+        values_real = alg.storage.values.clone()
+        alg.compute_returns(obs)
+        v_after = alg.critic(obs.clone())
+    assert float(vn.count) == alg.storage.returns.numel() and not vn.preserve_next
+    assert abs(float(vn.std) - 1.0) > 0.5 or abs(float(vn.mean)) > 5.0  # the statistics moved far
+    assert torch.allclose(v_after, v_before, rtol=1e-5, atol=1e-3)  # ... and the values did not
+    assert not torch.allclose(head.weight, w0)
+    seen = []
+    plain_gen = alg.storage.mini_batch_generator
+
+    def recording(*a, **k):
+        for b in plain_gen(*a, **k):
+            seen.append(b.values.clone())
+            yield b
+
+    alg.storage.mini_batch_generator = recording
+    try:
+        alg.update()
+    finally:
+        del alg.storage.mini_batch_generator
+    got = torch.cat(seen[:alg.num_mini_batches]).reshape(-1).sort().values
+    want = vn.normalize(values_real).reshape(-1).sort().values  # the new statistics: the rescaled head's outputs
+    assert torch.allclose(got, want, atol=1e-5)
+    w1 = head.weight.detach().clone()
+    stats = (vn.mean.clone(), vn.std.clone())
+    with torch.inference_mode():
+        obs = conv.env.get_observations()
+        for _ in range(4):
+            obs, rew, dones, extras = conv.env.step(alg.act(obs))
+            alg.process_env_step(obs, rew, dones, extras)
+        alg.compute_returns(obs)
+    assert torch.equal(head.weight, w1) and not torch.equal(vn.mean, stats[0])  # no second rescale
+    alg.storage.clear()
+
+    out = run.main(["--resume", str(d / "latest.pt"), "--device", "cpu", "--value-norm", "--max-iterations", "1",  # popart
+                    "--no-progress", "--log-dir", str(tmp_path / "c")])
+    assert out.alg.value_norm_converted and out.run_info["value_norm"] == "popart"
+    saved = torch.load(tmp_path / "c" / "latest.pt", weights_only=False)
+    assert saved["run_info"]["value_norm_from"] == ck["iter"] == 1
+    assert float(saved["critic_state_dict"]["value_normalizer.count"]) > 0
+    args = run.parse_args(["--resume", str(tmp_path / "c" / "latest.pt"), "--device", "cpu"])
+    run.check_args(args)
+    assert args.value_norm == "popart" and args.value_norm_from == 1
+
+
+def test_value_norm_popart_keeps_the_values_across_every_statistics_update(tmp_path):
+    """``--value-norm popart``: after every rollout's statistics update the critic's head is rescaled
+    so that its (denormalised) values stay, and the update sees the rollout's values in the new
+    statistics' units (the head's outputs). The modes: run.py's choices are the module's, True is the
+    cumulative mode of older runs, anything else is an error naming it."""
+    import run
+
+    from warp_afford.models.value_norm import VALUE_NORM_MODES, value_norm_mode
+
+    r = make_runner(tmp_path / "pa", "--task", "close_door", "--variant", "rl", "--value-norm", "popart")
+    alg, vn = r.alg, r.alg.value_normalizer
+    assert vn.popart and r.run_info["value_norm"] == "popart"
+    vn.update(torch.tensor([40.0, 60.0, 80.0]))
+    head = alg._critic_head_out()
+    for k in range(2):
+        obs = r.env.get_observations()
+        with torch.inference_mode():
+            for _ in range(4):
+                obs, rew, dones, extras = r.env.step(alg.act(obs))
+                alg.process_env_step(obs, rew, dones, extras)
+            v_before, w_before, stats = alg.critic(obs.clone()), head.weight.clone(), (vn.mean.clone(), vn.std.clone())
+            values_real = alg.storage.values.clone()
+            alg.compute_returns(obs)
+            v_after = alg.critic(obs.clone())
+        assert not torch.equal(vn.mean, stats[0]) and not torch.equal(head.weight, w_before)  # moved, rescaled
+        assert torch.allclose(v_after, v_before, rtol=1e-5, atol=1e-3), k
+        seen = []
+        plain_gen = alg.storage.mini_batch_generator
+
+        def recording(*a, **kw):
+            for b in plain_gen(*a, **kw):
+                seen.append(b.values.clone())
+                yield b
+
+        alg.storage.mini_batch_generator = recording
+        try:
+            alg.update()
+        finally:
+            del alg.storage.mini_batch_generator
+        got = torch.cat(seen[:alg.num_mini_batches]).reshape(-1).sort().values
+        assert torch.allclose(got, vn.normalize(values_real).reshape(-1).sort().values, atol=1e-5), k
+    action = next(a for a in run.build_parser()._actions if a.dest == "value_norm")
+    assert tuple(action.choices) == VALUE_NORM_MODES and action.const == "popart"
+    assert (value_norm_mode(True), value_norm_mode(False), value_norm_mode("popart")) == ("cumulative", None, "popart")
+    with pytest.raises(ValueError, match="value normalisation 'pop': give one of cumulative, popart"):
+        value_norm_mode("pop")
 
 
 @pytest.mark.parametrize("value_norm", [False, True])

@@ -145,8 +145,12 @@ def update_start(alg, storage) -> dict:
 
 
 def probe_checkpoint(path: str, device: str = "cpu", replicas: int = 2, warmup: int = 2, lrs=(1e-5, 1e-4, 3e-4),
-                     value_coefs=(2.0, 0.0), seed: int = 0, num_objects: int | None = None) -> dict:
-    """Run the probe on one checkpoint (see the module docstring); returns its figures."""
+                     value_coefs=(2.0, 0.0), seed: int = 0, num_objects: int | None = None,
+                     value_norm: str | None = None) -> dict:
+    """Run the probe on one checkpoint (see the module docstring); returns its figures. ``value_norm``
+    (``"cumulative"`` or ``"popart"``): probe a run on raw returns as if resumed with ``--value-norm MODE``
+    (its critic converted, outputs kept; the normaliser's statistics then hold the warm-up and probed
+    rollouts' returns)."""
     import torch
 
     from warp_afford import resolve_device
@@ -162,6 +166,13 @@ def probe_checkpoint(path: str, device: str = "cpu", replicas: int = 2, warmup: 
         raise SystemExit(f"--warmup {warmup}: give 0 or more rollouts")
     device = resolve_device(device)
     ck, info = load_checkpoint(path, device)
+    converted = bool(value_norm) and not info.get("value_norm")
+    if converted:  # as train/run.py --resume ... --value-norm builds it; AffordPPO.load converts the critic
+        cfg = copy.deepcopy(ck.get("train_cfg") or {})
+        if "critic" not in cfg:
+            raise SystemExit(f"--value-norm: {path} holds no train_cfg to convert")
+        cfg["critic"]["value_normalization"] = value_norm
+        ck, info = dict(ck, train_cfg=cfg), dict(info, value_norm=value_norm)
     task = get_task(info["task"])
     objs = split_objects(info, task.category, "train", path)
     if num_objects:
@@ -235,7 +246,9 @@ def probe_checkpoint(path: str, device: str = "cpu", replicas: int = 2, warmup: 
         alg.update = orig_update
     return dict(checkpoint=os.path.abspath(path), iteration=int(ck.get("iter", -1)), run=info.get("variant"),
                 seed=int(info.get("seed", 0)), device=str(device), num_envs=env.num_envs, objects=len(objs),
-                warmup=warmup, checkpoint_lr=ck_lr, desired_kl=alg.desired_kl, start=start, rows=rows)
+                warmup=warmup, checkpoint_lr=ck_lr, desired_kl=alg.desired_kl, value_norm_converted=converted,
+                value_norm=info.get("value_norm") or None,
+                start=start, rows=rows)
 
 
 def markdown(results: list[dict]) -> str:
@@ -272,6 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lrs", default="1e-5,1e-4,3e-4", help="fixed learning rates to try")
     p.add_argument("--value-coefs", default="2,0", help="value-loss coefficients to try at each fixed rate")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--value-norm", nargs="?", const="popart", default=None, choices=("cumulative", "popart"),
+                   help="probe runs on raw returns as if resumed with train/run.py --value-norm [MODE] (the critic "
+                        "converted, its outputs kept; the statistics from the warm-up and probed rollouts)")
     p.add_argument("--out", default=None, help="directory for probe_kl.json and probe_kl.md")
     return p
 
@@ -283,8 +299,8 @@ def main(argv=None) -> list[dict]:
     import warp as wp
 
     wp.config.quiet = True
-    results = [probe_checkpoint(c, args.device, args.replicas, args.warmup, lrs, vcs, args.seed, args.num_objects)
-               for c in args.checkpoint]
+    results = [probe_checkpoint(c, args.device, args.replicas, args.warmup, lrs, vcs, args.seed, args.num_objects,
+                                args.value_norm) for c in args.checkpoint]
     md = markdown(results)
     print(md)
     if args.out:

@@ -112,11 +112,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="when the adaptive learning rate changes: after every mini-batch (rsl-rl's, the default) or "
                         "once per PPO update on the whole update's KL (warp_afford.ppo). A resumed run keeps its own "
                         "unless this is given")
-    p.add_argument("--value-norm", action="store_true",
-                   help="train the critic on normalised returns (running mean / std; warp_afford.models.value_norm): "
-                        "the clipped value loss is then in units of the returns' std instead of raw returns of up to "
-                        "hundreds (off by default: the reference trains on raw returns). Fixed for a run: a resumed "
-                        "run keeps its own")
+    p.add_argument("--value-norm", nargs="?", const="popart", default=None,
+                   choices=("cumulative", "popart"),  # warp_afford.models.value_norm.VALUE_NORM_MODES (a test checks)
+                   metavar="{cumulative,popart}",
+                   help="train the critic on normalised returns (running mean / std of every return; "
+                        "warp_afford.models.value_norm): the clipped value loss is then in units of the returns' std "
+                        "instead of raw returns of up to hundreds (off by default: the reference trains on raw "
+                        "returns). 'popart' (the flag alone): the critic's head is rescaled at every statistics update "
+                        "so that its values stay (PopArt); 'cumulative': statistics only. A resumed run keeps "
+                        "its own; given to a resumed run without it, its critic is converted (outputs kept) and the "
+                        "run goes on with normalised returns (run_info's value_norm_from: the iteration)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="task field or env option, repeatable (e.g. success_fraction=0.75, episode_length=96, "
                         "robot__finger_effort=10); recorded in run_info: a resumed run keeps them and train/eval.py "
@@ -162,6 +167,7 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     import torch
 
     from warp_afford.models import default_train_cfg
+    from warp_afford.models.value_norm import value_norm_mode
 
     train_cfg = default_train_cfg(num_steps_per_env=args.steps_per_env, save_interval=args.checkpoint_every)
     lr_min = getattr(args, "lr_min", None)
@@ -172,8 +178,8 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg["algorithm"]["learning_rate_min"] = float(lr_min)
     if getattr(args, "kl_schedule", None) is not None:
         train_cfg["algorithm"]["kl_schedule"] = args.kl_schedule
-    if getattr(args, "value_norm", False):
-        train_cfg["critic"]["value_normalization"] = True
+    if getattr(args, "value_norm", None):
+        train_cfg["critic"]["value_normalization"] = value_norm_mode(args.value_norm)
     precision = "fp32" if cpu else (args.precision or "bf16")
     if cpu:
         train_cfg["algorithm"]["num_mini_batches"] = 2
@@ -256,6 +262,8 @@ def apply_resume(args) -> None:
     naming both (a flag left at its default takes the run's value)."""
     import torch
 
+    from warp_afford.models.value_norm import value_norm_mode
+
     ck = torch.load(args.resume, weights_only=False, map_location="cpu")
     info = ck.get("run_info") if isinstance(ck, dict) else None
     if not isinstance(info, dict) or "task" not in info:
@@ -270,7 +278,16 @@ def apply_resume(args) -> None:
         wanted["small_cp"] = bool(info["cp_small"])
     if "success_gate" in info:
         wanted["success_gate"] = float(info["success_gate"])
-    wanted["value_norm"] = bool(info.get("value_norm", False))  # the critic's state dict holds its normaliser or not
+    run_vn = value_norm_mode(info.get("value_norm", False))  # the critic's state dict holds its normaliser or not
+    explicit0 = getattr(args, "explicit", None)
+    if run_vn or not (args.value_norm and (explicit0 is None or "value_norm" in explicit0)):
+        wanted["value_norm"] = run_vn
+        args.value_norm_from = info.get("value_norm_from", 0) if run_vn else None
+    else:  # a run on raw returns goes on with a normalised critic: AffordPPO.load converts it (outputs kept)
+        args.value_norm_from = int(ck.get("iter", 0))
+        print(f"[warp-afford] --value-norm: the run's critic learned raw returns until iteration "
+              f"{args.value_norm_from}; it is converted (a fresh normaliser, the head rescaled at the first "
+              "update so that its values stay) and learns normalised returns from here on", flush=True)
     world_run, world_now = int(info.get("world_size", 1)), int(os.environ.get("WORLD_SIZE", "1"))
     if world_run != world_now:
         raise SystemExit(f"--resume {args.resume}: the run had {world_run} process(es), this one {world_now}: "
@@ -327,6 +344,7 @@ def build(args):
     from warp_afford import make_env, resolve_device
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
     from warp_afford.assets import load_objects, shipped_split
+    from warp_afford.models.value_norm import value_norm_mode
     from warp_afford.ppo import RSL_LR_MIN
     from warp_afford.tasks import get_task
 
@@ -414,7 +432,9 @@ def build(args):
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides),
                 lr_min=float(train_cfg["algorithm"].get("learning_rate_min", RSL_LR_MIN)),
                 kl_schedule=train_cfg["algorithm"].get("kl_schedule", "minibatch"),
-                value_norm=bool(train_cfg["critic"].get("value_normalization", False)))
+                value_norm=value_norm_mode(train_cfg["critic"].get("value_normalization", False)) or False)
+    if info["value_norm"]:  # the iteration it began at (0, or where a raw-critic run was converted)
+        info["value_norm_from"] = getattr(args, "value_norm_from", None) or 0
     info["run_objects"] = list(vocab)  # every process's objects: eval.py's train split
     info["objects_source"] = [os.path.abspath(x) for x in args.objects] if args.objects else None
     if args.variant == "multitask":
@@ -459,7 +479,7 @@ def main(argv=None):
 
     two_stage = args.variant == "two_stage" and args.resume is None
     if two_stage:
-        pretrained = _load_pretrained(args.pretrained, args.task, info["device"], bool(info.get("value_norm")))
+        pretrained = _load_pretrained(args.pretrained, args.task, info["device"], info.get("value_norm") or None)
         stage1 = _stage1_path(log_dir)
         if not _restore_stage1(stage1, env, loop, args, info, train_cfg):
             _two_stage_collect(env, loop, train_cfg, args, pretrained)
@@ -480,7 +500,7 @@ def main(argv=None):
     return runner
 
 
-def _load_pretrained(path, task: str, device: str, value_norm: bool = False) -> dict:
+def _load_pretrained(path, task: str, device: str, value_norm: str | None = None) -> dict:
     """The two-stage variant's pretrained checkpoint: a ``--variant rl`` policy of the same task, with
     the same ``--value-norm`` setting (its critic is fine-tuned: normalised or raw outputs)."""
     import torch
@@ -490,15 +510,18 @@ def _load_pretrained(path, task: str, device: str, value_norm: bool = False) -> 
                          "on the same task): it collects the contacts of stage 1 and is fine-tuned in stage 2")
     if not os.path.isfile(path):
         raise SystemExit(f"--pretrained {path}: no such checkpoint")
+    from warp_afford.models.value_norm import value_norm_mode
+
     d = torch.load(path, weights_only=False, map_location=device)
     ri = d.get("run_info") or {}
     if ri.get("variant", "rl") != "rl" or ri.get("task", task) != task:
         raise SystemExit(f"--pretrained {path} was trained with --task {ri.get('task')} --variant {ri.get('variant')}; "
                          f"two_stage needs a --variant rl policy of --task {task}")
-    if bool(ri.get("value_norm", False)) != value_norm:
-        have, want = ("with" if ri.get("value_norm") else "without"), ("with" if value_norm else "without")
-        raise SystemExit(f"--pretrained {path} was trained {have} --value-norm and this two_stage run is {want} it: "
-                         "its critic is fine-tuned, so give --value-norm to both runs or to neither")
+    have = value_norm_mode(ri.get("value_norm", False))
+    if have != value_norm:
+        name = lambda m: f"with --value-norm {m}" if m else "without --value-norm"  # noqa: E731
+        raise SystemExit(f"--pretrained {path} was trained {name(have)} and this two_stage run is {name(value_norm)}: "
+                         "its critic is fine-tuned, so give both runs the same --value-norm (or neither)")
     return d
 
 

@@ -30,7 +30,13 @@ denormalised values), and its update trains the critic's head on normalised targ
 values are normalised with the statistics they were produced with, the returns with the updated ones,
 so rsl-rl's clipped value loss (and ``Loss/value``) is in units of the returns' std.
 The statistics update reads nothing back to the host; ``Loss/value_target_mean`` and
-``Loss/value_target_std`` log them (two more host reads per iteration).
+``Loss/value_target_std`` log them (two more host reads per iteration). A checkpoint whose critic
+has no normaliser (a run on raw returns, resumed with ``--value-norm``) is converted by
+:meth:`AffordPPO.load`: a fresh normaliser (mean 0, std 1), and at the first statistics update an
+output-preserving rescale of the head's last layer
+(:func:`~warp_afford.models.value_norm.preserve_outputs`), after which the rollout's values are
+normalised with the new statistics (they are the rescaled head's outputs). With ``popart`` (``--value-norm
+popart``) that rescale follows every statistics update.
 
 Its adaptive schedule can go lower than rsl-rl's: rsl-rl clamps the rate to [1e-5, 1e-2] inside
 ``PPO.update`` (hard-coded), and session 34's pull_drawer runs ended 16-54 % of their updates at that
@@ -61,6 +67,8 @@ import math
 import torch
 from rsl_rl.algorithms import PPO
 from rsl_rl.storage import RolloutStorage
+
+from .models.value_norm import ValueNormalizer, preserve_outputs
 
 
 RSL_LR_MIN = 1e-5
@@ -154,6 +162,31 @@ class AffordPPO(PPO):
         --value-norm``), or None."""
         return getattr(self._raw_critic, "value_normalizer", None)
 
+    def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
+        """rsl-rl's load; a critic with a value normaliser given a checkpoint whose critic has none (a run
+        on raw returns resumed with ``--value-norm``) gets a fresh normaliser (mean 0, std 1: its outputs
+        are the raw values as before) and rescales its head at the first statistics update
+        (:func:`~warp_afford.models.value_norm.preserve_outputs`). ``self.value_norm_converted`` tells."""
+        vn = self.value_normalizer
+        sd = loaded_dict.get("critic_state_dict")
+        self.value_norm_converted = False
+        if (vn is not None and isinstance(sd, dict) and (load_cfg is None or load_cfg.get("critic"))
+                and not any(k.startswith("value_normalizer.") for k in sd)):
+            fresh = {f"value_normalizer.{k}": v for k, v in ValueNormalizer().state_dict().items()}  # mean 0, std 1
+            loaded_dict = dict(loaded_dict, critic_state_dict={**sd, **fresh})
+            self.value_norm_converted = True
+        out = super().load(loaded_dict, load_cfg, strict)
+        if self.value_norm_converted:
+            vn.preserve_next = True
+        return out
+
+    def _critic_head_out(self) -> torch.nn.Linear:
+        """The critic head's last layer (its output is the normalised value)."""
+        last = [m for m in self._raw_critic.mlp.modules() if isinstance(m, torch.nn.Linear)]
+        if not last:
+            raise RuntimeError("the critic's head has no linear layer to rescale")
+        return last[-1]
+
     def compute_returns(self, obs) -> None:
         super().compute_returns(obs)
         inv = self.invalid
@@ -164,6 +197,10 @@ class AffordPPO(PPO):
             self._value_stats_rollout = (vn.mean.clone(), vn.std.clone())
             returns = self.storage.returns[~inv] if self._has_invalid else self.storage.returns
             vn.update(returns, self.gpu_world_size if self.is_multi_gpu else 1)
+            if vn.popart or vn.preserve_next:  # keep the head's values across the new statistics
+                preserve_outputs(self._critic_head_out(), self._value_stats_rollout, (vn.mean, vn.std))
+                self._value_stats_rollout = (vn.mean.clone(), vn.std.clone())  # the rescaled head's units
+                vn.preserve_next = False
         if not self._has_invalid:
             return
         st = self.storage

@@ -36,7 +36,7 @@ from rsl_rl.models import MLPModel
 from rsl_rl.modules import HiddenState
 
 from .pointnet import PlainPointNetEncoder, PointNetEncoder
-from .value_norm import ValueNormalizer
+from .value_norm import ValueNormalizer, value_norm_mode
 
 __all__ = ["PointNetModel", "default_train_cfg", "export_policy", "DEFAULT_POINTNET_CFG"]
 
@@ -70,7 +70,8 @@ class PointNetModel(MLPModel):
         value_normalization: (critic) predict normalised values through a
             :class:`~warp_afford.models.value_norm.ValueNormalizer` (``self.value_normalizer``, saved in the
             state dict): the forward pass returns denormalised values unless its ``raw`` flag is set
-            (``train/run.py --value-norm``; :class:`warp_afford.ppo.AffordPPO` updates it).
+            (``train/run.py --value-norm``; :class:`warp_afford.ppo.AffordPPO` updates it). True or
+            ``"cumulative"``: statistics only; ``"popart"``: the head rescaled at every update as well.
     """
 
     def __init__(
@@ -85,7 +86,7 @@ class PointNetModel(MLPModel):
         distribution_cfg: dict | None = None,
         pointnet_cfg: dict[str, Any] | None = None,
         cnns: nn.ModuleDict | dict[str, nn.Module] | None = None,
-        value_normalization: bool = False,
+        value_normalization: bool | str = False,
     ) -> None:
         # Split the active groups into 1-D and point-cloud groups (sets self.obs_groups_pc & co.).
         self._get_obs_dim(obs, obs_groups, obs_set)
@@ -127,9 +128,10 @@ class PointNetModel(MLPModel):
             self._shared_encoders = [encoders]
         else:
             self.encoders = encoders
-        if value_normalization and distribution_cfg is not None:
+        mode = value_norm_mode(value_normalization)
+        if mode and distribution_cfg is not None:
             raise ValueError("value_normalization is for the critic (a model without a distribution)")
-        self.value_normalizer = ValueNormalizer() if value_normalization else None
+        self.value_normalizer = ValueNormalizer(popart=mode == "popart") if mode else None
 
     def forward(self, obs: TensorDict, masks: torch.Tensor | None = None, hidden_state: HiddenState = None,
                 stochastic_output: bool = False) -> torch.Tensor:

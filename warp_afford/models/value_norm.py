@@ -13,7 +13,14 @@ critic's head predicts ``(V - mean) / std`` of the returns seen so far, and its 
 keep their scale. :class:`warp_afford.ppo.AffordPPO` updates the statistics with every rollout's
 returns and trains the head on normalised targets (values and returns are normalised for the update,
 and the clip is then in units of the returns' std). The same idea as rl_games' ``normalize_value`` and
-MAPPO's ``ValueNorm`` (cumulative statistics, no output-preserving rescale as in PopArt).
+MAPPO's ``ValueNorm`` (cumulative statistics).
+
+A run that trained on raw returns can go on with a normalised critic (``train/run.py --resume ...
+--value-norm``): its critic gets a fresh normaliser (mean 0, std 1: the head's outputs are still the
+raw values), and at the first statistics update :func:`preserve_outputs` rescales the head's last
+layer as PopArt does (van Hasselt et al. 2016), so that the denormalised values stay what they were
+and only the units the head learns in change. The conversion is the only rescale: afterwards the
+statistics move without one, as in a run normalised from the start.
 """
 
 from __future__ import annotations
@@ -21,14 +28,31 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-__all__ = ["ValueNormalizer"]
+__all__ = ["ValueNormalizer", "preserve_outputs", "VALUE_NORM_MODES", "value_norm_mode"]
+
+VALUE_NORM_MODES = ("cumulative", "popart")
+"""``train/run.py --value-norm MODE``: statistics only, or with PopArt's output-preserving rescale."""
+
+
+def value_norm_mode(setting) -> str | None:
+    """A config's or run_info's value-norm setting as a mode: None (off) for False / None, ``"cumulative"``
+    for True (runs before the modes), else the mode itself; anything else is an error naming it."""
+    if setting is None or setting is False:
+        return None
+    if setting is True:
+        return "cumulative"
+    if setting in VALUE_NORM_MODES:
+        return str(setting)
+    raise ValueError(f"value normalisation {setting!r}: give one of {', '.join(VALUE_NORM_MODES)} (or False)")
 
 
 class ValueNormalizer(nn.Module):
     """Cumulative mean and variance of value targets (float64 buffers, saved with the critic)."""
 
-    def __init__(self, eps: float = 1e-8, min_std: float = 1e-2) -> None:
+    def __init__(self, eps: float = 1e-8, min_std: float = 1e-2, popart: bool = False) -> None:
         super().__init__()
+        self.popart = bool(popart)
+        """Rescale the critic's head at every statistics update (mode ``"popart"``), not only at a conversion."""
         self.register_buffer("mean", torch.zeros((), dtype=torch.float64))
         """float64 []: mean of every target seen."""
         self.register_buffer("var", torch.ones((), dtype=torch.float64))
@@ -40,6 +64,10 @@ class ValueNormalizer(nn.Module):
         """The std never goes below this (returns that are all equal would otherwise divide by ~0)."""
         self.raw = False
         """While True the critic returns its normalised output (set by AffordPPO during an update)."""
+        self.preserve_next = False
+        """While True the next statistics update rescales the critic's head to keep its outputs (set when a
+        raw critic is converted: :meth:`warp_afford.ppo.AffordPPO.load`); not saved (the conversion's first
+        update comes before any checkpoint)."""
 
     @property
     def std(self) -> torch.Tensor:
@@ -79,4 +107,22 @@ class ValueNormalizer(nn.Module):
         return y.to(dt) * self.std.to(dt) + self.mean.to(dt)
 
     def extra_repr(self) -> str:
-        return f"count={float(self.count):.0f}, mean={float(self.mean):.4g}, std={float(self.std):.4g}"
+        return (f"count={float(self.count):.0f}, mean={float(self.mean):.4g}, std={float(self.std):.4g}, "
+                f"popart={self.popart}")
+
+
+@torch.no_grad()
+def preserve_outputs(linear: nn.Linear, old: tuple[torch.Tensor, torch.Tensor], new: tuple[torch.Tensor, torch.Tensor]) -> None:
+    """Rescale ``linear`` (the critic head's last layer, output y) in place so that
+    ``y_new * std_new + mean_new == y_old * std_old + mean_old`` for every input (PopArt's
+    output-preserving update): ``W <- W * std_old / std_new``, ``b <- (std_old * b + mean_old - mean_new) / std_new``.
+    ``old`` and ``new`` are ``(mean, std)`` pairs of 0-d tensors; the arithmetic is float64."""
+    (m0, s0), (m1, s1) = (tuple(torch.as_tensor(t, dtype=torch.float64, device=linear.weight.device) for t in pair)
+                          for pair in (old, new))
+    w = linear.weight.double() * (s0 / s1)
+    linear.weight.copy_(w.to(linear.weight.dtype))
+    if linear.bias is not None:
+        b = (s0 * linear.bias.double() + m0 - m1) / s1
+        linear.bias.copy_(b.to(linear.bias.dtype))
+    elif not bool(torch.isclose(m0, m1)):
+        raise ValueError("preserve_outputs: a head layer without a bias cannot absorb a change of the mean")
