@@ -476,6 +476,52 @@ def test_eval_select_best_checkpoint_of_a_run(tmp_path, short_episodes):
         eval_cmd.main(["--checkpoint", run_dir, "--select-best", "--splits", "test", "--out", str(tmp_path / "e2")])
 
 
+@pytest.mark.parametrize("cloud_mode", ["presampled", "raycast"])
+def test_eval_reuses_one_env_across_a_runs_candidates_as_if_built_fresh(tmp_path, cloud_mode):
+    """policy_env with a cache (--select-best's candidates of one run): the second checkpoint's
+    evaluation on the env the first one used (after it stepped) sees exactly the observations
+    (points, affordance channel, robot state) and rewards that a freshly built env gives it; the
+    weights were swapped (its rollout differs from the other checkpoint's); other replicas miss."""
+    import eval as eval_cmd
+
+    r = make_runner(tmp_path / "run", "--task", "close_door", "--variant", "ours")
+    r.learn(2)
+    cks = [eval_cmd.load_checkpoint(str(tmp_path / "run" / f"model_{i}.pt"), "cpu") for i in (1, 2)]
+    info = cks[0][1]
+    objs = eval_cmd.split_objects(info, "door", "train")
+    p0, p1 = (c[0]["affordance"]["predictor"] for c in cks)
+    assert any(not torch.equal(p0[k], p1[k]) for k in p0)  # the CP trained between the two
+
+    def roll(env, runner, steps=5):
+        torch.manual_seed(0)
+        env.reset()
+        obs = env.get_observations()
+        policy = runner.get_inference_policy("cpu")
+        out = [obs.clone()]
+        with torch.inference_mode():
+            for _ in range(steps):
+                obs, rew, dones, _ = env.step(policy(obs))
+                out += [obs.clone(), rew.clone(), dones.clone()]
+        return out
+
+    def equal(a, b):
+        return all((torch.equal(x[k], y[k]) for k in x.keys()) if hasattr(x, "keys") else torch.equal(x, y)
+                   for x, y in zip(a, b))
+
+    fresh = roll(*eval_cmd.build_policy_env(cks[1][0], info, objs, 1, "cpu", cloud_mode)[:2])
+    cache: dict = {}
+    env, runner, _ = eval_cmd.policy_env(cks[0][0], info, objs, 1, "cpu", cloud_mode, cache=cache)
+    first = roll(env, runner)
+    assert "hits" not in cache
+    env2, runner2, _ = eval_cmd.policy_env(cks[1][0], info, objs, 1, "cpu", cloud_mode, cache=cache)
+    assert env2 is env and cache["hits"] == 1
+    again = roll(env2, runner2)
+    assert equal(again, fresh)
+    assert not equal(first, fresh)  # the other checkpoint's weights act differently
+    other, _, _ = eval_cmd.policy_env(cks[1][0], info, objs, 2, "cpu", cloud_mode, cache=cache)
+    assert other is not env and "hits" not in cache  # another env count: a fresh build replaces the cached one
+
+
 def test_raycast_mode_scores_each_step_with_the_cp(tmp_path):
     r = make_runner(tmp_path, "--task", "open_door", "--cloud-mode", "raycast", "--raycast-scores", "per_step",
                     "--step-graph", "whole")

@@ -16,7 +16,9 @@ difference of seed means and its permutation p-value) to
 ``--select-best`` follows the paper's protocol: each ``--checkpoint`` may be a run directory, whose
 checkpoints (``model_<iteration>.pt``, every ``--select-every``-th) are evaluated on the train
 objects; the one with the best train ASR is reported (its test split evaluated too), and
-``selection.csv`` lists every candidate's train ASR.
+``selection.csv`` lists every candidate's train ASR. A run's candidates share one train-split env
+(built once, put back into its built state before each candidate: the same reset draws as a fresh
+build, tested), so the selection pays one env build per run, not one per candidate.
 
 Clouds (``--cloud-mode``): ``raycast`` by default, i.e. true occlusion rendered every step (the
 policy of a pre-sampled-cloud run then also meets the occlusion changes it never saw),
@@ -90,6 +92,12 @@ def build_policy_env(ck: dict, info: dict, objs: list, replicas: int, device: st
     affordance maps the policy is shown (none, canonical, per_step). ``overrides``: task fields and env
     options of ``--set`` (e.g. ``success_fraction=0.75``; unknown ones are an error naming them), over
     the run's own (:func:`run_overrides`)."""
+    env, runner, maps, _ = _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides)
+    return env, runner, maps
+
+
+def _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_scores="train", overrides=None):
+    """:func:`build_policy_env` and its (frozen) affordance loop: ``(env, runner, maps, loop)``."""
     from warp_afford import make_env
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop, trained_raycast_scores
     from warp_afford.models import default_train_cfg
@@ -105,28 +113,66 @@ def build_policy_env(ck: dict, info: dict, objs: list, replicas: int, device: st
                          raycast_scores=raycast_scores)
     maps = "none" if not acfg.uses_affordance else raycast_scores if cloud_mode == "raycast" else "canonical"
     loop = AffordanceLoop(env, acfg)
-    aff = ck.get("affordance") or {}
-    if loop.predictor is not None and "predictor" in aff:
-        loop.predictor.load_state_dict(aff["predictor"])
-        loop._refresh_scores()
-        loop._update_env_maps()
     loop.freeze()
     cfg = copy.deepcopy(ck.get("train_cfg") or default_train_cfg())
     for part in ("actor", "critic"):  # eval batches are small and their sizes vary: eager encoder
         if isinstance(cfg.get(part, {}).get("pointnet_cfg"), dict):
             cfg[part]["pointnet_cfg"]["compile"] = False
     runner = AffordRunner(env, cfg, loop=None, log_dir=None, device=device, progress=False)
+    _load_policy_weights(ck, loop, runner)
+    return env, runner, maps, loop
+
+
+def _load_policy_weights(ck: dict, loop, runner) -> None:
+    """The checkpoint's Contact Predictor into ``loop`` (its scores and the env's maps refreshed) and its
+    actor into ``runner``, in place (captured step graphs keep reading the same tensors)."""
+    aff = ck.get("affordance") or {}
+    if loop.predictor is not None and "predictor" in aff:
+        loop.predictor.load_state_dict(aff["predictor"])
+        loop._refresh_scores()
+        loop._update_env_maps()
     runner.alg.load(ck, {"actor": True}, strict=True)
+
+
+def policy_env(ck: dict, info: dict, objs: list, replicas: int, device: str, cloud_mode: str,
+               raycast_scores: str = "train", overrides: dict | None = None, cache: dict | None = None):
+    """:func:`build_policy_env`, reusing the env of the previous call through ``cache`` (a dict the
+    caller keeps, e.g. over one run's ``--select-best`` candidates) when everything but the weights is
+    the same (run_info, actor config, objects, replicas, clouds, maps, ``--set``): the env is put back
+    into the state it was built in (:meth:`~warp_afford.env.AffordEnv.load_state_dict` of a snapshot
+    taken then: simulation, episode buffers and RNG, so the resets draw the same), then this
+    checkpoint's CP and actor are loaded in place. Without a cache, or on a miss, a fresh build (the
+    cache then holds it instead of the previous one)."""
+    import json
+
+    key = None
+    if cache is not None:
+        has_cp = "predictor" in (ck.get("affordance") or {})
+        key = json.dumps([info, (ck.get("train_cfg") or {}).get("actor"), [o.name for o in objs], replicas, device,
+                          cloud_mode, raycast_scores, sorted((overrides or {}).items()), has_cp],
+                         sort_keys=True, default=str)
+        if cache.get("key") == key:
+            env, runner, maps, loop = cache["parts"]
+            env.load_state_dict(cache["snapshot"])
+            _load_policy_weights(ck, loop, runner)
+            cache["hits"] = cache.get("hits", 0) + 1
+            return env, runner, maps
+        cache.clear()
+    env, runner, maps, loop = _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_scores,
+                                                  overrides)
+    if cache is not None:
+        cache.update(key=key, parts=(env, runner, maps, loop), snapshot=env.state_dict())
     return env, runner, maps
 
 
 def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
                         num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "train",
-                        overrides: dict | None = None, actions: str = "mean"):
+                        overrides: dict | None = None, actions: str = "mean", cache: dict | None = None):
     """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split
     (``overrides``: ``--set`` task fields / env options, recorded as ``info["eval_set"]``; ``actions``:
     ``"mean"``, the deterministic policy of the paper's protocol, or ``"sample"``, actions drawn from
-    the policy's Gaussian as in training, seeded by the run's seed: ``info["eval_actions"]``)."""
+    the policy's Gaussian as in training, seeded by the run's seed: ``info["eval_actions"]``; ``cache``:
+    reuse the previous call's env, :func:`policy_env`)."""
     import torch
 
     from warp_afford import resolve_device
@@ -151,7 +197,7 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
         print(f"[eval] {path}: no {split} objects to evaluate: split skipped", flush=True)
         return [], dict(info, eval_cloud_mode=cloud_mode, eval_maps="", eval_set=format_set(used),
                         eval_actions=actions, iteration=int(ck.get("iter", -1)))
-    env, runner, maps = build_policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides)
+    env, runner, maps = policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides, cache)
     info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, eval_set=format_set(used),
                 eval_actions=actions, iteration=int(ck.get("iter", -1)))
     policy = runner.get_inference_policy(device)
@@ -383,13 +429,13 @@ def main(argv=None):
             add(ck, table, info)
         args.splits = [s for s in args.splits if any(f"{s}_asr" in m for v in results.values()
                                                       for seeds in v.values() for m in seeds)]
-    def evaluate(ck, splits, required=True):
+    def evaluate(ck, splits, required=True, cache=None):
         table, info = [], {}
         for split in splits:
             rows, split_info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas,
                                                    args.num_objects, cloud_mode=args.cloud_mode,
                                                    raycast_scores=args.raycast_scores, overrides=overrides,
-                                                   actions=args.actions)
+                                                   actions=args.actions, cache=cache)
             if rows or not info:  # a skipped (empty) split does not say how the others were evaluated
                 info = split_info
             table += rows
@@ -403,9 +449,11 @@ def main(argv=None):
             add(ck, *evaluate(ck, args.splits))
             continue
         cands = []
+        cache: dict = {}  # the candidates of one run share one train-split env (policy_env)
         for c in run_candidates(ck, args.select_every):
-            table, info = evaluate(c, ["train"])
+            table, info = evaluate(c, ["train"], cache=cache)
             cands.append((c, info["iteration"], seed_metrics(table)["train_asr"], table, info))
+        cache.clear()
         best = pick_best([(it, asr) for _, it, asr, _, _ in cands])
         for i, (c, it, asr, _, _) in enumerate(cands):
             selection.append(dict(run=ck, checkpoint=c, iteration=it, train_asr=asr, chosen=int(i == best)))
