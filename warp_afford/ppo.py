@@ -35,8 +35,9 @@ has no normaliser (a run on raw returns, resumed with ``--value-norm``) is conve
 :meth:`AffordPPO.load`: a fresh normaliser (mean 0, std 1), and at the first statistics update an
 output-preserving rescale of the head's last layer
 (:func:`~warp_afford.models.value_norm.preserve_outputs`), after which the rollout's values are
-normalised with the new statistics (they are the rescaled head's outputs). With ``popart`` (``--value-norm
-popart``) that rescale follows every statistics update.
+normalised with the new statistics (they are the rescaled head's outputs). With ``popart`` (the mode
+``--value-norm`` alone gives) that rescale follows every statistics update; ``cumulative`` does it
+only at a conversion.
 
 Its adaptive schedule can go lower than rsl-rl's: rsl-rl clamps the rate to [1e-5, 1e-2] inside
 ``PPO.update`` (hard-coded), and session 34's pull_drawer runs ended 16-54 % of their updates at that
@@ -238,9 +239,9 @@ class AffordPPO(PPO):
 
     def normalize_value_targets(self, storage: RolloutStorage | None = None) -> None:
         """With a value normaliser, rewrite ``storage``'s (default: this algorithm's) values and returns
-        in place into the units the critic's head learns: the values with the statistics they were
-        produced with (so they are the head's own outputs), the returns with the statistics that
-        include them. Nothing without a normaliser."""
+        in place into the units the critic's head learns: the values in the units of the head's outputs
+        (the statistics they were produced with, or the new ones once the head was rescaled: PopArt, a
+        conversion), the returns with the statistics that include them. Nothing without a normaliser."""
         vn = self.value_normalizer
         if vn is None:
             return

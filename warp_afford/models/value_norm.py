@@ -19,8 +19,15 @@ A run that trained on raw returns can go on with a normalised critic (``train/ru
 --value-norm``): its critic gets a fresh normaliser (mean 0, std 1: the head's outputs are still the
 raw values), and at the first statistics update :func:`preserve_outputs` rescales the head's last
 layer as PopArt does (van Hasselt et al. 2016), so that the denormalised values stay what they were
-and only the units the head learns in change. The conversion is the only rescale: afterwards the
-statistics move without one, as in a run normalised from the start.
+and only the units the head learns in change.
+
+Two modes (:data:`VALUE_NORM_MODES`). ``"popart"`` (``--value-norm`` alone) rescales the head at every
+statistics update (PopArt's "preserving outputs precisely"), so the head's outputs are always the
+current values in the current units and the value error the update sees is ``(R - V) / std``.
+``"cumulative"`` rescales only at a conversion: once the statistics move, the head's outputs are the
+old values in the old units while the targets use the new ones, so when the returns grow (drawers
+start to open) the targets sit several std away until the head catches up. Session 36's CPU probe of
+four converted checkpoints (docs/results): value RMSE 0.09-1.0 std with PopArt, 0.17-6.6 cumulative.
 """
 
 from __future__ import annotations
