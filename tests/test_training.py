@@ -1559,6 +1559,29 @@ def test_probe_update_start_splits_the_gradients_by_loss_and_group(tmp_path, val
         assert out["return_mean"] == pytest.approx(0.0, abs=1e-4)  # one rollout: the statistics are its own
         assert out["return_std"] == pytest.approx(1.0, rel=0.1)
 
+    enc = alg.actor.cnns["points"]
+    dead = out["encoder_dead_units"]
+    assert sorted(dead) == ["points.global_mlp.1", "points.global_mlp.3", "points.point_mlp.1", "points.point_mlp.3"]
+    seen = {}  # NumPy reference for the first layer: ReLU(W x + b) on the input the encoder gave it
+    h = enc.point_mlp[0].register_forward_hook(lambda m, i, o: seen.update(x=i[0].detach().clone()))
+    torch.manual_seed(3)
+    probe_kl.update_start(alg, alg.storage)
+    h.remove()
+    import numpy as np
+
+    x = seen["x"].reshape(-1, seen["x"].shape[-1]).double().numpy()
+    y = np.maximum(x @ enc.point_mlp[0].weight.detach().double().numpy().T + enc.point_mlp[0].bias.detach().double().numpy(), 0)
+    assert dead["points.point_mlp.1"][:2] == [int((y == 0).all(0).sum()), 256]
+    assert dead["points.point_mlp.1"][2] == pytest.approx(float((y == 0).mean()), abs=1e-3)
+    with torch.no_grad():
+        b = enc.point_mlp[2].bias.clone()
+        enc.point_mlp[2].bias.fill_(-1e4)  # the second per-point layer dies
+    torch.manual_seed(3)
+    killed = probe_kl.update_start(alg, alg.storage)["encoder_dead_units"]
+    with torch.no_grad():
+        enc.point_mlp[2].bias.copy_(b)
+    assert killed["points.point_mlp.3"] == [256, 256, 1.0] and dead["points.point_mlp.3"][0] < 256
+
     torch.manual_seed(3)  # the same first mini-batch
     batch = next(iter(st.mini_batch_generator(alg.num_mini_batches, 1)))
     vn = alg.value_normalizer

@@ -96,7 +96,10 @@ def update_start(alg, storage) -> dict:
       weighted value loss, each on the encoder that actor and critic share, the actor's head (with
       its std) and the critic's head; and ``actor_clip_factor``, the factor rsl-rl's
       ``clip_grad_norm_(actor.parameters(), max_grad_norm)`` scales that group's summed gradient by
-      (the value loss's gradient through the shared encoder counts in it)."""
+      (the value loss's gradient through the shared encoder counts in it);
+    - ``encoder_dead_units``: per ReLU layer of the encoder, on that mini-batch, how many units are 0 for
+      every point of every sample, of how many, and the share of zero outputs (dying ReLUs: what large
+      gradient steps do to a network; an eager encoder only, as on the CPU)."""
     import torch
 
     st = copy.deepcopy(storage)
@@ -111,13 +114,29 @@ def update_start(alg, storage) -> dict:
     vn = alg.value_normalizer
     if vn is not None:
         vn.raw = True
+    dead: dict = {}
+
+    def record(name):
+        def hook(module, inputs, output):  # a unit is dead when it is 0 for every point of every sample
+            o = output.detach().reshape(-1, output.shape[-1])
+            dead[name] = [int((o == 0).all(0).sum()), int(o.shape[-1]), float((o == 0).double().mean())]
+        return hook
+
+    hooks = [m.register_forward_hook(record(f"{g}.{n}")) for g, e in alg.actor.cnns.items()
+             for n, m in e.named_modules() if isinstance(m, torch.nn.ReLU)]
     try:
         alg.actor(batch.observations, stochastic_output=True)
         logp = alg.actor.get_output_log_prob(batch.actions)
+        for h in hooks:
+            h.remove()
+        hooks = []
         values = alg.critic(batch.observations)
     finally:
+        for h in hooks:
+            h.remove()
         if vn is not None:
             vn.raw = False
+    out["encoder_dead_units"] = dead  # {layer: [dead units, units, share of zero outputs]}; {} for a fused path
     adv = batch.advantages.squeeze(-1)
     keep = torch.isfinite(adv)
     ratio = torch.exp(logp - batch.old_actions_log_prob.squeeze(-1))
@@ -272,6 +291,16 @@ def markdown(results: list[dict]) -> str:
                          f"{st['beyond_clip']:.2f} | {st['grad_encoder_policy']:.2e} / {st['grad_encoder_value']:.2e} | "
                          f"{st['grad_actor_head_policy']:.2e} / {st['grad_actor_head_value']:.2e} | "
                          f"{st['grad_critic_head_value']:.2e} | {st['actor_clip_factor']:.3g} |")
+    layers = sorted({k for r in results for k in (r.get("start") or {}).get("encoder_dead_units", {})})
+    if layers:
+        lines += ["", "Encoder units that are 0 for every point of every sample of that mini-batch (dead / all; "
+                  "share of zero outputs):", "", "| checkpoint | " + " | ".join(layers) + " |",
+                  "| --- |" + " --- |" * len(layers)]
+        for r in results:
+            name = os.path.basename(os.path.dirname(r["checkpoint"])) or r["checkpoint"]
+            d = (r.get("start") or {}).get("encoder_dead_units", {})
+            cells = [f"{d[k][0]} / {d[k][1]} ({d[k][2]:.2f})" if k in d else "-" for k in layers]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
