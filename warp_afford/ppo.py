@@ -27,8 +27,9 @@ With a value normaliser on the critic (``train/run.py --value-norm``,
 :mod:`warp_afford.models.value_norm`) it adds every rollout's (valid) returns to the normaliser's
 statistics in :meth:`AffordPPO.compute_returns` (the advantages are computed first, from the
 denormalised values), and its update trains the critic's head on normalised targets: the rollout's
-values are normalised with the statistics they were produced with, the returns with the updated ones,
-so rsl-rl's clipped value loss (and ``Loss/value``) is in units of the returns' std.
+values in the units of the head's outputs (the statistics they were produced with, or the updated
+ones after a rescale, below), the returns with the updated ones, so rsl-rl's clipped value loss (and
+``Loss/value``) is in units of the returns' std.
 The statistics update reads nothing back to the host; ``Loss/value_target_mean`` and
 ``Loss/value_target_std`` log them (two more host reads per iteration). A checkpoint whose critic
 has no normaliser (a run on raw returns, resumed with ``--value-norm``) is converted by
