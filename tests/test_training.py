@@ -45,15 +45,37 @@ def params(runner):
     return out
 
 
-def collect_rollout(runner, steps: int = 4) -> None:
-    """One rollout of ``steps`` steps into the runner's PPO storage, and its returns (no update)."""
+def collect_rollout(runner, steps: int = 4, returns: bool = True):
+    """One rollout of ``steps`` steps into the runner's PPO storage, and (``returns``) its returns (no
+    update); the last observation."""
     alg = runner.alg
     obs = runner.env.get_observations()
     with torch.inference_mode():
         for _ in range(steps):
             obs, rew, dones, extras = runner.env.step(alg.act(obs))
             alg.process_env_step(obs, rew, dones, extras)
-        alg.compute_returns(obs)
+        if returns:
+            alg.compute_returns(obs)
+    return obs
+
+
+def recorded_update(alg):
+    """``alg.update()`` with every mini-batch it drew recorded: (its output, [(values, returns, value
+    normaliser's raw flag) per mini-batch])."""
+    st, batches = alg.storage, []
+    plain = st.mini_batch_generator
+
+    def recording(*a, **k):
+        for b in plain(*a, **k):
+            batches.append((b.values.clone(), b.returns.clone(), getattr(alg.value_normalizer, "raw", None)))
+            yield b
+
+    st.mini_batch_generator = recording
+    try:
+        out = alg.update()
+    finally:
+        del st.mini_batch_generator
+    return out, batches
 
 
 @pytest.mark.parametrize("task,mode", [("pull_drawer", "presampled"), ("open_door", "raycast")])
@@ -1327,19 +1349,7 @@ def test_value_norm_trains_the_critic_on_normalised_targets_and_resumes_with_it(
     assert float(vn.count) == allv.numel() and float(vn.mean) == pytest.approx(float(allv.mean()), rel=1e-6)
     assert float(vn.var) == pytest.approx(float(allv.var(unbiased=False)), rel=1e-5)
 
-    batches = []
-    plain_gen = st.mini_batch_generator
-
-    def recording(*a, **k):
-        for b in plain_gen(*a, **k):
-            batches.append((b.values.clone(), b.returns.clone(), vn.raw))
-            yield b
-
-    st.mini_batch_generator = recording
-    try:
-        out = alg.update()
-    finally:
-        del st.mini_batch_generator
+    out, batches = recorded_update(alg)
     assert batches and all(raw for _, _, raw in batches) and not vn.raw
     got_v = torch.cat([b[0] for b in batches[:alg.num_mini_batches]]).reshape(-1).sort().values  # one epoch
     got_r = torch.cat([b[1] for b in batches[:alg.num_mini_batches]]).reshape(-1).sort().values
@@ -1432,10 +1442,8 @@ def test_value_norm_converts_a_raw_critic_on_resume_keeping_its_values(tmp_path,
         assert torch.equal(alg.critic(obs.clone()), v_raw)  # mean 0, std 1: the raw values, exactly
     head = alg._critic_head_out()
     w0 = head.weight.detach().clone()
-    with torch.inference_mode():  # the rollout, then its values at the observation before the returns
-        for _ in range(4):
-            obs, rew, dones, extras = conv.env.step(alg.act(obs))
-            alg.process_env_step(obs, rew, dones, extras)
+    obs = collect_rollout(conv, returns=False)
+    with torch.inference_mode():  # the rollout's values at the observation before the returns
         v_before = alg.critic(obs.clone())
         values_real = alg.storage.values.clone()
         alg.compute_returns(obs)
@@ -1444,30 +1452,13 @@ def test_value_norm_converts_a_raw_critic_on_resume_keeping_its_values(tmp_path,
     assert abs(float(vn.std) - 1.0) > 0.5 or abs(float(vn.mean)) > 5.0  # the statistics moved far
     assert torch.allclose(v_after, v_before, rtol=1e-5, atol=1e-3)  # ... and the values did not
     assert not torch.allclose(head.weight, w0)
-    seen = []
-    plain_gen = alg.storage.mini_batch_generator
-
-    def recording(*a, **k):
-        for b in plain_gen(*a, **k):
-            seen.append(b.values.clone())
-            yield b
-
-    alg.storage.mini_batch_generator = recording
-    try:
-        alg.update()
-    finally:
-        del alg.storage.mini_batch_generator
-    got = torch.cat(seen[:alg.num_mini_batches]).reshape(-1).sort().values
+    _, seen = recorded_update(alg)
+    got = torch.cat([b[0] for b in seen[:alg.num_mini_batches]]).reshape(-1).sort().values
     want = vn.normalize(values_real).reshape(-1).sort().values  # the new statistics: the rescaled head's outputs
     assert torch.allclose(got, want, atol=1e-5)
     w1 = head.weight.detach().clone()
     stats = (vn.mean.clone(), vn.std.clone())
-    with torch.inference_mode():
-        obs = conv.env.get_observations()
-        for _ in range(4):
-            obs, rew, dones, extras = conv.env.step(alg.act(obs))
-            alg.process_env_step(obs, rew, dones, extras)
-        alg.compute_returns(obs)
+    collect_rollout(conv)
     assert torch.equal(head.weight, w1) and not torch.equal(vn.mean, stats[0])  # no second rescale
     alg.storage.clear()
 
@@ -1497,31 +1488,16 @@ def test_value_norm_popart_keeps_the_values_across_every_statistics_update(tmp_p
     vn.update(torch.tensor([40.0, 60.0, 80.0]))
     head = alg._critic_head_out()
     for k in range(2):
-        obs = r.env.get_observations()
+        obs = collect_rollout(r, returns=False)
         with torch.inference_mode():
-            for _ in range(4):
-                obs, rew, dones, extras = r.env.step(alg.act(obs))
-                alg.process_env_step(obs, rew, dones, extras)
             v_before, w_before, stats = alg.critic(obs.clone()), head.weight.clone(), (vn.mean.clone(), vn.std.clone())
             values_real = alg.storage.values.clone()
             alg.compute_returns(obs)
             v_after = alg.critic(obs.clone())
         assert not torch.equal(vn.mean, stats[0]) and not torch.equal(head.weight, w_before)  # moved, rescaled
         assert torch.allclose(v_after, v_before, rtol=1e-5, atol=1e-3), k
-        seen = []
-        plain_gen = alg.storage.mini_batch_generator
-
-        def recording(*a, **kw):
-            for b in plain_gen(*a, **kw):
-                seen.append(b.values.clone())
-                yield b
-
-        alg.storage.mini_batch_generator = recording
-        try:
-            alg.update()
-        finally:
-            del alg.storage.mini_batch_generator
-        got = torch.cat(seen[:alg.num_mini_batches]).reshape(-1).sort().values
+        _, seen = recorded_update(alg)
+        got = torch.cat([b[0] for b in seen[:alg.num_mini_batches]]).reshape(-1).sort().values
         assert torch.allclose(got, vn.normalize(values_real).reshape(-1).sort().values, atol=1e-5), k
     action = next(a for a in run.build_parser()._actions if a.dest == "value_norm")
     assert tuple(action.choices) == VALUE_NORM_MODES and action.const == "popart"

@@ -278,16 +278,6 @@ def apply_resume(args) -> None:
         wanted["small_cp"] = bool(info["cp_small"])
     if "success_gate" in info:
         wanted["success_gate"] = float(info["success_gate"])
-    run_vn = value_norm_mode(info.get("value_norm", False))  # the critic's state dict holds its normaliser or not
-    explicit0 = getattr(args, "explicit", None)
-    if run_vn or not (args.value_norm and (explicit0 is None or "value_norm" in explicit0)):
-        wanted["value_norm"] = run_vn
-        args.value_norm_from = info.get("value_norm_from", 0) if run_vn else None
-    else:  # a run on raw returns goes on with a normalised critic: AffordPPO.load converts it (outputs kept)
-        args.value_norm_from = int(ck.get("iter", 0))
-        print(f"[warp-afford] --value-norm: the run's critic learned raw returns until iteration "
-              f"{args.value_norm_from}; it is converted (a fresh normaliser, the head rescaled at the first "
-              "update so that its values stay) and learns normalised returns from here on", flush=True)
     world_run, world_now = int(info.get("world_size", 1)), int(os.environ.get("WORLD_SIZE", "1"))
     if world_run != world_now:
         raise SystemExit(f"--resume {args.resume}: the run had {world_run} process(es), this one {world_now}: "
@@ -297,6 +287,10 @@ def apply_resume(args) -> None:
     explicit = getattr(args, "explicit", None)  # None: args not from parse_args; a non-default value counts as given
     given = (lambda d: d in explicit) if explicit is not None else (lambda d: getattr(args, d) != getattr(defaults, d))
     flag = lambda d: "--set" if d == "overrides" else f"--{d.replace('_', '-')}"  # noqa: E731
+    run_vn = value_norm_mode(info.get("value_norm", False))  # the critic's state dict holds its normaliser or not
+    convert_vn = not run_vn and given("value_norm") and bool(args.value_norm)  # AffordPPO.load converts the critic
+    if not convert_vn:
+        wanted["value_norm"] = run_vn
     conflicts = [f"{flag(d)} {getattr(args, d)} (the run: {v})" for d, v in wanted.items()
                  if given(d) and getattr(args, d) != v]
     # the objects it trained on: recorded since session 14; older checkpoints: the multitask vocabulary,
@@ -317,6 +311,11 @@ def apply_resume(args) -> None:
                          "the run as it was, or start a new run")
     for d, v in wanted.items():
         setattr(args, d, v)
+    args.value_norm_from = int(ck.get("iter", 0)) if convert_vn else info.get("value_norm_from", 0) if run_vn else None
+    if convert_vn:  # a run on raw returns goes on with a normalised critic (outputs kept)
+        print(f"[warp-afford] --value-norm: the run's critic learned raw returns until iteration "
+              f"{args.value_norm_from}; it is converted (a fresh normaliser, the head rescaled at the first "
+              "update so that its values stay) and learns normalised returns from here on", flush=True)
     if "lr_min" in info and not given("lr_min"):  # the run's floor, unless --lr-min is given (then it changes)
         args.lr_min = float(info["lr_min"])
     if "kl_schedule" in info and not given("kl_schedule"):  # likewise the run's schedule

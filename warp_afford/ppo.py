@@ -119,6 +119,7 @@ class AffordPPO(PPO):
         """Broken transitions left out of the last update."""
         self._has_invalid = False
         self._value_stats_rollout = None  # (mean, std) of the value normaliser when the rollout was collected
+        self.value_norm_converted = False  # load() gave a raw-returns critic a fresh value normaliser
         self._kls: list[torch.Tensor] | None = None  # mean KL of each mini-batch of the running update
         kl_divergence = self.actor.get_kl_divergence
 
