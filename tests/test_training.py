@@ -1200,6 +1200,67 @@ def test_lr_min_lowers_the_schedules_floor_and_resumes_with_it(tmp_path):
             run.runner_cfg(args_for(tmp_path, f"--lr-min={bad}"), 2, True)
 
 
+def test_lr_max_caps_the_schedule_without_winding_up_and_resumes_with_it(tmp_path):
+    """``--lr-max`` caps the rate on its own: a schedule that always sees too small a KL climbs x 1.5
+    per mini-batch only up to the ceiling and stays there; once the KL is too large it comes down
+    from the ceiling at the first / 1.5 (its state never went above it). ``--lr-min X --lr-max X``
+    fixes the rate; an initial rate above the ceiling starts at it. run_info records it, a resume
+    keeps it unless given, and a ceiling below the floor is refused by name."""
+    import run
+
+    from warp_afford.ppo import AffordPPO
+
+    r = make_runner(tmp_path / "cap", "--task", "close_door", "--variant", "rl", "--lr-max", "5e-4")
+    alg = r.alg
+    assert alg.lr_max == pytest.approx(5e-4) and alg.step_learning_rate == pytest.approx(3e-4)
+    seen: list[float] = []
+    alg.optimizer.register_step_pre_hook(lambda opt, a, k: seen.append(opt.param_groups[0]["lr"]))  # after AffordPPO's
+    alg.desired_kl = 1e12  # every KL is too small: x 1.5 per mini-batch
+    for _ in range(3):
+        collect_rollout(r)
+        alg.update()
+    # the first mini-batch's KL is 0 (rsl-rl raises only on a KL > 0), then 3e-4 x 1.5, then capped
+    assert seen[:2] == pytest.approx([3e-4, 4.5e-4]) and all(x == pytest.approx(5e-4) for x in seen[2:])
+    assert alg.step_learning_rate == pytest.approx(5e-4)
+    seen.clear()
+    alg.desired_kl = 1e-12  # every KL is too large
+    collect_rollout(r)
+    alg.update()
+    below = [x for x in seen if x < 5e-4 * 0.999]
+    assert below[0] == pytest.approx(5e-4 / 1.5) and max(seen) <= 5e-4 * (1 + 1e-9)  # no wind-up above 5e-4
+    r.save(str(tmp_path / "cap" / "model_x.pt"))
+    ck = torch.load(tmp_path / "cap" / "latest.pt", weights_only=False)
+    assert ck["run_info"]["lr_max"] == pytest.approx(5e-4)
+    args = run.parse_args(["--resume", str(tmp_path / "cap" / "latest.pt"), "--device", "cpu"])
+    run.check_args(args)
+    assert args.lr_max == pytest.approx(5e-4)  # kept from the run
+    args = run.parse_args(["--resume", str(tmp_path / "cap" / "latest.pt"), "--device", "cpu", "--lr-max", "2e-4"])
+    run.check_args(args)
+    assert args.lr_max == pytest.approx(2e-4)  # given: the ceiling changes from here on
+
+    fixed = make_runner(tmp_path / "fixed", "--task", "close_door", "--variant", "rl", "--lr-min", "1e-4",
+                        "--lr-max", "1e-4")
+    assert fixed.alg.step_learning_rate == pytest.approx(1e-4)  # 3e-4 starts at the ceiling
+    lrs = _step_lrs(fixed, 2)  # too large a KL: the schedule would cut, the floor holds it
+    fixed.alg.desired_kl = 1e12
+    seen = []
+    fixed.alg.optimizer.register_step_pre_hook(lambda opt, a, k: seen.append(opt.param_groups[0]["lr"]))
+    collect_rollout(fixed)
+    fixed.alg.update()  # too small a KL: the schedule would raise it, the ceiling holds it
+    assert lrs and seen and all(x == pytest.approx(1e-4) for x in lrs + seen)
+    plain = make_runner(tmp_path / "plain", "--task", "close_door", "--variant", "rl")
+    assert plain.alg.lr_max == pytest.approx(1e-2) and not plain.alg.optimizer._optimizer_step_pre_hooks
+    plain.save(str(tmp_path / "plain" / "model_x.pt"))
+    assert torch.load(tmp_path / "plain" / "latest.pt", weights_only=False)["run_info"]["lr_max"] is None
+    for bad, floor in (("5e-06", "1e-05"), ("nan", "1e-05")):
+        with pytest.raises(SystemExit, match=rf"--lr-max {bad}: give a rate at least the schedule's floor {floor}"):
+            run.runner_cfg(args_for(tmp_path, f"--lr-max={bad}"), 2, True)
+    with pytest.raises(SystemExit, match=r"--lr-max 5e-05: give a rate at least the schedule's floor 0.0001"):
+        run.runner_cfg(args_for(tmp_path, "--lr-min=1e-4", "--lr-max=5e-5"), 2, True)
+    with pytest.raises(ValueError, match=r"learning_rate_max=1e-06: give a rate >= the schedule's floor"):
+        AffordPPO(r.alg.actor, r.alg.critic, r.alg.storage, learning_rate_max=1e-6, device="cpu")
+
+
 def test_kl_schedule_update_keeps_one_rate_per_update_and_adapts_it_once(tmp_path):
     """``--kl-schedule update``: every optimiser step of an update uses the same rate, and the rate
     changes once after it by the rsl-rl rule on the update's KL (too large: / 1.5 down to the floor;

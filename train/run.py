@@ -108,6 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="floor of the adaptive learning-rate schedule (default rsl-rl's 1e-5; the ceiling scales with "
                         "it, 1e-2 x lr_min / 1e-5). A resumed run keeps its own unless this is given; given, the "
                         "run continues from its current rate with the new floor")
+    p.add_argument("--lr-max", type=float, default=None,
+                   help="ceiling of the adaptive learning-rate schedule on its own (default 1e-2 x lr_min / 1e-5): "
+                        "the rate is held at or below it before every optimiser step; an initial rate above it "
+                        "starts at it, and --lr-min X --lr-max X fixes the rate. A resumed run keeps its own unless "
+                        "this is given")
     p.add_argument("--kl-schedule", choices=("minibatch", "update"), default=None,
                    help="when the adaptive learning rate changes: after every mini-batch (rsl-rl's, the default) or "
                         "once per PPO update on the whole update's KL (warp_afford.ppo). A resumed run keeps its own "
@@ -168,6 +173,7 @@ def runner_cfg(args, num_envs: int, cpu: bool):
 
     from warp_afford.models import default_train_cfg
     from warp_afford.models.value_norm import value_norm_mode
+    from warp_afford.ppo import RSL_LR_MIN
 
     train_cfg = default_train_cfg(num_steps_per_env=args.steps_per_env, save_interval=args.checkpoint_every)
     lr_min = getattr(args, "lr_min", None)
@@ -176,6 +182,13 @@ def runner_cfg(args, num_envs: int, cpu: bool):
             raise SystemExit(f"--lr-min {lr_min:g}: give a rate > 0 and at most the initial learning rate "
                              f"{train_cfg['algorithm']['learning_rate']:g}")
         train_cfg["algorithm"]["learning_rate_min"] = float(lr_min)
+    lr_max = getattr(args, "lr_max", None)
+    if lr_max is not None:
+        floor = train_cfg["algorithm"].get("learning_rate_min", RSL_LR_MIN)
+        if not (math.isfinite(lr_max) and lr_max >= floor):
+            raise SystemExit(f"--lr-max {lr_max:g}: give a rate at least the schedule's floor {floor:g} "
+                             "(--lr-min, default rsl-rl's 1e-5)")
+        train_cfg["algorithm"]["learning_rate_max"] = float(lr_max)
     if getattr(args, "kl_schedule", None) is not None:
         train_cfg["algorithm"]["kl_schedule"] = args.kl_schedule
     if getattr(args, "value_norm", None):
@@ -318,6 +331,8 @@ def apply_resume(args) -> None:
               "update so that its values stay) and learns normalised returns from here on", flush=True)
     if "lr_min" in info and not given("lr_min"):  # the run's floor, unless --lr-min is given (then it changes)
         args.lr_min = float(info["lr_min"])
+    if info.get("lr_max") is not None and not given("lr_max"):  # likewise its ceiling
+        args.lr_max = float(info["lr_max"])
     if "kl_schedule" in info and not given("kl_schedule"):  # likewise the run's schedule
         args.kl_schedule = info["kl_schedule"]
     if args.raycast_scores is None:  # the maps its policy trained with, unless --raycast-scores is given
@@ -430,6 +445,7 @@ def build(args):
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides),
                 lr_min=float(train_cfg["algorithm"].get("learning_rate_min", RSL_LR_MIN)),
+                lr_max=train_cfg["algorithm"].get("learning_rate_max"),
                 kl_schedule=train_cfg["algorithm"].get("kl_schedule", "minibatch"),
                 value_norm=value_norm_mode(train_cfg["critic"].get("value_normalization", False)) or False)
     if info["value_norm"]:  # the iteration it began at (0, or where a raw-critic run was converted)

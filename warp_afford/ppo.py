@@ -48,7 +48,9 @@ floor (why: the next paragraph). With
 steps with (:attr:`AffordPPO.step_learning_rate`, logged and checkpointed) is clamped to
 ``[learning_rate_min, 1e-2 * learning_rate_min / 1e-5]``. rsl-rl's own ``learning_rate`` attribute is then
 the schedule's unscaled value; optimiser hooks apply the scale for each step only. At the default
-(1e-5) nothing changes.
+(1e-5) nothing changes. ``learning_rate_max`` (``train/run.py --lr-max``) sets the ceiling on its own:
+before every optimiser step the schedule's rate is held at or below it (so it never winds up above
+it), and an initial rate above it starts at it; ``--lr-min X --lr-max X`` fixes the rate.
 
 rsl-rl adapts the rate after every mini-batch, on the KL accumulated since the rollout: the first
 mini-batches of each update see a KL near 0 (the weights have barely moved) and raise the rate, and
@@ -93,7 +95,8 @@ def _select(v, keep: torch.Tensor):
 class AffordPPO(PPO):
     """PPO whose updates never see a transition of a broken env (see the module docstring)."""
 
-    def __init__(self, *args, learning_rate_min: float = RSL_LR_MIN, kl_schedule: str = "minibatch", **kwargs):
+    def __init__(self, *args, learning_rate_min: float = RSL_LR_MIN, learning_rate_max: float | None = None,
+                 kl_schedule: str = "minibatch", **kwargs):
         super().__init__(*args, **kwargs)
         if kl_schedule not in KL_SCHEDULES:
             raise ValueError(f"kl_schedule={kl_schedule!r}: use one of {', '.join(KL_SCHEDULES)}")
@@ -107,11 +110,19 @@ class AffordPPO(PPO):
             raise ValueError(f"learning_rate_min={learning_rate_min!r}: give a rate > 0 (rsl-rl's floor is {RSL_LR_MIN:g})")
         self.lr_scale = lr_min / RSL_LR_MIN
         """The optimiser's rate over rsl-rl's ``learning_rate`` (1 at rsl-rl's floor: no hooks)."""
-        if self.lr_scale != 1.0:
+        if learning_rate_max is not None:
+            lr_max = float(learning_rate_max)
+            if not (math.isfinite(lr_max) and lr_max >= lr_min):
+                raise ValueError(f"learning_rate_max={learning_rate_max!r}: give a rate >= the schedule's floor "
+                                 f"learning_rate_min={lr_min:g}")
+        self.lr_max = float(learning_rate_max) if learning_rate_max is not None else RSL_LR_MAX * self.lr_scale
+        """The ceiling of the rate the optimiser steps with (default rsl-rl's 1e-2 x :attr:`lr_scale`)."""
+        self._lr_cap = None if learning_rate_max is None else self.lr_max / self.lr_scale  # in the schedule's units
+        if self.lr_scale != 1.0 or self._lr_cap is not None:
             self.learning_rate = self.learning_rate / self.lr_scale  # the schedule's value
-            for g in self.optimizer.param_groups:
-                g["lr"] = self.learning_rate
-            self.optimizer.register_step_pre_hook(lambda opt, args, kwargs: self._set_group_lr(self.step_learning_rate))
+            self._cap_schedule()
+            self._set_group_lr(self.learning_rate)
+            self.optimizer.register_step_pre_hook(self._before_step)
             self.optimizer.register_step_post_hook(lambda opt, args, kwargs: self._set_group_lr(self.learning_rate))
         self.invalid: torch.Tensor | None = None
         """bool [T, E, 1]: the rollout's transitions of broken envs (rewritten every rollout)."""
@@ -140,6 +151,19 @@ class AffordPPO(PPO):
         """Set the rate the optimiser steps with (e.g. from a checkpoint)."""
         self.learning_rate = float(lr) / self.lr_scale
         self._set_group_lr(self.learning_rate)
+
+    def _cap_schedule(self) -> None:
+        """Hold the schedule's rate at or below the ceiling (``learning_rate_max``): applied before every
+        optimiser step, right after rsl-rl's per mini-batch ``x 1.5``, so the schedule's state never
+        winds up above it (a rate at the ceiling comes down at the first ``/ 1.5``)."""
+        if self._lr_cap is not None and self.learning_rate > self._lr_cap:
+            self.learning_rate = self._lr_cap
+
+    def _before_step(self, optimizer, args, kwargs) -> None:
+        """Optimiser step pre-hook: the ceiling, then the scaled rate for this step (returns None: a
+        value would replace the step's arguments)."""
+        self._cap_schedule()
+        self._set_group_lr(self.step_learning_rate)
 
     def _set_group_lr(self, lr: float) -> None:
         for g in self.optimizer.param_groups:
@@ -235,6 +259,7 @@ class AffordPPO(PPO):
                 self.learning_rate = max(RSL_LR_MIN, self.learning_rate / 1.5)
             elif 0.0 < kl < self.desired_kl / 2.0:
                 self.learning_rate = min(RSL_LR_MAX, self.learning_rate * 1.5)
+            self._cap_schedule()
             self._set_group_lr(self.learning_rate)
             out = dict(out, kl_mean=kl)
         return out
