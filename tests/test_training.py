@@ -1636,3 +1636,50 @@ def test_probe_update_start_splits_the_gradients_by_loss_and_group(tmp_path, val
     total = float(torch.nn.utils.clip_grad_norm_(alg.actor.parameters(), float("inf")))
     assert out["actor_clip_factor"] == pytest.approx(min(1.0, alg.max_grad_norm / total), rel=1e-4)
     alg.optimizer.zero_grad()
+
+
+def test_encoder_activation_builds_the_shared_pointnet_with_it_and_resumes_with_it(tmp_path, capsys):
+    """``--encoder-activation lrelu``: actor and critic share one PointNet whose every layer is a
+    LeakyReLU (no unit outputs 0 for all points, unlike ReLU), it trains, run_info and the
+    checkpoint's train_cfg record it, a resume keeps it, and a resume asking for another one (or a
+    run from before the flag, which is ReLU) is refused by name, as are the ReLU-only fused kernels."""
+    import run
+
+    r = make_runner(tmp_path / "lr", "--task", "close_door", "--variant", "rl", "--encoder-activation", "lrelu")
+    enc = r.alg.actor.cnns["points"]
+    assert enc is r.alg.critic.cnns["points"]
+    acts = [m for m in enc.modules() if isinstance(m, (torch.nn.ReLU, torch.nn.LeakyReLU))]
+    assert len(acts) == 4 and all(type(m) is torch.nn.LeakyReLU for m in acts)
+    obs = collect_rollout(r, 4)
+    zeros = {}
+    hooks = [m.register_forward_hook(lambda m, i, o, n=n: zeros.__setitem__(n, int((o.reshape(-1, o.shape[-1]) == 0).all(0).sum())))
+             for n, m in enc.named_modules() if isinstance(m, torch.nn.LeakyReLU)]
+    with torch.inference_mode():
+        r.alg.actor(obs.clone())  # a new tensor: the encoder's one-shot reuse of its last output does not apply
+    for h in hooks:
+        h.remove()
+    assert len(zeros) == 4 and not any(zeros.values())
+    before = [p.detach().clone() for p in enc.parameters()]
+    r.alg.update()
+    assert any(not torch.equal(a, b) for a, b in zip(before, enc.parameters()))  # the encoder trains
+    r.save(str(tmp_path / "lr" / "model_x.pt"))
+    ck = torch.load(tmp_path / "lr" / "latest.pt", weights_only=False)
+    assert ck["run_info"]["encoder_activation"] == "lrelu"
+    assert ck["train_cfg"]["actor"]["pointnet_cfg"]["activation"] == "lrelu" == ck["train_cfg"]["critic"]["pointnet_cfg"]["activation"]
+    args = run.parse_args(["--resume", str(tmp_path / "lr" / "latest.pt"), "--device", "cpu"])
+    run.check_args(args)
+    assert args.encoder_activation == "lrelu"  # kept from the run
+    args = run.parse_args(["--resume", str(tmp_path / "lr" / "latest.pt"), "--device", "cpu", "--encoder-activation", "elu"])
+    with pytest.raises(SystemExit, match=r"--encoder-activation elu \(the run: lrelu\)"):
+        run.check_args(args)
+    del ck["run_info"]["encoder_activation"]  # a run from before the flag
+    torch.save(ck, tmp_path / "old.pt")
+    args = run.parse_args(["--resume", str(tmp_path / "old.pt"), "--device", "cpu", "--encoder-activation", "lrelu"])
+    with pytest.raises(SystemExit, match=r"--encoder-activation lrelu \(the run: relu\)"):
+        run.check_args(args)
+    for flag in ("--fused-policy", "--fused-act"):
+        with pytest.raises(SystemExit, match=rf"{flag} with --encoder-activation elu: the fused PointNet kernels implement ReLU only"):
+            run.runner_cfg(args_for(tmp_path, flag, "--encoder-activation", "elu"), 2, True)
+    with pytest.raises(SystemExit):
+        run.build_parser().parse_args(["--encoder-activation", "tanh"])
+    assert "--encoder-activation: invalid choice: 'tanh'" in capsys.readouterr().err

@@ -95,6 +95,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "installed and --fused-policy is off: acting 146 -> 104 ms per iteration at 4092 envs on an "
                         "H200; bf16 rounds slightly differently in the two, see PointNetEncoder.fused_inference; "
                         "--no-fused-act opts out)")
+    p.add_argument("--encoder-activation", choices=ENCODER_ACTIVATIONS, default="relu",
+                   help="activation of the policy PointNet's layers (the reference's relu, the default; lrelu or elu "
+                        "cannot die, see docs/results sessions 36-37 on dead units). Not relu: the fused kernels "
+                        "(ReLU only) are off and the compiled / eager encoder acts and trains. Part of the network: "
+                        "a resumed run keeps its own (relu before this flag)")
     p.add_argument("--step-graph", choices=("whole", "split", "off"), default="split",
                    help="CUDA: the env step's post-physics part as one graph with the physics graph launched before "
                         "it (split, the default: fastest with the affordance loop, H100), the whole step as one CUDA "
@@ -209,14 +214,20 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg["algorithm"]["num_mini_batches"] = nmb
     compile_policy = (not cpu) if args.compile_policy is None else bool(args.compile_policy)
     fused = bool(args.fused_policy)
+    activation = getattr(args, "encoder_activation", "relu") or "relu"
     fused_act = getattr(args, "fused_act", None)
-    if fused_act is None:  # default: on for CUDA where Triton is there
-        fused_act = not cpu and not fused and triton_available()
+    if activation != "relu" and (fused or fused_act):
+        flag = "--fused-policy" if fused else "--fused-act"
+        raise SystemExit(f"{flag} with --encoder-activation {activation}: the fused PointNet kernels implement ReLU "
+                         "only (leave the flag out: the compiled / eager encoder runs)")
+    if fused_act is None:  # default: on for CUDA where Triton is there (ReLU encoders)
+        fused_act = not cpu and not fused and activation == "relu" and triton_available()
     fused_act = bool(fused_act) and not fused
     if cpu and (fused or fused_act):
         flag = "--fused-policy" if fused else "--fused-act"
         raise SystemExit(f"{flag} needs a CUDA device (the fused PointNet kernels are Triton GPU kernels)")
     for part in ("actor", "critic"):
+        train_cfg[part]["pointnet_cfg"]["activation"] = activation
         train_cfg[part]["pointnet_cfg"]["compile"] = compile_policy
         train_cfg[part]["pointnet_cfg"]["fused"] = fused
         train_cfg[part]["pointnet_cfg"]["fused_inference"] = fused_act
@@ -232,7 +243,10 @@ def runner_cfg(args, num_envs: int, cpu: bool):
 # run_info key -> argparse dest: the settings a resumed run takes from its checkpoint
 RESUMED = {"task": "task", "variant": "variant", "seed": "seed", "num_points": "num_points", "cloud_mode": "cloud_mode",
            "contact_source": "contact_source", "buffer_capacity": "buffer_capacity", "cp_precision": "cp_precision",
-           "set": "overrides"}
+           "set": "overrides", "encoder_activation": "encoder_activation"}
+
+ENCODER_ACTIVATIONS = ("relu", "lrelu", "elu")
+"""``--encoder-activation`` choices (names of :func:`warp_afford.models.pointnet._activation`)."""
 
 RUN_OWNED = {key: f"use {flag}" for key, flag in {
     "cloud__num_points": "--num-points", "cloud__mode": "--cloud-mode", "contact_source": "--contact-source",
@@ -287,6 +301,7 @@ def apply_resume(args) -> None:
     train_cfg = ck.get("train_cfg") or {}
     if train_cfg.get("num_steps_per_env") is not None:
         wanted["steps_per_env"] = int(train_cfg["num_steps_per_env"])
+    wanted.setdefault("encoder_activation", "relu")  # runs from before the flag: ReLU
     if "cp_small" in info:
         wanted["small_cp"] = bool(info["cp_small"])
     if "success_gate" in info:
@@ -443,6 +458,7 @@ def build(args):
                 cp_precision=acfg.cp_precision, buffer_capacity=acfg.buffer_capacity, success_gate=acfg.success_gate,
                 raycast_scores=acfg.raycast_scores,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
+                encoder_activation=train_cfg["actor"]["pointnet_cfg"]["activation"],
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides),
                 lr_min=float(train_cfg["algorithm"].get("learning_rate_min", RSL_LR_MIN)),
                 lr_max=train_cfg["algorithm"].get("learning_rate_max"),
