@@ -1144,6 +1144,15 @@ def test_probe_kl_measures_one_update_from_the_same_start(rl_checkpoint, capsys)
         probe_kl.parse_floats("-1", "--value-coefs")
 
 
+def resumed_args(checkpoint, *extra):
+    """``train/run.py --resume checkpoint --device cpu *extra`` parsed and checked (the run's settings applied)."""
+    import run
+
+    args = run.parse_args(["--resume", str(checkpoint), "--device", "cpu", *extra])
+    run.check_args(args)
+    return args
+
+
 def _step_lrs(runner, updates: int) -> list[float]:
     """The learning rates the optimiser stepped with over ``updates`` rollouts + PPO updates of a
     schedule that always sees too large a KL (desired_kl 1e-12): the rate falls 1.5x per mini-batch."""
@@ -1189,11 +1198,8 @@ def test_lr_min_lowers_the_schedules_floor_and_resumes_with_it(tmp_path):
     to_plain.load(str(tmp_path / "low" / "latest.pt"))
     assert to_plain.alg.step_learning_rate == pytest.approx(1e-6)  # rsl-rl's floor applies from its next change
 
-    args = run.parse_args(["--resume", str(tmp_path / "low" / "latest.pt"), "--device", "cpu"])
-    run.check_args(args)
-    assert args.lr_min == pytest.approx(1e-6)  # kept from the run
-    args = run.parse_args(["--resume", str(tmp_path / "low" / "latest.pt"), "--device", "cpu", "--lr-min", "3e-6"])
-    run.check_args(args)
+    assert resumed_args(tmp_path / "low" / "latest.pt").lr_min == pytest.approx(1e-6)  # kept from the run
+    args = resumed_args(tmp_path / "low" / "latest.pt", "--lr-min", "3e-6")
     assert args.lr_min == pytest.approx(3e-6)  # given: the floor changes from here on
     for bad in ("0", "-1e-6", "1e-3", "nan"):
         with pytest.raises(SystemExit, match=r"--lr-min \S+: give a rate > 0 and at most the initial learning rate"):
@@ -1231,11 +1237,8 @@ def test_lr_max_caps_the_schedule_without_winding_up_and_resumes_with_it(tmp_pat
     r.save(str(tmp_path / "cap" / "model_x.pt"))
     ck = torch.load(tmp_path / "cap" / "latest.pt", weights_only=False)
     assert ck["run_info"]["lr_max"] == pytest.approx(5e-4)
-    args = run.parse_args(["--resume", str(tmp_path / "cap" / "latest.pt"), "--device", "cpu"])
-    run.check_args(args)
-    assert args.lr_max == pytest.approx(5e-4)  # kept from the run
-    args = run.parse_args(["--resume", str(tmp_path / "cap" / "latest.pt"), "--device", "cpu", "--lr-max", "2e-4"])
-    run.check_args(args)
+    assert resumed_args(tmp_path / "cap" / "latest.pt").lr_max == pytest.approx(5e-4)  # kept from the run
+    args = resumed_args(tmp_path / "cap" / "latest.pt", "--lr-max", "2e-4")
     assert args.lr_max == pytest.approx(2e-4)  # given: the ceiling changes from here on
 
     fixed = make_runner(tmp_path / "fixed", "--task", "close_door", "--variant", "rl", "--lr-min", "1e-4",
@@ -1666,17 +1669,13 @@ def test_encoder_activation_builds_the_shared_pointnet_with_it_and_resumes_with_
     ck = torch.load(tmp_path / "lr" / "latest.pt", weights_only=False)
     assert ck["run_info"]["encoder_activation"] == "lrelu"
     assert ck["train_cfg"]["actor"]["pointnet_cfg"]["activation"] == "lrelu" == ck["train_cfg"]["critic"]["pointnet_cfg"]["activation"]
-    args = run.parse_args(["--resume", str(tmp_path / "lr" / "latest.pt"), "--device", "cpu"])
-    run.check_args(args)
-    assert args.encoder_activation == "lrelu"  # kept from the run
-    args = run.parse_args(["--resume", str(tmp_path / "lr" / "latest.pt"), "--device", "cpu", "--encoder-activation", "elu"])
+    assert resumed_args(tmp_path / "lr" / "latest.pt").encoder_activation == "lrelu"  # kept from the run
     with pytest.raises(SystemExit, match=r"--encoder-activation elu \(the run: lrelu\)"):
-        run.check_args(args)
+        resumed_args(tmp_path / "lr" / "latest.pt", "--encoder-activation", "elu")
     del ck["run_info"]["encoder_activation"]  # a run from before the flag
     torch.save(ck, tmp_path / "old.pt")
-    args = run.parse_args(["--resume", str(tmp_path / "old.pt"), "--device", "cpu", "--encoder-activation", "lrelu"])
     with pytest.raises(SystemExit, match=r"--encoder-activation lrelu \(the run: relu\)"):
-        run.check_args(args)
+        resumed_args(tmp_path / "old.pt", "--encoder-activation", "lrelu")
     for flag in ("--fused-policy", "--fused-act"):
         with pytest.raises(SystemExit, match=rf"{flag} with --encoder-activation elu: the fused PointNet kernels implement ReLU only"):
             run.runner_cfg(args_for(tmp_path, flag, "--encoder-activation", "elu"), 2, True)
