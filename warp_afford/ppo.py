@@ -110,14 +110,15 @@ class AffordPPO(PPO):
             raise ValueError(f"learning_rate_min={learning_rate_min!r}: give a rate > 0 (rsl-rl's floor is {RSL_LR_MIN:g})")
         self.lr_scale = lr_min / RSL_LR_MIN
         """The optimiser's rate over rsl-rl's ``learning_rate`` (1 at rsl-rl's floor: no hooks)."""
-        if learning_rate_max is not None:
-            lr_max = float(learning_rate_max)
-            if not (math.isfinite(lr_max) and lr_max >= lr_min):
+        self._lr_cap = None  # the ceiling in the schedule's units (None: rsl-rl's own clamp only)
+        if learning_rate_max is None:  # lr_max: the ceiling of the rate the optimiser steps with
+            self.lr_max = RSL_LR_MAX * self.lr_scale
+        else:
+            self.lr_max = float(learning_rate_max)
+            if not (math.isfinite(self.lr_max) and self.lr_max >= lr_min):
                 raise ValueError(f"learning_rate_max={learning_rate_max!r}: give a rate >= the schedule's floor "
                                  f"learning_rate_min={lr_min:g}")
-        self.lr_max = float(learning_rate_max) if learning_rate_max is not None else RSL_LR_MAX * self.lr_scale
-        """The ceiling of the rate the optimiser steps with (default rsl-rl's 1e-2 x :attr:`lr_scale`)."""
-        self._lr_cap = None if learning_rate_max is None else self.lr_max / self.lr_scale  # in the schedule's units
+            self._lr_cap = self.lr_max / self.lr_scale
         if self.lr_scale != 1.0 or self._lr_cap is not None:
             self.learning_rate = self.learning_rate / self.lr_scale  # the schedule's value
             self._cap_schedule()
