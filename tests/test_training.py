@@ -1662,6 +1662,17 @@ def test_encoder_activation_builds_the_shared_pointnet_with_it_and_resumes_with_
     for h in hooks:
         h.remove()
     assert len(zeros) == 4 and not any(zeros.values())
+    import probe_kl  # its dead-unit count reads "<= 0 on every point" for a LeakyReLU encoder
+
+    dead = probe_kl.update_start(r.alg, r.alg.storage)["encoder_dead_units"]
+    assert sorted(dead) == ["points.global_mlp.1", "points.global_mlp.3", "points.point_mlp.1", "points.point_mlp.3"]
+    with torch.no_grad():
+        b = enc.point_mlp[2].bias.clone()
+        enc.point_mlp[2].bias.fill_(-1e4)  # the second per-point layer's units all go negative: 0.01 x, never 0
+    killed = probe_kl.update_start(r.alg, r.alg.storage)["encoder_dead_units"]
+    with torch.no_grad():
+        enc.point_mlp[2].bias.copy_(b)
+    assert killed["points.point_mlp.3"] == [256, 256, 1.0] and dead["points.point_mlp.3"][0] < 256
     before = [p.detach().clone() for p in enc.parameters()]
     r.alg.update()
     assert any(not torch.equal(a, b) for a, b in zip(before, enc.parameters()))  # the encoder trains

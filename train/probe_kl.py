@@ -97,9 +97,11 @@ def update_start(alg, storage) -> dict:
       its std) and the critic's head; and ``actor_clip_factor``, the factor rsl-rl's
       ``clip_grad_norm_(actor.parameters(), max_grad_norm)`` scales that group's summed gradient by
       (the value loss's gradient through the shared encoder counts in it);
-    - ``encoder_dead_units``: per ReLU layer of the encoder, on that mini-batch, how many units are 0 for
-      every point of every sample, of how many, and the share of zero outputs (dying ReLUs: what large
-      gradient steps do to a network; an eager encoder only, as on the CPU)."""
+    - ``encoder_dead_units``: per activation layer of the encoder, on that mini-batch, how many units are
+      <= 0 for every point of every sample, of how many, and the share of outputs <= 0 (dying ReLUs: what
+      large gradient steps do to a network; an eager encoder only, as on the CPU). For ReLU that is
+      "0 everywhere"; for ``--encoder-activation lrelu`` / ``elu`` it is "on the negative side
+      everywhere", where such a unit still passes a small gradient (0.01 x, or exp(x)) and can recover."""
     import torch
 
     st = copy.deepcopy(storage)
@@ -115,15 +117,16 @@ def update_start(alg, storage) -> dict:
     if vn is not None:
         vn.raw = True
     dead: dict = {}
+    activations = (torch.nn.ReLU, torch.nn.LeakyReLU, torch.nn.ELU)  # train/run.py --encoder-activation
 
     def record(name):
-        def hook(module, inputs, output):  # a unit is dead when it is 0 for every point of every sample
+        def hook(module, inputs, output):  # a unit is dead when it is <= 0 for every point of every sample
             o = output.detach().reshape(-1, output.shape[-1])
-            dead[name] = [int((o == 0).all(0).sum()), int(o.shape[-1]), float((o == 0).double().mean())]
+            dead[name] = [int((o <= 0).all(0).sum()), int(o.shape[-1]), float((o <= 0).double().mean())]
         return hook
 
     hooks = [m.register_forward_hook(record(f"{g}.{n}")) for g, e in alg.actor.cnns.items()
-             for n, m in e.named_modules() if isinstance(m, torch.nn.ReLU)]
+             for n, m in e.named_modules() if isinstance(m, activations)]
     try:
         alg.actor(batch.observations, stochastic_output=True)
         logp = alg.actor.get_output_log_prob(batch.actions)
@@ -293,8 +296,8 @@ def markdown(results: list[dict]) -> str:
                          f"{st['grad_critic_head_value']:.2e} | {st['actor_clip_factor']:.3g} |")
     layers = sorted({k for r in results for k in (r.get("start") or {}).get("encoder_dead_units", {})})
     if layers:
-        lines += ["", "Encoder units that are 0 for every point of every sample of that mini-batch (dead / all; "
-                  "share of zero outputs):", "", "| checkpoint | " + " | ".join(layers) + " |",
+        lines += ["", "Encoder units that are <= 0 for every point of every sample of that mini-batch (dead / all; "
+                  "share of outputs <= 0; for ReLU: 0):", "", "| checkpoint | " + " | ".join(layers) + " |",
                   "| --- |" + " --- |" * len(layers)]
         for r in results:
             name = os.path.basename(os.path.dirname(r["checkpoint"])) or r["checkpoint"]
