@@ -1570,6 +1570,36 @@ def test_value_norm_popart_keeps_the_values_across_every_statistics_update(tmp_p
         value_norm_mode("pop")
 
 
+def test_probe_action_mean_saturation_counts_means_beyond_the_clip_on_valid_transitions():
+    """probe_kl.action_mean_saturation against NumPy: the share of |mu| > 1 over the valid transitions
+    (overall and per action dimension), the p95 of |mu| and the mean std; a broken transition's
+    huge mean does not count; no valid transition gives NaN, no distribution parameters {}."""
+    import types
+
+    import numpy as np
+    import probe_kl
+
+    g = torch.Generator().manual_seed(0)
+    mu = 1.5 * torch.randn(4, 3, 2, generator=g)
+    std = 0.5 + torch.rand(4, 3, 2, generator=g)
+    valid = torch.ones(4, 3, 1, dtype=torch.bool)
+    valid[2, 1] = False
+    mu[2, 1] = 1e6  # a broken env's transition: excluded
+    st = types.SimpleNamespace(distribution_params=(mu, std))
+    out = probe_kl.action_mean_saturation(st, valid)
+    keep = valid.numpy()[..., 0]
+    m, s = mu.numpy()[keep], std.numpy()[keep]
+    assert out["mu_beyond_clip"] == pytest.approx(float((np.abs(m) > 1).mean()))
+    assert out["mu_beyond_clip_per_dim"] == pytest.approx(list((np.abs(m) > 1).mean(0)))
+    assert out["mu_abs_p95"] == pytest.approx(float(np.quantile(np.abs(m), 0.95)), rel=1e-5)
+    assert out["action_std_mean"] == pytest.approx(float(s.mean()), rel=1e-6)
+    exact = types.SimpleNamespace(distribution_params=(torch.tensor([[[1.0, -1.0]]]), torch.ones(1, 1, 2)))
+    assert probe_kl.action_mean_saturation(exact, torch.ones(1, 1, 1, dtype=torch.bool))["mu_beyond_clip"] == 0.0  # |mu| = 1 is inside
+    none = probe_kl.action_mean_saturation(st, torch.zeros(4, 3, 1, dtype=torch.bool))
+    assert np.isnan(none["mu_beyond_clip"]) and len(none["mu_beyond_clip_per_dim"]) == 2
+    assert probe_kl.action_mean_saturation(types.SimpleNamespace(distribution_params=None), valid) == {}
+
+
 @pytest.mark.parametrize("value_norm", [False, True])
 def test_probe_update_start_splits_the_gradients_by_loss_and_group(tmp_path, value_norm):
     """probe_kl.update_start: the policy loss has no gradient on the critic's head and the value loss
@@ -1595,6 +1625,9 @@ def test_probe_update_start_splits_the_gradients_by_loss_and_group(tmp_path, val
     assert out["value_rmse"] == pytest.approx(float(err.pow(2).mean().sqrt()), rel=1e-6)
     assert out["beyond_clip"] == pytest.approx(float((err.abs() > alg.clip_param).double().mean()))
     assert out["value_normalized"] is value_norm
+    mu = st0.distribution_params[0]  # the rollout's means, all transitions valid in this tiny run
+    assert out["mu_beyond_clip"] == pytest.approx(float((mu.abs() > 1).double().mean()))
+    assert len(out["mu_beyond_clip_per_dim"]) == mu.shape[-1]
     if value_norm:
         assert out["return_mean"] == pytest.approx(0.0, abs=1e-4)  # one rollout: the statistics are its own
         assert out["return_std"] == pytest.approx(1.0, rel=0.1)

@@ -84,6 +84,31 @@ def distribution_kl(alg, storage, chunk: int = 256) -> dict:
                 dmu_mean=float(d.mean()), samples=int(kl.numel()))
 
 
+def action_mean_saturation(storage, valid) -> dict:
+    """How far the rollout's Gaussian means sit beyond the env's action clip [-1, 1].
+
+    ``storage.distribution_params``: (mu, std), each ``[T, N, A]``; ``valid``: ``[T, N, 1]`` bool (the
+    transitions that train). Returns ``mu_beyond_clip`` (share of valid mean components with |mu| > 1),
+    ``mu_beyond_clip_per_dim`` (``[A]``, as a list), ``mu_abs_p95`` and ``action_std_mean``; {} when the
+    storage holds no distribution parameters."""
+    import torch
+
+    params = getattr(storage, "distribution_params", None)
+    if not params or len(params) < 2:
+        return {}
+    mu, std = params[0].detach().double(), params[1].detach().double()
+    keep = valid.reshape(mu.shape[:2]).to(mu.device)
+    mu, std = mu[keep], std[keep]  # [valid transitions, A]
+    if mu.numel() == 0:
+        return dict(mu_beyond_clip=float("nan"), mu_beyond_clip_per_dim=[float("nan")] * int(params[0].shape[-1]),
+                    mu_abs_p95=float("nan"), action_std_mean=float("nan"))
+    beyond = mu.abs() > 1.0
+    return dict(mu_beyond_clip=float(beyond.double().mean()),
+                mu_beyond_clip_per_dim=[float(x) for x in beyond.double().mean(0)],
+                mu_abs_p95=float(torch.quantile(mu.abs().flatten().float(), 0.95)),
+                action_std_mean=float(std.mean()))
+
+
 def update_start(alg, storage) -> dict:
     """What an update of ``alg`` starts from on ``storage`` (a copy is used; no optimiser step):
 
@@ -101,7 +126,12 @@ def update_start(alg, storage) -> dict:
       <= 0 for every point of every sample, of how many, and the share of outputs <= 0 (dying ReLUs: what
       large gradient steps do to a network; an eager encoder only, as on the CPU). For ReLU that is
       "0 everywhere"; for ``--encoder-activation lrelu`` / ``elu`` it is "on the negative side
-      everywhere", where such a unit still passes a small gradient (0.01 x, or exp(x)) and can recover."""
+      everywhere", where such a unit still passes a small gradient (0.01 x, or exp(x)) and can recover;
+    - the rollout's action means against the env's clip to [-1, 1] (``warp_afford.env``): ``mu_beyond_clip``,
+      the share of mean components with |mu| > 1 over every valid transition, ``mu_beyond_clip_per_dim``
+      (one share per action dimension), ``mu_abs_p95`` and ``action_std_mean``. A mean far beyond the clip
+      drives its joint at full rate whatever the noise draws, so neither the deterministic policy nor the
+      advantages can tell its samples apart there (they all clip to the same action)."""
     import torch
 
     st = copy.deepcopy(storage)
@@ -112,6 +142,7 @@ def update_start(alg, storage) -> dict:
     out = dict(return_mean=float(ret.mean()), return_std=float(ret.std()), return_absmax=float(ret.abs().max()),
                value_rmse=float(err.pow(2).mean().sqrt()), beyond_clip=float((err.abs() > alg.clip_param).double().mean()),
                clip_param=float(alg.clip_param), value_normalized=alg.value_normalizer is not None)
+    out.update(action_mean_saturation(st, valid))
     batch = next(iter(st.mini_batch_generator(alg.num_mini_batches, 1)))
     vn = alg.value_normalizer
     if vn is not None:
@@ -294,6 +325,16 @@ def markdown(results: list[dict]) -> str:
                          f"{st['beyond_clip']:.2f} | {st['grad_encoder_policy']:.2e} / {st['grad_encoder_value']:.2e} | "
                          f"{st['grad_actor_head_policy']:.2e} / {st['grad_actor_head_value']:.2e} | "
                          f"{st['grad_critic_head_value']:.2e} | {st['actor_clip_factor']:.3g} |")
+    sat = [r for r in results if "mu_beyond_clip" in (r.get("start") or {})]
+    if sat:
+        lines += ["", "Action means of the rollout against the env's clip to [-1, 1] (share of mean components "
+                  "with |mu| > 1, overall and per action dimension; p95 of |mu|; mean action std):", "",
+                  "| checkpoint | beyond clip | per dimension | p95 abs mu | action std |", "| --- | --- | --- | --- | --- |"]
+        for r in sat:
+            name = os.path.basename(os.path.dirname(r["checkpoint"])) or r["checkpoint"]
+            st = r["start"]
+            dims = " ".join(f"{x:.2f}" for x in st["mu_beyond_clip_per_dim"])
+            lines.append(f"| {name} | {st['mu_beyond_clip']:.3f} | {dims} | {st['mu_abs_p95']:.2f} | {st['action_std_mean']:.3f} |")
     layers = sorted({k for r in results for k in (r.get("start") or {}).get("encoder_dead_units", {})})
     if layers:
         lines += ["", "Encoder units that are <= 0 for every point of every sample of that mini-batch (dead / all; "
