@@ -1206,6 +1206,73 @@ def test_lr_min_lowers_the_schedules_floor_and_resumes_with_it(tmp_path):
             run.runner_cfg(args_for(tmp_path, f"--lr-min={bad}"), 2, True)
 
 
+def test_bounds_loss_adds_its_gradient_to_the_means_and_pulls_them_inside(tmp_path, capsys):
+    """``--bounds-loss-coef C``: in an update, the tensor hook on the action means gives the actor's
+    parameters the gradient of (PPO loss + C * mean_b sum_a relu(|mu| - 1.1)^2), checked against that
+    loss written out; updates with it bring means pushed beyond the clip back further than updates
+    without it from the same state; every update logs the share of |mu| > 1 and the bounds loss
+    (0 and nothing added when C = 0); run_info records C, a resume keeps it, a negative one is refused."""
+    import copy
+
+    import run
+
+    from warp_afford.ppo import BOUNDS_SOFT
+
+    r = make_runner(tmp_path / "b", "--task", "close_door", "--variant", "rl", "--bounds-loss-coef", "0.5")
+    alg = r.alg
+    assert alg.bounds_loss_coef == 0.5
+    head = [m for m in alg.actor.mlp.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        head.bias[:3] += 3.0  # three means far beyond the clip, others near 0
+    collect_rollout(r)
+    batch = next(iter(alg.storage.mini_batch_generator(alg.num_mini_batches, 1)))
+    params = [p for p in alg.actor.parameters() if p.requires_grad]
+
+    def grads(hooked: bool):
+        alg._bounds = [] if hooked else None
+        try:
+            alg.actor(batch.observations.clone(), stochastic_output=True)  # a new tensor: no reuse of the encoder's last output
+            logp = alg.actor.get_output_log_prob(batch.actions)
+            mu = alg.actor.output_mean
+            loss = -(logp * batch.advantages.squeeze(-1)).mean()  # any loss of the log-probs
+            if not hooked:
+                over, under = (mu - BOUNDS_SOFT).clamp_min(0), (-mu - BOUNDS_SOFT).clamp_min(0)
+                loss = loss + 0.5 * (over.square() + under.square()).sum(-1).mean()
+            g = torch.autograd.grad(loss, params, allow_unused=True)
+        finally:
+            alg._bounds = None
+        return [torch.zeros_like(p) if x is None else x for p, x in zip(params, g)], mu.detach()
+
+    g_hook, mu = grads(True)
+    g_ref, _ = grads(False)
+    assert float((mu.abs() > 1).float().mean()) > 0.2
+    for a, b in zip(g_hook, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+    state = copy.deepcopy(alg.actor.state_dict()), copy.deepcopy(alg.optimizer.state_dict()), copy.deepcopy(alg.storage)
+    torch.manual_seed(1)
+    out = alg.update()
+    assert out["mu_beyond_clip"] > 0.2 and out["bounds"] > 0
+    pulled = float(head.bias[:3].detach().mean())
+    alg.actor.load_state_dict(state[0])
+    alg.optimizer.load_state_dict(state[1])
+    alg.storage = state[2]
+    alg.bounds_loss_coef = 0.0  # the same update without the term
+    torch.manual_seed(1)
+    plain = alg.update()
+    assert plain["mu_beyond_clip"] > 0.2 and 0 < out["bounds"] < plain["bounds"]  # mean over the update's mini-batches
+    assert pulled < float(head.bias[:3].detach().mean())  # the bounds loss pulled the saturated means back further
+    r.save(str(tmp_path / "b" / "model_x.pt"))
+    ck = torch.load(tmp_path / "b" / "latest.pt", weights_only=False)
+    assert ck["run_info"]["bounds_loss_coef"] == 0.5 and ck["train_cfg"]["algorithm"]["bounds_loss_coef"] == 0.5
+    assert resumed_args(tmp_path / "b" / "latest.pt").bounds_loss_coef == 0.5  # kept from the run
+    assert resumed_args(tmp_path / "b" / "latest.pt", "--bounds-loss-coef", "0").bounds_loss_coef == 0.0
+    off = run.runner_cfg(args_for(tmp_path, "--bounds-loss-coef", "0"), 2, True)[0]
+    assert "bounds_loss_coef" not in off["algorithm"]  # 0: the reference's loss, the config as before the flag
+    with pytest.raises(SystemExit, match=r"--bounds-loss-coef -1: give a coefficient >= 0"):
+        run.runner_cfg(args_for(tmp_path, "--bounds-loss-coef", "-1"), 2, True)
+
+
 def test_lr_max_caps_the_schedule_without_winding_up_and_resumes_with_it(tmp_path):
     """``--lr-max`` caps the rate on its own: a schedule that always sees too small a KL climbs x 1.5
     per mini-batch only up to the ceiling and stays there; once the KL is too large it comes down

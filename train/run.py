@@ -118,6 +118,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "the rate is held at or below it before every optimiser step; an initial rate above it "
                         "starts at it, and --lr-min X --lr-max X fixes the rate. A resumed run keeps its own unless "
                         "this is given")
+    p.add_argument("--bounds-loss-coef", type=float, default=None,
+                   help="weight of a soft bound on the policy's action means, coef * mean over samples of "
+                        "sum over actions of relu(|mu| - 1.1)^2, added to the PPO loss (default 0: off, as in the "
+                        "reference; rl_games uses 1e-4). The env clips actions to [-1, 1], and a mean far beyond "
+                        "drives its joint at full rate whatever the noise draws (Loss/mu_beyond_clip logs the "
+                        "share of means beyond the clip either way). A resumed run keeps its own unless this is given")
     p.add_argument("--kl-schedule", choices=("minibatch", "update"), default=None,
                    help="when the adaptive learning rate changes: after every mini-batch (rsl-rl's, the default) or "
                         "once per PPO update on the whole update's KL (warp_afford.ppo). A resumed run keeps its own "
@@ -194,6 +200,12 @@ def runner_cfg(args, num_envs: int, cpu: bool):
             raise SystemExit(f"--lr-max {lr_max:g}: give a rate at least the schedule's floor {floor:g} "
                              "(--lr-min, default rsl-rl's 1e-5)")
         train_cfg["algorithm"]["learning_rate_max"] = float(lr_max)
+    bounds = getattr(args, "bounds_loss_coef", None)
+    if bounds is not None:
+        if not (math.isfinite(bounds) and bounds >= 0):
+            raise SystemExit(f"--bounds-loss-coef {bounds:g}: give a coefficient >= 0 (0 turns the bounds loss off)")
+        if bounds > 0:
+            train_cfg["algorithm"]["bounds_loss_coef"] = float(bounds)
     if getattr(args, "kl_schedule", None) is not None:
         train_cfg["algorithm"]["kl_schedule"] = args.kl_schedule
     if getattr(args, "value_norm", None):
@@ -348,6 +360,8 @@ def apply_resume(args) -> None:
         args.lr_min = float(info["lr_min"])
     if info.get("lr_max") is not None and not given("lr_max"):  # likewise its ceiling
         args.lr_max = float(info["lr_max"])
+    if "bounds_loss_coef" in info and not given("bounds_loss_coef"):  # likewise its bounds loss
+        args.bounds_loss_coef = float(info["bounds_loss_coef"])
     if "kl_schedule" in info and not given("kl_schedule"):  # likewise the run's schedule
         args.kl_schedule = info["kl_schedule"]
     if args.raycast_scores is None:  # the maps its policy trained with, unless --raycast-scores is given
@@ -463,6 +477,7 @@ def build(args):
                 lr_min=float(train_cfg["algorithm"].get("learning_rate_min", RSL_LR_MIN)),
                 lr_max=train_cfg["algorithm"].get("learning_rate_max"),
                 kl_schedule=train_cfg["algorithm"].get("kl_schedule", "minibatch"),
+                bounds_loss_coef=float(train_cfg["algorithm"].get("bounds_loss_coef", 0.0)),
                 value_norm=value_norm_mode(train_cfg["critic"].get("value_normalization", False)) or False)
     if info["value_norm"]:  # the iteration it began at (0, or where a raw-critic run was converted)
         info["value_norm_from"] = getattr(args, "value_norm_from", None) or 0

@@ -23,6 +23,14 @@ on CUDA the fused bf16 acting kernels and the compiled bf16 update round differe
 ``kl_start`` near ``desired_kl / 2`` would keep the schedule from ever raising the learning rate.
 Two more device -> host reads per iteration.
 
+It reports how far the policy's action means sit beyond the env's clip to [-1, 1] (``Loss/mu_beyond_clip``:
+the share of mean components with |mu| > 1 over the update's mini-batches; ``Loss/bounds``: the bounds
+loss below, mean per sample), and with ``bounds_loss_coef`` > 0 (``train/run.py --bounds-loss-coef``)
+adds that bounds loss to the PPO loss: ``coef * mean_b sum_a (relu(mu - 1.1)^2 + relu(-mu - 1.1)^2)``, a
+soft bound on the means (rl_games' ``bounds_loss_coef``). A mean far beyond the clip drives its joint at
+full rate whatever the noise draws, so its samples all clip to the same action and the advantages
+cannot pull it back. Off by default (the reference has no such term).
+
 With a value normaliser on the critic (``train/run.py --value-norm``,
 :mod:`warp_afford.models.value_norm`) it adds every rollout's (valid) returns to the normaliser's
 statistics in :meth:`AffordPPO.compute_returns` (the advantages are computed first, from the
@@ -81,6 +89,8 @@ RSL_LR_MAX = 1e-2
 """Its ceiling."""
 KL_SCHEDULES = ("minibatch", "update")
 """When the adaptive learning rate changes: after every mini-batch (rsl-rl's) or once per update."""
+BOUNDS_SOFT = 1.1
+"""|mu| beyond which the bounds loss acts (the env clips actions to [-1, 1])."""
 
 
 def _select(v, keep: torch.Tensor):
@@ -96,8 +106,13 @@ class AffordPPO(PPO):
     """PPO whose updates never see a transition of a broken env (see the module docstring)."""
 
     def __init__(self, *args, learning_rate_min: float = RSL_LR_MIN, learning_rate_max: float | None = None,
-                 kl_schedule: str = "minibatch", **kwargs):
+                 kl_schedule: str = "minibatch", bounds_loss_coef: float = 0.0, **kwargs):
         super().__init__(*args, **kwargs)
+        if not (math.isfinite(bounds_loss_coef) and bounds_loss_coef >= 0):
+            raise ValueError(f"bounds_loss_coef={bounds_loss_coef!r}: give a coefficient >= 0 (0: no bounds loss)")
+        self.bounds_loss_coef = float(bounds_loss_coef)
+        """Weight of the soft bound on the action means (0: off, only measured)."""
+        self._bounds: list[torch.Tensor] | None = None  # per mini-batch [bounds loss, share |mu| > 1] of the running update
         if kl_schedule not in KL_SCHEDULES:
             raise ValueError(f"kl_schedule={kl_schedule!r}: use one of {', '.join(KL_SCHEDULES)}")
         self.kl_schedule = kl_schedule
@@ -142,6 +157,31 @@ class AffordPPO(PPO):
             return kl
 
         self.actor.get_kl_divergence = recorded_kl  # this instance only: what PPO.update calls
+        output_log_prob = self.actor.get_output_log_prob
+
+        def log_prob_and_bounds(actions):  # PPO.update calls it right after the mini-batch's forward pass
+            out = output_log_prob(actions)
+            if self._bounds is not None and torch.is_grad_enabled():
+                self._bound_means(self.actor.output_mean)
+            return out
+
+        self.actor.get_output_log_prob = log_prob_and_bounds
+
+    def _bound_means(self, mu: torch.Tensor) -> None:
+        """Record the mini-batch's bounds loss and share of |mu| > 1 (``mu``: [B, A], the actor's means) and,
+        with ``bounds_loss_coef`` > 0, add the bounds loss's gradient to ``mu``'s: a tensor hook adds
+        ``coef * d/dmu mean_b sum_a (relu(mu - 1.1)^2 + relu(-mu - 1.1)^2)`` to what the PPO loss sends back,
+        which is the gradient of the PPO loss plus that term (it depends on the means only), clipped with
+        the rest by rsl-rl's gradient clipping. Non-finite means (none reach a mini-batch) count as 0."""
+        with torch.no_grad():
+            m = mu.detach().float()
+            m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+            over = (m - BOUNDS_SOFT).clamp_min(0.0)
+            under = (-m - BOUNDS_SOFT).clamp_min(0.0)
+            self._bounds.append(torch.stack(((over.square() + under.square()).sum(-1).mean(), (m.abs() > 1.0).float().mean())))
+            step = (over - under) * (2.0 * self.bounds_loss_coef / max(1, m.shape[0]))
+        if self.bounds_loss_coef > 0 and mu.requires_grad:
+            mu.register_hook(lambda g: g + step.to(g.dtype))
 
     @property
     def step_learning_rate(self) -> float:
@@ -240,6 +280,7 @@ class AffordPPO(PPO):
 
     def update(self) -> dict:
         self._kls = []
+        self._bounds = []
         vn = self.value_normalizer
         if vn is not None:  # the critic's head learns (R - mean) / std; its clip is in those units
             self.normalize_value_targets()
@@ -248,8 +289,12 @@ class AffordPPO(PPO):
             out = self._update()
         finally:
             kls, self._kls = self._kls, None
+            bounds, self._bounds = self._bounds, None
             if vn is not None:
                 vn.raw = False
+        if bounds:  # one device -> host read: [bounds loss, share of |mu| > 1], mean over the mini-batches
+            b = torch.stack(bounds).mean(0).tolist()
+            out = dict(out, bounds=b[0], mu_beyond_clip=b[1])
         if vn is not None:
             out = dict(out, value_target_mean=float(vn.mean), value_target_std=float(vn.std))
         if kls:  # the adaptive schedule computed them (desired_kl set)
