@@ -21,7 +21,7 @@ optimiser step (``Loss/kl_start``): at identical parameters that one measures on
 update's forward pass is from the one the actions were drawn with (0 when both are the same code;
 on CUDA the fused bf16 acting kernels and the compiled bf16 update round differently). A
 ``kl_start`` near ``desired_kl / 2`` would keep the schedule from ever raising the learning rate.
-Two more device -> host reads per iteration.
+Two more device -> host reads per iteration (and one for the action means' figures below).
 
 It reports how far the policy's action means sit beyond the env's clip to [-1, 1] (``Loss/mu_beyond_clip``:
 the share of mean components with |mu| > 1 over the update's mini-batches; ``Loss/bounds``: the bounds
@@ -179,8 +179,8 @@ class AffordPPO(PPO):
             over = (m - BOUNDS_SOFT).clamp_min(0.0)
             under = (-m - BOUNDS_SOFT).clamp_min(0.0)
             self._bounds.append(torch.stack(((over.square() + under.square()).sum(-1).mean(), (m.abs() > 1.0).float().mean())))
-            step = (over - under) * (2.0 * self.bounds_loss_coef / max(1, m.shape[0]))
         if self.bounds_loss_coef > 0 and mu.requires_grad:
+            step = (over - under) * (2.0 * self.bounds_loss_coef / max(1, m.shape[0]))  # d(coef * loss) / d mu
             mu.register_hook(lambda g: g + step.to(g.dtype))
 
     @property
