@@ -1695,6 +1695,7 @@ def test_probe_update_start_splits_the_gradients_by_loss_and_group(tmp_path, val
     mu = st0.distribution_params[0]  # the rollout's means, all transitions valid in this tiny run
     assert out["mu_beyond_clip"] == pytest.approx(float((mu.abs() > 1).double().mean()))
     assert len(out["mu_beyond_clip_per_dim"]) == mu.shape[-1]
+    assert out["bounds_loss"] >= 0.0 and out["grad_critic_head_bounds"] == 0.0  # the bounds term acts on the actor only
     if value_norm:
         assert out["return_mean"] == pytest.approx(0.0, abs=1e-4)  # one rollout: the statistics are its own
         assert out["return_std"] == pytest.approx(1.0, rel=0.1)
@@ -1739,6 +1740,20 @@ def test_probe_update_start_splits_the_gradients_by_loss_and_group(tmp_path, val
     total = float(torch.nn.utils.clip_grad_norm_(alg.actor.parameters(), float("inf")))
     assert out["actor_clip_factor"] == pytest.approx(min(1.0, alg.max_grad_norm / total), rel=1e-4)
     alg.optimizer.zero_grad()
+
+    head = [m for m in alg.actor.mlp.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        head.bias[:2] += 3.0  # two means beyond the soft bound: the bounds term (coef 1) on the same first mini-batch
+    torch.manual_seed(3)
+    pushed = probe_kl.update_start(alg, alg.storage)
+    alg.actor(batch.observations.clone(), stochastic_output=True)
+    mu = alg.actor.output_mean
+    ref = ((mu - 1.1).clamp_min(0).square() + (-mu - 1.1).clamp_min(0).square()).sum(-1).mean()
+    g_bias = torch.autograd.grad(ref, head.bias)[0]
+    with torch.no_grad():
+        head.bias[:2] -= 3.0
+    assert pushed["bounds_loss"] == pytest.approx(float(ref.detach()), rel=1e-5) and float(ref.detach()) > 1.0
+    assert pushed["grad_actor_head_bounds"] >= float(g_bias.norm()) > 0.0  # the bias is part of the head's gradient
 
 
 def test_encoder_activation_builds_the_shared_pointnet_with_it_and_resumes_with_it(tmp_path, capsys):

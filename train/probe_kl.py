@@ -121,7 +121,9 @@ def update_start(alg, storage) -> dict:
       weighted value loss, each on the encoder that actor and critic share, the actor's head (with
       its std) and the critic's head; and ``actor_clip_factor``, the factor rsl-rl's
       ``clip_grad_norm_(actor.parameters(), max_grad_norm)`` scales that group's summed gradient by
-      (the value loss's gradient through the shared encoder counts in it);
+      (the value loss's gradient through the shared encoder counts in it); the same norms for the bounds
+      loss of ``--bounds-loss-coef`` at coefficient 1 (``grad_*_bounds``, ``bounds_loss``): a coefficient C
+      gives the actor's head C x ``grad_actor_head_bounds`` against the surrogate's ``grad_actor_head_policy``;
     - ``encoder_dead_units``: per activation layer of the encoder, on that mini-batch, how many units are
       <= 0 for every point of every sample, of how many, and the share of outputs <= 0 (dying ReLUs: what
       large gradient steps do to a network; an eager encoder only, as on the CPU). For ReLU that is
@@ -133,6 +135,8 @@ def update_start(alg, storage) -> dict:
       drives its joint at full rate whatever the noise draws, so neither the deterministic policy nor the
       advantages can tell its samples apart there (they all clip to the same action)."""
     import torch
+
+    from warp_afford.ppo import BOUNDS_SOFT
 
     st = copy.deepcopy(storage)
     alg.normalize_value_targets(st)
@@ -161,6 +165,7 @@ def update_start(alg, storage) -> dict:
     try:
         alg.actor(batch.observations, stochastic_output=True)
         logp = alg.actor.get_output_log_prob(batch.actions)
+        mu = alg.actor.output_mean  # [B, A], in the graph
         for h in hooks:
             h.remove()
         hooks = []
@@ -176,24 +181,26 @@ def update_start(alg, storage) -> dict:
     ratio = torch.exp(logp - batch.old_actions_log_prob.squeeze(-1))
     surrogate = torch.max(-adv * ratio, -adv * ratio.clamp(1 - alg.clip_param, 1 + alg.clip_param))[keep].mean()
     value_loss = (values - batch.returns).pow(2).squeeze(-1)[keep].mean()  # = the clipped loss before any step
+    over, under = (mu - BOUNDS_SOFT).clamp_min(0), (-mu - BOUNDS_SOFT).clamp_min(0)
+    bounds = (over.square() + under.square()).sum(-1)[keep].mean()  # train/run.py --bounds-loss-coef's term, coef 1
     enc = [p for p in alg.actor.cnns.parameters() if p.requires_grad]
     enc_ids = {id(p) for p in enc}
     groups = dict(encoder=enc, actor_head=[p for p in alg.actor.parameters() if id(p) not in enc_ids and p.requires_grad],
                   critic_head=[p for p in alg.critic.parameters() if id(p) not in enc_ids and p.requires_grad])
     params = [p for g in groups.values() for p in g]
     grads = {}
-    for name, loss in (("policy", surrogate), ("value", alg.value_loss_coef * value_loss)):
-        g = torch.autograd.grad(loss, params, allow_unused=True, retain_graph=True)
+    for name, loss in (("policy", surrogate), ("value", alg.value_loss_coef * value_loss), ("bounds", bounds)):
+        g = torch.autograd.grad(loss, params, allow_unused=True, retain_graph=True) if loss.requires_grad else [None] * len(params)
         grads[name] = [torch.zeros_like(p) if x is None else x for p, x in zip(params, g)]
     i = 0
     for gname, ps in groups.items():
-        for name in ("policy", "value"):
+        for name in ("policy", "value", "bounds"):
             out[f"grad_{gname}_{name}"] = float(torch.sqrt(sum((x.double() ** 2).sum() for x in grads[name][i:i + len(ps)])))
         i += len(ps)
     n_actor = len(groups["encoder"]) + len(groups["actor_head"])
     total = float(torch.sqrt(sum(((a + b).double() ** 2).sum() for a, b in zip(grads["policy"][:n_actor], grads["value"][:n_actor]))))
     out["actor_clip_factor"] = min(1.0, alg.max_grad_norm / (total + 1e-6))
-    out.update(surrogate=float(surrogate.detach()), value_loss=float(value_loss.detach()))
+    out.update(surrogate=float(surrogate.detach()), value_loss=float(value_loss.detach()), bounds_loss=float(bounds.detach()))
     return out
 
 
@@ -329,12 +336,15 @@ def markdown(results: list[dict]) -> str:
     if sat:
         lines += ["", "Action means of the rollout against the env's clip to [-1, 1] (share of mean components "
                   "with |mu| > 1, overall and per action dimension; p95 of |mu|; mean action std):", "",
-                  "| checkpoint | beyond clip | per dimension | p95 abs mu | action std |", "| --- | --- | --- | --- | --- |"]
+                  "| checkpoint | beyond clip | per dimension | p95 abs mu | action std | bounds loss (coef 1) | "
+                  "actor head grad, bounds (coef 1) / policy |", "| --- | --- | --- | --- | --- | --- | --- |"]
         for r in sat:
             name = os.path.basename(os.path.dirname(r["checkpoint"])) or r["checkpoint"]
             st = r["start"]
             dims = " ".join(f"{x:.2f}" for x in st["mu_beyond_clip_per_dim"])
-            lines.append(f"| {name} | {st['mu_beyond_clip']:.3f} | {dims} | {st['mu_abs_p95']:.2f} | {st['action_std_mean']:.3f} |")
+            lines.append(f"| {name} | {st['mu_beyond_clip']:.3f} | {dims} | {st['mu_abs_p95']:.2f} | {st['action_std_mean']:.3f} | "
+                         f"{st.get('bounds_loss', float('nan')):.3g} | {st.get('grad_actor_head_bounds', float('nan')):.2e} / "
+                         f"{st.get('grad_actor_head_policy', float('nan')):.2e} |")
     layers = sorted({k for r in results for k in (r.get("start") or {}).get("encoder_dead_units", {})})
     if layers:
         lines += ["", "Encoder units that are <= 0 for every point of every sample of that mini-batch (dead / all; "
