@@ -136,7 +136,7 @@ def update_start(alg, storage) -> dict:
       advantages can tell its samples apart there (they all clip to the same action)."""
     import torch
 
-    from warp_afford.ppo import BOUNDS_SOFT
+    from warp_afford.ppo import bounds_loss
 
     st = copy.deepcopy(storage)
     alg.normalize_value_targets(st)
@@ -181,8 +181,7 @@ def update_start(alg, storage) -> dict:
     ratio = torch.exp(logp - batch.old_actions_log_prob.squeeze(-1))
     surrogate = torch.max(-adv * ratio, -adv * ratio.clamp(1 - alg.clip_param, 1 + alg.clip_param))[keep].mean()
     value_loss = (values - batch.returns).pow(2).squeeze(-1)[keep].mean()  # = the clipped loss before any step
-    over, under = (mu - BOUNDS_SOFT).clamp_min(0), (-mu - BOUNDS_SOFT).clamp_min(0)
-    bounds = (over.square() + under.square()).sum(-1)[keep].mean()  # train/run.py --bounds-loss-coef's term, coef 1
+    bounds = bounds_loss(mu)[keep].mean()  # train/run.py --bounds-loss-coef's term, coef 1
     enc = [p for p in alg.actor.cnns.parameters() if p.requires_grad]
     enc_ids = {id(p) for p in enc}
     groups = dict(encoder=enc, actor_head=[p for p in alg.actor.parameters() if id(p) not in enc_ids and p.requires_grad],

@@ -93,6 +93,17 @@ BOUNDS_SOFT = 1.1
 """|mu| beyond which the bounds loss acts (the env clips actions to [-1, 1])."""
 
 
+def bounds_excess(mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(relu(mu - 1.1), relu(-mu - 1.1))``, each shaped like ``mu`` ([B, A] action means)."""
+    return (mu - BOUNDS_SOFT).clamp_min(0.0), (-mu - BOUNDS_SOFT).clamp_min(0.0)
+
+
+def bounds_loss(mu: torch.Tensor) -> torch.Tensor:
+    """The bounds loss per sample, ``[B]``: ``sum_a relu(|mu| - 1.1)^2`` (``--bounds-loss-coef`` weighs its mean)."""
+    over, under = bounds_excess(mu)
+    return (over.square() + under.square()).sum(-1)
+
+
 def _select(v, keep: torch.Tensor):
     """``v`` (a tensor, TensorDict, tuple of them or None) at the rows ``keep`` (bool [B])."""
     if v is None:
@@ -174,10 +185,8 @@ class AffordPPO(PPO):
         which is the gradient of the PPO loss plus that term (it depends on the means only), clipped with
         the rest by rsl-rl's gradient clipping. Non-finite means (none reach a mini-batch) count as 0."""
         with torch.no_grad():
-            m = mu.detach().float()
-            m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
-            over = (m - BOUNDS_SOFT).clamp_min(0.0)
-            under = (-m - BOUNDS_SOFT).clamp_min(0.0)
+            m = torch.nan_to_num(mu.detach().float(), nan=0.0, posinf=0.0, neginf=0.0)
+            over, under = bounds_excess(m)
             self._bounds.append(torch.stack(((over.square() + under.square()).sum(-1).mean(), (m.abs() > 1.0).float().mean())))
         if self.bounds_loss_coef > 0 and mu.requires_grad:
             step = (over - under) * (2.0 * self.bounds_loss_coef / max(1, m.shape[0]))  # d(coef * loss) / d mu
