@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "--no-fused-act opts out)")
     p.add_argument("--encoder-activation", choices=ENCODER_ACTIVATIONS, default="relu",
                    help="activation of the policy PointNet's layers (the reference's relu, the default; lrelu or elu "
-                        "cannot die, see docs/results sessions 36-37 on dead units). Not relu: the fused kernels "
+                        "still pass a gradient below 0, see docs/results sessions 36-38 on dead units). Not relu: the fused kernels "
                         "(ReLU only) are off and the compiled / eager encoder acts and trains. Part of the network: "
                         "a resumed run keeps its own (relu before this flag)")
     p.add_argument("--step-graph", choices=("whole", "split", "off"), default="split",
