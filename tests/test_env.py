@@ -213,6 +213,38 @@ def test_time_out_resets_targets_and_reports_done():
     assert extras["object_id"].tolist() == [0, 0]
 
 
+def test_success_window_is_also_kept_per_object_family():
+    """Two families (drawer, drawer_with_door): each family's success rate over the episodes that
+    ended since the window reset, and the families together give the overall rate."""
+    env = small_env("pull_drawer", [0, 1, 2], replicas=2, episode_length=3)
+    assert env.object_families == ["drawer", "drawer_with_door"]
+    fam = ["drawer_with_door" if n.startswith("drawer_with_door") else "drawer"
+           for n in (env.scene.objects[i].name for i in env.object_id.tolist())]
+    env.reset_log_window()
+    forced = torch.tensor([True, False, True, True, False, False])  # envs of objects 0, 0, 1, 1, 2, 2
+    for i in range(3):
+        if i == 2:  # the criterion "held" in these episodes: they end as successes at the time-out
+            env.success_any |= forced
+        _, _, dones, extras = env.step(torch.zeros(6, 11))
+    assert dones.all()
+    log = extras["log"]
+    for f in env.object_families:
+        sel = torch.tensor([x == f for x in fam])
+        want = float(forced[sel].float().mean())
+        assert float(log[f"Episode/success_rate_{f}"]) == pytest.approx(want), f
+    assert float(log["success_rate"]) == pytest.approx(float(forced.float().mean()))
+    # The window resets with the overall one, and the per-family window is part of the state.
+    sd = env.state_dict()
+    assert sd["log_window_families"].tolist() == [[1.0, 2.0], [4.0, 2.0]]
+    env.reset_log_window()
+    assert env._succ_window_f.tolist() == [0.0, 0.0] and env._done_window_f.tolist() == [0.0, 0.0]
+    env.load_state_dict(sd)
+    assert env._succ_window_f.tolist() == [1.0, 2.0]
+    one = small_env("pull_drawer", [0], replicas=2, episode_length=3)  # one family: nothing extra
+    _, _, _, ex = one.step(torch.zeros(2, 11))
+    assert not any(k.startswith("Episode/success_rate_") for k in ex["log"])
+
+
 def test_nonfinite_physics_is_reset_and_counted():
     env = small_env("pull_drawer", [0], replicas=2)
     env.step(torch.zeros(2, 11))

@@ -213,6 +213,18 @@ class AffordEnv(VecEnv):
         self._profile = None
         self._succ_window = torch.zeros((), **f32)
         self._done_window = torch.zeros((), **f32)
+        # Object families (ObjectSpec.variant, e.g. 'drawer' / 'drawer_with_door'): with more than
+        # one, the success window is also kept per family, so a run that solves one family and not
+        # the other shows it in its curves.
+        fams = [getattr(o, "variant", "") or getattr(o, "category", "") or "object" for o in objects]
+        self.object_families = sorted(set(fams))
+        """Names of the object families of this env's objects (sorted)."""
+        fam_of_obj = torch.tensor([self.object_families.index(f) for f in fams], dtype=torch.long, device=dev)
+        F = len(self.object_families) if len(self.object_families) > 1 else 0
+        self._family_mask = fam_of_obj[self.object_id][None, :] == torch.arange(F, device=dev)[:, None]
+        """bool [F, E]: env e holds an object of family f (F = 0 with one family: nothing extra logged)."""
+        self._succ_window_f = torch.zeros(F, **f32)
+        self._done_window_f = torch.zeros(F, **f32)
         self.extras: dict = {}
 
         from .clouds import PointClouds  # after the scene: needs objects and device
@@ -388,12 +400,19 @@ class AffordEnv(VecEnv):
         ok = ~broken
         self._succ_window += (finished_success & ok).sum()
         self._done_window += (dones & ok).sum()
-        return {
+        log = {
             "success_rate": self._succ_window / self._done_window.clamp(min=1.0),
             "nonfinite_resets": self.num_nonfinite_resets.float(),
             "overflow_resets": self.num_overflow_resets.float(),
             "solver_limit_steps": self.num_solver_limit_steps.float(),
         }
+        if self._family_mask.shape[0]:  # per family: the same window over the envs of each family
+            self._succ_window_f += (self._family_mask & (finished_success & ok)).sum(1)
+            self._done_window_f += (self._family_mask & (dones & ok)).sum(1)
+            rate_f = self._succ_window_f / self._done_window_f.clamp(min=1.0)
+            for f, name in enumerate(self.object_families):
+                log[f"Episode/success_rate_{name}"] = rate_f[f]
+        return log
 
     def _apply_actions(self, actions: torch.Tensor):
         """Actions [E, A] in [-1, 1] -> accumulated PD joint targets (clamped to the joint limits)
@@ -615,6 +634,8 @@ class AffordEnv(VecEnv):
     def reset_log_window(self):
         self._succ_window.zero_()
         self._done_window.zero_()
+        self._succ_window_f.zero_()
+        self._done_window_f.zero_()
 
     # ------------------------------------------------------------------------------------------
     def _substeps(self):
@@ -830,6 +851,7 @@ class AffordEnv(VecEnv):
             "generator": self.generator.get_state(),
             "affordance": self.affordance.clone(), "mpo_robot": self.mpo_robot.clone(),
             "log_window": torch.stack([self._succ_window, self._done_window]).clone(),
+            "log_window_families": torch.stack([self._succ_window_f, self._done_window_f]).clone(),
         }
         if self.clouds.raycast is not None:
             d["cloud_step"] = self.clouds.raycast.step.clone()
@@ -857,6 +879,10 @@ class AffordEnv(VecEnv):
         if "log_window" in d:
             self._succ_window.copy_(d["log_window"][0])
             self._done_window.copy_(d["log_window"][1])
+        lwf = d.get("log_window_families")
+        if lwf is not None and lwf.shape[1] == self._succ_window_f.shape[0]:
+            self._succ_window_f.copy_(lwf[0])
+            self._done_window_f.copy_(lwf[1])
         if "cloud_step" in d and self.clouds.raycast is not None:
             self.clouds.raycast.step.copy_(d["cloud_step"])
         self.affordance.copy_(d["affordance"])
