@@ -864,6 +864,21 @@ def test_curves_joins_resumed_event_files(tmp_path, capsys):
     assert "0.050 0.250 0.400" in capsys.readouterr().out
     with pytest.raises(FileNotFoundError, match="no TensorBoard event files"):
         curves.read_run(str(tmp_path / "nope"), ("Episode/success_rate",))
+    # A tag ending in * takes every tag with that prefix (the per-family success rates).
+    fam = tmp_path / "pull_drawer_rl_s1"
+    w = SummaryWriter(str(fam))
+    for s in range(4):
+        w.add_scalar("Episode/success_rate", 0.5, s)
+        w.add_scalar("Episode/success_rate_drawer", 1.0, s)
+        w.add_scalar("Episode/success_rate_drawer_with_door", 0.0, s)
+    w.close()
+    data = curves.main([str(fam), "--out", str(out), "--tag", "Episode/success_rate", "--tag", "Episode/success_rate_*",
+                        "--window", "2"])
+    assert sorted(data["pull_drawer_rl_s1"]) == ["Episode/success_rate", "Episode/success_rate_drawer",
+                                                 "Episode/success_rate_drawer_with_door"]
+    assert out.read_text().splitlines()[1] == "0,0.5,1,0"
+    printed = capsys.readouterr().out
+    assert "  drawer: 1.000 1.000" in printed and "  drawer_with_door: 0.000 0.000" in printed
 
 
 def test_eval_writes_the_comparison_with_the_baseline(tmp_path, monkeypatch):

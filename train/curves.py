@@ -19,7 +19,10 @@ import glob
 import os
 
 DEFAULT_TAGS = ("Episode/success_rate", "Train/mean_reward", "Affordance/mean_success", "Loss/learning_rate",
-                "Loss/kl_start", "Loss/kl_mean", "Loss/value", "Policy/mean_std", "Loss/value_target_std")
+                "Loss/kl_start", "Loss/kl_mean", "Loss/value", "Policy/mean_std", "Loss/value_target_std",
+                "Loss/mu_beyond_clip", "Episode/success_rate_*")
+"""A tag ending in ``*`` stands for every logged tag that starts with the rest (here the per-family
+success rates, ``Episode/success_rate_<family>``, logged when a run holds several object families)."""
 
 
 def read_run(run_dir: str, tags) -> dict[str, dict[int, float]]:
@@ -29,14 +32,14 @@ def read_run(run_dir: str, tags) -> dict[str, dict[int, float]]:
     files = sorted(glob.glob(os.path.join(run_dir, "**", "events.out.tfevents.*"), recursive=True))
     if not files:
         raise FileNotFoundError(f"no TensorBoard event files under {run_dir!r} (is it a train/run.py --log-dir?)")
-    out: dict[str, dict[int, float]] = {t: {} for t in tags}
+    out: dict[str, dict[int, float]] = {t: {} for t in tags if not t.endswith("*")}
     for f in files:
         ea = EventAccumulator(f, size_guidance={"scalars": 0})
         ea.Reload()
-        have = set(ea.Tags().get("scalars", []))
+        have = ea.Tags().get("scalars", [])
         for t in tags:
-            if t in have:
-                out[t].update({e.step: float(e.value) for e in ea.Scalars(t)})
+            for h in sorted(h for h in have if (h.startswith(t[:-1]) if t.endswith("*") else h == t)):
+                out.setdefault(h, {}).update({e.step: float(e.value) for e in ea.Scalars(h)})
     return out
 
 
@@ -91,7 +94,7 @@ def main(argv=None):
     names = [os.path.basename(os.path.normpath(r)) for r in args.runs]
     data = {n: read_run(r, tags) for n, r in zip(names, args.runs)}
     stats = {n: schedule_stats(data[n], run_lr_min(r)) for n, r in zip(names, args.runs)}
-    cols = [(n, t) for n in names for t in tags if data[n][t]]
+    cols = [(n, t) for n in names for t in data[n] if data[n][t]]
     last = max((max(v) for n in names for v in data[n].values() if v), default=-1)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w", newline="") as fh:
@@ -103,6 +106,9 @@ def main(argv=None):
     for n in names:
         v = data[n][t0]
         print(f"{n}: {len(v)} iterations; {t0} per {args.window}: " + " ".join(f"{m:.3f}" for m in window_means(v, args.window)))
+        for t in data[n]:
+            if t.startswith(t0 + "_") and data[n][t]:  # the per-family rates under the overall one
+                print(f"  {t[len(t0) + 1:]}: " + " ".join(f"{m:.3f}" for m in window_means(data[n][t], args.window)))
     for n in names:
         st = stats[n]
         if st is not None:
