@@ -917,6 +917,51 @@ def test_eval_writes_the_comparison_with_the_baseline(tmp_path, monkeypatch):
         eval_cmd.main(["--from-tables", str(tmp_path / "bad.csv"), "--out", str(tmp_path / "bad")])
 
 
+def test_eval_writes_asr_per_object_family(tmp_path, monkeypatch):
+    """families.md / .csv: per method and family, the mean over seeds of each seed's ASR over that
+    family's objects; kept through --from-tables (and, for tables without the column, taken from
+    the shipped objects' variants); no table when every object is of one family."""
+    import eval as eval_cmd
+
+    from warp_afford.metrics import ObjectSuccess
+
+    fam = {"a0": "drawer", "a1": "drawer", "b0": "drawer_with_door"}
+    wins = {"ours_s0": {"a0": 8, "a1": 4, "b0": 0}, "ours_s1": {"a0": 0, "a1": 0, "b0": 8},
+            "rl_s0": {"a0": 2, "a1": 2, "b0": 2}}
+
+    def fake(path, split, *a, **k):
+        rows = [ObjectSuccess(o, split, 8, n) for o, n in wins[path].items()] if split == "train" else []
+        return rows, {"task": "pull_drawer", "variant": path.split("_")[0], "seed": int(path[-1]),
+                      "eval_cloud_mode": "presampled", "object_families": dict(fam)}
+
+    monkeypatch.setattr(eval_cmd, "evaluate_checkpoint", fake)
+    eval_cmd.main(["--checkpoint", *wins, "--splits", "train", "--out", str(tmp_path / "e")])
+    rows = (tmp_path / "e" / "families.csv").read_text().splitlines()
+    got = {tuple(r.split(",")[:3]): r.split(",")[3:] for r in rows[1:]}
+    assert rows[0] == "task,method,family,seeds,objects,train_asr_mean,train_asr_std,train_asr_n"
+    ours_drawer = got[("pull_drawer", "ours", "drawer")]  # seeds: (1 + 0.5) / 2 = 0.75 and 0
+    assert ours_drawer[:2] == ["2", "2"] and float(ours_drawer[2]) == pytest.approx(0.375)
+    assert float(ours_drawer[3]) == pytest.approx(0.75 / 2 ** 0.5)  # sample std of 0.75 and 0
+    assert float(got[("pull_drawer", "ours", "drawer_with_door")][2]) == pytest.approx(0.5)
+    assert float(got[("pull_drawer", "rl", "drawer_with_door")][2]) == pytest.approx(0.25)
+    assert "family" in (tmp_path / "e" / "per_object.csv").read_text().splitlines()[0]
+    eval_cmd.main(["--from-tables", str(tmp_path / "e" / "per_object.csv"), "--splits", "train",
+                   "--out", str(tmp_path / "j")])
+    assert (tmp_path / "j" / "families.csv").read_text() == (tmp_path / "e" / "families.csv").read_text()
+    # An older table (no family column) of shipped drawers: the families of the shipped objects.
+    old = tmp_path / "old.csv"
+    old.write_text("object,split,episodes,successes,checkpoint,clouds,task,variant\n"
+                   "drawer_30000,train,4,4,c0,presampled,pull_drawer,rl\n"
+                   "drawer_with_door_30001,train,4,1,c0,presampled,pull_drawer,rl\n")
+    eval_cmd.main(["--from-tables", str(old), "--splits", "train", "--out", str(tmp_path / "o")])
+    text = (tmp_path / "o" / "families.md").read_text()
+    assert "| pull_drawer | rl | drawer | 1 | 1 | 100.0 (n=1) |" in text
+    assert "| pull_drawer | rl | drawer_with_door | 1 | 1 | 25.0 (n=1) |" in text
+    fam.update(b0="drawer")  # one family: no table
+    eval_cmd.main(["--checkpoint", "rl_s0", "--splits", "train", "--out", str(tmp_path / "one")])
+    assert not (tmp_path / "one" / "families.md").exists()
+
+
 def test_eval_refuses_to_pool_what_is_not_independent_or_alike(tmp_path, monkeypatch, capsys):
     """Seeds of one method pool only when they are distinct runs evaluated alike: two checkpoints of
     one seed, or one method on two kinds of clouds, are refused by name; the table's clouds and maps

@@ -199,7 +199,7 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
                         eval_actions=actions, iteration=int(ck.get("iter", -1)))
     env, runner, maps = policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides, cache)
     info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, eval_set=format_set(used),
-                eval_actions=actions, iteration=int(ck.get("iter", -1)))
+                eval_actions=actions, iteration=int(ck.get("iter", -1)), object_families=object_families(objs))
     policy = runner.get_inference_policy(device)
     if actions == "sample":  # the training's stochastic policy (the env clips to [-1, 1] as in training)
         torch.manual_seed(int(info.get("seed", 0)) + 2000)
@@ -218,6 +218,24 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
                 succ += extras["success"][d].tolist()
             done_count += dones.long()
     return episode_success_table(ids, succ, split=split), info
+
+
+def object_families(objs) -> dict:
+    """``{object name: family}``: the object's variant (e.g. ``drawer_with_door``), else its category."""
+    return {o.name: (getattr(o, "variant", "") or getattr(o, "category", "") or "") for o in objs}
+
+
+def shipped_families(task: str) -> dict:
+    """``{object name: family}`` of the shipped objects of the task's category (both splits): the
+    families of tables written before ``per_object.csv`` had a family column."""
+    from warp_afford.assets import shipped_split
+    from warp_afford.tasks import get_task
+
+    cat = get_task(task).category
+    out: dict = {}
+    for sp in ("train", "test"):
+        out.update(object_families(shipped_split(cat, sp)))
+    return out
 
 
 def split_objects(info: dict, category: str, split: str, path: str = "checkpoint") -> list:
@@ -332,7 +350,23 @@ def read_per_object_tables(paths) -> dict:
                     raise SystemExit(f"{path}: object {r['object']} ({r['split']}) of {r['checkpoint']} appears twice "
                                      "(the same evaluation given twice?)")
                 table.append(ObjectSuccess(r["object"], r["split"], int(r["episodes"]), int(r["successes"])))
+                fam = r.get("family")
+                if not fam:  # a table from before the family column: the shipped objects' families
+                    fam = _shipped_families_cached(r["task"]).get(r["object"], "")
+                info.setdefault("object_families", {})[r["object"]] = fam
     return out
+
+
+_SHIPPED_FAMILIES: dict = {}
+
+
+def _shipped_families_cached(task: str) -> dict:
+    if task not in _SHIPPED_FAMILIES:
+        try:
+            _SHIPPED_FAMILIES[task] = shipped_families(task)
+        except (KeyError, ValueError):  # not a known task here: no families
+            _SHIPPED_FAMILIES[task] = {}
+    return _SHIPPED_FAMILIES[task]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -394,8 +428,8 @@ def main(argv=None):
     if overrides and args.from_tables:
         parser.error("--set applies to evaluations; --from-tables reads tables whose 'set' column says how they were run")
 
-    from warp_afford.metrics import (compare_methods, object_rows, seed_metrics, summary_rows, write_csv_table,
-                                     write_markdown_table)
+    from warp_afford.metrics import (compare_methods, family_rows, object_rows, seed_metrics, summary_rows,
+                                     write_csv_table, write_markdown_table)
 
     results: dict = {}
     per_object = []
@@ -421,8 +455,10 @@ def main(argv=None):
         m = seed_metrics(table)
         print(f"{ck}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items() if not k.endswith("objects")), flush=True)
         results.setdefault(info["task"], {}).setdefault(info["variant"], []).append(m)
+        fam = info.get("object_families") or {}
         per_object.extend(dict(r, checkpoint=ck, clouds=how[0], maps=how[1], set=how[2], actions=how[3], task=info["task"],
-                               variant=info["variant"], seed="" if seed is None else seed) for r in object_rows(table))
+                               variant=info["variant"], seed="" if seed is None else seed,
+                               family=fam.get(r["object"], "")) for r in object_rows(table))
 
     if args.from_tables:
         for ck, (table, info) in read_per_object_tables(args.from_tables).items():
@@ -436,8 +472,10 @@ def main(argv=None):
                                                    args.num_objects, cloud_mode=args.cloud_mode,
                                                    raycast_scores=args.raycast_scores, overrides=overrides,
                                                    actions=args.actions, cache=cache)
+            fams = dict(info.get("object_families") or {}, **(split_info.get("object_families") or {}))
             if rows or not info:  # a skipped (empty) split does not say how the others were evaluated
                 info = split_info
+            info = dict(info, object_families=fams)
             table += rows
         if not table and required:
             raise SystemExit(f"{ck}: nothing to evaluate on the splits {', '.join(splits)}")
@@ -462,7 +500,8 @@ def main(argv=None):
         if rest:
             more, more_info = evaluate(c, rest, required=False)
             if more:
-                table, info = table + more, more_info
+                fams = dict(info.get("object_families") or {}, **(more_info.get("object_families") or {}))
+                table, info = table + more, dict(more_info, object_families=fams)
         add(c, table, info)
     metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
     rows = [dict(r, **dict(zip(("clouds", "maps", "set", "actions"), groups[(r["task"], r["method"])]["how"])))
@@ -474,6 +513,10 @@ def main(argv=None):
     if selection:
         write_csv_table(os.path.join(args.out, "selection.csv"), selection)
     print(md)
+    fam_rows = family_rows(per_object, splits=args.splits)
+    if fam_rows:  # ASR per object family (tasks whose objects span several), e.g. drawer / drawer_with_door
+        print(write_markdown_table(os.path.join(args.out, "families.md"), fam_rows, title="ASR per object family"))
+        write_csv_table(os.path.join(args.out, "families.csv"), fam_rows)
     print(f"[eval] wrote results.md, results.csv and per_object.csv to {os.path.abspath(args.out)}", flush=True)
     comparable = {}  # a method is compared with the baseline only on the same clouds, --set and actions
     for task, methods in results.items():

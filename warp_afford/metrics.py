@@ -30,6 +30,7 @@ __all__ = [
     "asr",
     "compare_methods",
     "episode_success_table",
+    "family_rows",
     "format_markdown_table",
     "mp",
     "object_rows",
@@ -183,6 +184,43 @@ def summary_rows(
                 row[m] = agg.get(m)
             rows.append(row)
     return rows
+
+
+def family_rows(per_object: Iterable[Mapping[str, Any]], splits: Sequence[str] = ("train", "test"),
+                ddof: int = 1) -> list[dict[str, Any]]:
+    """ASR per object family: rows ``{"task", "method", "family", "seeds", "objects", "<split>_asr": MeanStd}``.
+
+    ``per_object``: rows with ``task``, ``variant`` (the method), ``checkpoint`` (one per seed),
+    ``split``, ``family`` and ``rate``, as ``train/eval.py`` writes them to ``per_object.csv``. A
+    seed's family ASR is the mean rate of that family's objects in the split; the row holds the
+    mean and std over seeds. Only tasks whose objects span several families get rows; rows without
+    a family are left out. ``objects`` counts the family's objects over the splits (of one seed)."""
+    by: dict[tuple, dict[str, list[float]]] = {}  # (task, method, family, split) -> {checkpoint: rates}
+    fams: dict[str, set] = {}
+    for r in per_object:
+        fam = str(r.get("family") or "")
+        if not fam:
+            continue
+        fams.setdefault(str(r["task"]), set()).add(fam)
+        key = (str(r["task"]), str(r["variant"]), fam, str(r["split"]))
+        by.setdefault(key, {}).setdefault(str(r["checkpoint"]), []).append(float(r["rate"]))
+    out: list[dict[str, Any]] = []
+    groups = sorted({k[:3] for k in by if len(fams[k[0]]) > 1})
+    for task, method, fam in groups:
+        asrs: dict[str, Any] = {}
+        seeds, objects = 0, 0
+        for sp in splits:
+            per_ck = by.get((task, method, fam, sp), {})
+            if not per_ck:
+                asrs[f"{sp}_asr"] = None
+                continue
+            v = np.asarray([np.mean(x) for x in per_ck.values()], dtype=np.float64)
+            std = float(v.std(ddof=ddof)) if v.size > ddof else float("nan")
+            asrs[f"{sp}_asr"] = MeanStd(float(v.mean()), std, int(v.size))
+            seeds = max(seeds, int(v.size))
+            objects += len(next(iter(per_ck.values())))
+        out.append({"task": task, "method": method, "family": fam, "seeds": seeds, "objects": objects, **asrs})
+    return out
 
 
 def permutation_p_value(a: Sequence[float], b: Sequence[float], *, max_exact: int = 200_000,
