@@ -1,0 +1,35 @@
+"""Session 39 (CPU): per action dim: the deterministic policy's mean action over one episode on the first N train objects,
+and the success of mean vs sampled actions on the same episodes (same resets).
+Run from the repository root: python docs/results/raw/session39/mu_dims/mu_dims.py RUN/latest.pt ... (8 train objects x 2 envs,
+one episode each, seeded resets; the runs of session 39 at 10 minutes, unpacked from ~/warp-afford-gpu/runs_bl10/)."""
+import sys, torch, numpy as np
+sys.path.insert(0, "train")
+import eval as E
+from warp_afford.tasks import get_task
+
+def run(path, n_obj=8, reps=2, steps=192, sample=False):
+    ck, info = E.load_checkpoint(path, "cpu")
+    task = get_task(info["task"])
+    objs = E.split_objects(info, task.category, "train", path)[:n_obj]
+    env, runner, maps = E.policy_env(ck, info, objs, reps, "cpu", info.get("cloud_mode", "presampled"))
+    pol = runner.get_inference_policy("cpu")
+    torch.manual_seed(0)
+    env.reset(); obs = env.get_observations()
+    mus, succ = [], torch.zeros(env.num_envs, dtype=torch.bool)
+    with torch.inference_mode():
+        for t in range(steps):
+            mu = pol(obs)
+            a = runner.alg.actor(obs, stochastic_output=True) if sample else mu
+            mus.append(mu.clone())
+            obs, _, dones, ex = env.step(a)
+            succ |= ex["success"]
+            if dones.any(): break
+    mu = torch.stack(mus)  # [T, E, A]
+    return mu, succ
+
+for p in sys.argv[1:]:
+    for sample in (False, True):
+        mu, succ = run(p, sample=sample)
+        m = mu.reshape(-1, mu.shape[-1])
+        print(p.split('/')[-2], "sample" if sample else "mean  ", "success", f"{succ.float().mean():.2f}",
+              "mean mu per dim", " ".join(f"{x:+.2f}" for x in m.mean(0).tolist()), "| |mu|>1", " ".join(f"{x:.2f}" for x in (m.abs() > 1).float().mean(0).tolist()), flush=True)
