@@ -364,7 +364,7 @@ def _shipped_families_cached(task: str) -> dict:
     if task not in _SHIPPED_FAMILIES:
         try:
             _SHIPPED_FAMILIES[task] = shipped_families(task)
-        except (KeyError, ValueError):  # not a known task here: no families
+        except (KeyError, ValueError, OSError):  # no shipped objects for this task here: no families table
             _SHIPPED_FAMILIES[task] = {}
     return _SHIPPED_FAMILIES[task]
 
