@@ -187,7 +187,7 @@ class AffordPPO(PPO):
         with torch.no_grad():
             m = torch.nan_to_num(mu.detach().float(), nan=0.0, posinf=0.0, neginf=0.0)
             over, under = bounds_excess(m)
-            self._bounds.append(torch.stack(((over.square() + under.square()).sum(-1).mean(), (m.abs() > 1.0).float().mean())))
+            self._bounds.append(torch.stack((bounds_loss(m).mean(), (m.abs() > 1.0).float().mean())))
         if self.bounds_loss_coef > 0 and mu.requires_grad:
             step = (over - under) * (2.0 * self.bounds_loss_coef / max(1, m.shape[0]))  # d(coef * loss) / d mu
             mu.register_hook(lambda g: g + step.to(g.dtype))
