@@ -225,6 +225,7 @@ class AffordEnv(VecEnv):
         """bool [F, E]: env e holds an object of family f (F = 0 with one family: nothing extra logged)."""
         self._succ_window_f = torch.zeros(F, **f32)
         self._done_window_f = torch.zeros(F, **f32)
+        self._family_log_keys = [f"Episode/success_rate_{name}" for name in self.object_families[:F]]
         self.extras: dict = {}
 
         from .clouds import PointClouds  # after the scene: needs objects and device
@@ -406,12 +407,11 @@ class AffordEnv(VecEnv):
             "overflow_resets": self.num_overflow_resets.float(),
             "solver_limit_steps": self.num_solver_limit_steps.float(),
         }
-        if self._family_mask.shape[0]:  # per family: the same window over the envs of each family
+        if self._family_log_keys:  # per family: the same window over the envs of each family
             self._succ_window_f += (self._family_mask & (finished_success & ok)).sum(1)
             self._done_window_f += (self._family_mask & (dones & ok)).sum(1)
             rate_f = self._succ_window_f / self._done_window_f.clamp(min=1.0)
-            for f, name in enumerate(self.object_families):
-                log[f"Episode/success_rate_{name}"] = rate_f[f]
+            log.update(zip(self._family_log_keys, rate_f.unbind()))
         return log
 
     def _apply_actions(self, actions: torch.Tensor):
