@@ -192,34 +192,27 @@ def family_rows(per_object: Iterable[Mapping[str, Any]], splits: Sequence[str] =
 
     ``per_object``: rows with ``task``, ``variant`` (the method), ``checkpoint`` (one per seed),
     ``split``, ``family`` and ``rate``, as ``train/eval.py`` writes them to ``per_object.csv``. A
-    seed's family ASR is the mean rate of that family's objects in the split; the row holds the
-    mean and std over seeds. Only tasks whose objects span several families get rows; rows without
-    a family are left out. ``objects`` counts the family's objects over the splits (of one seed)."""
-    by: dict[tuple, dict[str, list[float]]] = {}  # (task, method, family, split) -> {checkpoint: rates}
+    seed's family ASR is :func:`asr` over that family's objects in the split; the row holds
+    :func:`aggregate_seeds` of them. Only tasks whose objects span several families get rows; rows
+    without a family are left out. ``objects`` counts the family's objects over the splits (of one seed)."""
+    by: dict[tuple, dict[str, dict[str, list[float]]]] = {}  # (task, method, family) -> checkpoint -> split -> rates
     fams: dict[str, set] = {}
     for r in per_object:
         fam = str(r.get("family") or "")
         if not fam:
             continue
         fams.setdefault(str(r["task"]), set()).add(fam)
-        key = (str(r["task"]), str(r["variant"]), fam, str(r["split"]))
-        by.setdefault(key, {}).setdefault(str(r["checkpoint"]), []).append(float(r["rate"]))
+        key = (str(r["task"]), str(r["variant"]), fam)
+        by.setdefault(key, {}).setdefault(str(r["checkpoint"]), {}).setdefault(str(r["split"]), []).append(float(r["rate"]))
     out: list[dict[str, Any]] = []
-    groups = sorted({k[:3] for k in by if len(fams[k[0]]) > 1})
-    for task, method, fam in groups:
-        asrs: dict[str, Any] = {}
-        seeds, objects = 0, 0
-        for sp in splits:
-            per_ck = by.get((task, method, fam, sp), {})
-            if not per_ck:
-                asrs[f"{sp}_asr"] = None
-                continue
-            v = np.asarray([np.mean(x) for x in per_ck.values()], dtype=np.float64)
-            std = float(v.std(ddof=ddof)) if v.size > ddof else float("nan")
-            asrs[f"{sp}_asr"] = MeanStd(float(v.mean()), std, int(v.size))
-            seeds = max(seeds, int(v.size))
-            objects += len(next(iter(per_ck.values())))
-        out.append({"task": task, "method": method, "family": fam, "seeds": seeds, "objects": objects, **asrs})
+    for (task, method, fam), per_ck in sorted(by.items()):
+        if len(fams[task]) < 2:
+            continue
+        seeds = [{f"{sp}_asr": asr(rates) for sp, rates in ck.items()} for ck in per_ck.values()]
+        agg = aggregate_seeds(seeds, ddof=ddof)
+        objects = sum(len(rates) for rates in next(iter(per_ck.values())).values())
+        out.append({"task": task, "method": method, "family": fam, "seeds": len(seeds), "objects": objects,
+                    **{f"{sp}_asr": agg.get(f"{sp}_asr") for sp in splits}})
     return out
 
 
