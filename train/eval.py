@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import os
 import sys
 
@@ -225,16 +226,21 @@ def object_families(objs) -> dict:
     return {o.name: (getattr(o, "variant", "") or getattr(o, "category", "") or "") for o in objs}
 
 
+@functools.lru_cache(maxsize=None)
 def shipped_families(task: str) -> dict:
     """``{object name: family}`` of the shipped objects of the task's category (both splits): the
-    families of tables written before ``per_object.csv`` had a family column."""
+    families of tables written before ``per_object.csv`` had a family column ({} for a task without
+    shipped objects here: no families table)."""
     from warp_afford.assets import shipped_split
     from warp_afford.tasks import get_task
 
-    cat = get_task(task).category
     out: dict = {}
-    for sp in ("train", "test"):
-        out.update(object_families(shipped_split(cat, sp)))
+    try:
+        cat = get_task(task).category
+        for sp in ("train", "test"):
+            out.update(object_families(shipped_split(cat, sp)))
+    except (KeyError, ValueError, OSError):
+        return {}
     return out
 
 
@@ -350,23 +356,9 @@ def read_per_object_tables(paths) -> dict:
                     raise SystemExit(f"{path}: object {r['object']} ({r['split']}) of {r['checkpoint']} appears twice "
                                      "(the same evaluation given twice?)")
                 table.append(ObjectSuccess(r["object"], r["split"], int(r["episodes"]), int(r["successes"])))
-                fam = r.get("family")
-                if not fam:  # a table from before the family column: the shipped objects' families
-                    fam = _shipped_families_cached(r["task"]).get(r["object"], "")
+                fam = r.get("family") or shipped_families(r["task"]).get(r["object"], "")  # older tables: shipped
                 info.setdefault("object_families", {})[r["object"]] = fam
     return out
-
-
-_SHIPPED_FAMILIES: dict = {}
-
-
-def _shipped_families_cached(task: str) -> dict:
-    if task not in _SHIPPED_FAMILIES:
-        try:
-            _SHIPPED_FAMILIES[task] = shipped_families(task)
-        except (KeyError, ValueError, OSError):  # no shipped objects for this task here: no families table
-            _SHIPPED_FAMILIES[task] = {}
-    return _SHIPPED_FAMILIES[task]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -433,6 +425,7 @@ def main(argv=None):
 
     results: dict = {}
     per_object = []
+    families: dict = {}  # object name -> family, from every evaluated split (or table) so far
     groups: dict = {}  # (task, variant) -> how its checkpoints were evaluated, and which runs they are
 
     def add(ck, table, info):
@@ -455,10 +448,10 @@ def main(argv=None):
         m = seed_metrics(table)
         print(f"{ck}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items() if not k.endswith("objects")), flush=True)
         results.setdefault(info["task"], {}).setdefault(info["variant"], []).append(m)
-        fam = info.get("object_families") or {}
+        families.update(info.get("object_families") or {})  # --from-tables' rows carry theirs
         per_object.extend(dict(r, checkpoint=ck, clouds=how[0], maps=how[1], set=how[2], actions=how[3], task=info["task"],
                                variant=info["variant"], seed="" if seed is None else seed,
-                               family=fam.get(r["object"], "")) for r in object_rows(table))
+                               family=families.get(r["object"], "")) for r in object_rows(table))
 
     if args.from_tables:
         for ck, (table, info) in read_per_object_tables(args.from_tables).items():
@@ -472,10 +465,9 @@ def main(argv=None):
                                                    args.num_objects, cloud_mode=args.cloud_mode,
                                                    raycast_scores=args.raycast_scores, overrides=overrides,
                                                    actions=args.actions, cache=cache)
-            fams = dict(info.get("object_families") or {}, **(split_info.get("object_families") or {}))
+            families.update(split_info.get("object_families") or {})
             if rows or not info:  # a skipped (empty) split does not say how the others were evaluated
                 info = split_info
-            info = dict(info, object_families=fams)
             table += rows
         if not table and required:
             raise SystemExit(f"{ck}: nothing to evaluate on the splits {', '.join(splits)}")
@@ -500,8 +492,7 @@ def main(argv=None):
         if rest:
             more, more_info = evaluate(c, rest, required=False)
             if more:
-                fams = dict(info.get("object_families") or {}, **(more_info.get("object_families") or {}))
-                table, info = table + more, dict(more_info, object_families=fams)
+                table, info = table + more, more_info
         add(c, table, info)
     metrics = [f"{s}_{m}" for m in ("asr", "mp") for s in args.splits]
     rows = [dict(r, **dict(zip(("clouds", "maps", "set", "actions"), groups[(r["task"], r["method"])]["how"])))
