@@ -2,34 +2,17 @@
 against session 37's 10-minute round with --value-norm alone (same seeds, card, envs and minutes), and
 ours vs rl within the round. Run from the repository root:
 python docs/results/raw/session39/learning_bl/compare.py > docs/results/raw/session39/learning_bl/compare.txt"""
-import csv
 import os
+import sys
 
 import numpy as np
 
-from warp_afford.metrics import permutation_p_value
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # docs/results/raw
+from seed_tables import K, per_seed  # noqa: E402
+
+from warp_afford.metrics import permutation_p_value  # noqa: E402
 
 R = "docs/results/raw"
-K = ("train_asr", "test_asr", "train_mp", "test_mp")
-
-
-def row_of(d):
-    if os.path.exists(f"{d}/results.csv"):
-        row = list(csv.DictReader(open(f"{d}/results.csv")))[-1]
-        return {k: 100 * float(row[k + "_mean"]) for k in K}
-    lines = [l for l in open(f"{d}/results.md") if l.startswith("|")]  # session 37 kept only the Markdown
-    hdr = [h.strip() for h in lines[0].strip("|\n").split("|")]
-    val = [h.strip() for h in lines[-1].strip("|\n").split("|")]
-    return {k: float(val[hdr.index(k)].split()[0]) for k in K}
-
-
-def per_seed(d, suffix=""):
-    out = {}
-    for m in ("ours", "rl"):
-        rows = [row_of(f"{d}/eval_pull_drawer_{m}_s{s}{suffix}") for s in range(5)]
-        for k in K:
-            out[(m, k)] = [r[k] for r in rows]
-    return out
 
 
 def line(m, k, X, Y):
