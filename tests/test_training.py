@@ -1868,3 +1868,73 @@ def test_encoder_activation_builds_the_shared_pointnet_with_it_and_resumes_with_
     with pytest.raises(SystemExit):
         run.build_parser().parse_args(["--encoder-activation", "tanh"])
     assert "--encoder-activation: invalid choice: 'tanh'" in capsys.readouterr().err
+
+
+def test_overlapped_cp_update_reproduces_the_sequential_run_from_a_second_thread(tmp_path):
+    """--overlap-cp-update trains the CP beside the PPO update (a second thread; a side stream on CUDA):
+    policy, CP, scores and maps end bitwise where the sequential order puts them."""
+    import threading
+
+    runs = {}
+    for name, extra in (("seq", ()), ("overlap", ("--overlap-cp-update",))):
+        torch.manual_seed(0)
+        r = make_runner(tmp_path / name, "--task", "pull_drawer", *extra)
+        assert r.loop.cfg.overlap_update == (name == "overlap") and r.run_info["overlap_cp_update"] == (name == "overlap")
+        threads = []
+        train_cp = r.loop._train_cp
+
+        def recording(*a, _train=train_cp, _threads=threads):
+            _threads.append(threading.current_thread())
+            return _train(*a)
+
+        r.loop._train_cp = recording
+        r.learn(2)
+        assert len(threads) == 2 and r.loop.num_cp_updates == 2
+        assert all((t is threading.main_thread()) == (name == "seq") for t in threads)
+        runs[name] = (params(r), r.loop.scores.clone(), r.env.affordance.clone(), r.env.mpo_robot.clone(), r.last_stats)
+    (p_seq, s_seq, m_seq, mpo_seq, st_seq), (p_ov, s_ov, m_ov, mpo_ov, st_ov) = runs["seq"], runs["overlap"]
+    assert p_seq.keys() == p_ov.keys()
+    for k in p_seq:
+        torch.testing.assert_close(p_ov[k], p_seq[k], rtol=0, atol=0, msg=k)
+    for a, b in ((s_ov, s_seq), (m_ov, m_seq), (mpo_ov, mpo_seq)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert st_ov == st_seq and st_ov["Affordance/cp_updated"] == 1.0
+
+
+def test_overlapped_cp_update_reraises_its_error_and_pairs_begin_with_finish(tmp_path):
+    r = make_runner(tmp_path, "--task", "pull_drawer", "--overlap-cp-update")
+    loop = r.loop
+
+    def broken(*a):
+        raise RuntimeError("CP update failed in its thread")
+
+    loop._train_cp = broken
+    loop.begin_update(0)
+    with pytest.raises(RuntimeError, match="begin_update called twice"):
+        loop.begin_update(0)
+    with pytest.raises(RuntimeError, match="CP update failed in its thread"):
+        loop.finish_update()
+    with pytest.raises(RuntimeError, match="finish_update called without begin_update"):
+        loop.finish_update()
+
+
+def test_overlap_cp_update_refuses_several_processes(monkeypatch):
+    import run
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    args = run.build_parser().parse_args(["--device", "cpu", "--overlap-cp-update"])
+    with pytest.raises(SystemExit, match="--overlap-cp-update with WORLD_SIZE=2"):
+        run.distributed_rank(args)
+    args = run.build_parser().parse_args(["--device", "cpu"])
+    assert run.distributed_rank(args)[2] == 2
+
+
+def test_side_stream_job_returns_its_value_from_another_thread():
+    import threading
+
+    from warp_afford.affordance.overlap import SideStreamJob
+
+    job = SideStreamJob(lambda: (threading.current_thread().name, torch.arange(3).sum().item()), torch.device("cpu"))
+    assert job.result() == ("warp-afford-cp-update", 3)
+    with pytest.raises(ValueError, match="needs a side stream"):
+        SideStreamJob(lambda: None, torch.device("cuda:0"))

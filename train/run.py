@@ -69,6 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--small-cp", action="store_true", help="narrow Contact Predictor (default on CPU)")
     p.add_argument("--cp-precision", choices=("fp32", "bf16"), default="fp32",
                    help="Contact Predictor forward passes in float32 or under bf16 autocast (CUDA only)")
+    p.add_argument("--overlap-cp-update", action=argparse.BooleanOptionalAction, default=False,
+                   help="train the Contact Predictor in a second thread on its own CUDA stream while PPO updates "
+                        "the policy: the same results as one after the other (they share no data), in less "
+                        "wall-clock where the card has room for both; one process only. --resume keeps the run's "
+                        "setting unless this is given")
     p.add_argument("--precision", default=None, choices=["fp32", "tf32", "bf16"],
                    help="policy PointNet arithmetic on CUDA (default bf16: per-point MLP under bf16 autocast, "
                         "TF32 matmuls elsewhere); the CPU always runs fp32")
@@ -160,6 +165,9 @@ def distributed_rank(args) -> tuple[int, int, int]:
     if args.distributed and world < 2:
         raise SystemExit("--distributed needs torchrun (e.g. torchrun --nproc_per_node=2 train/run.py ...): "
                          "WORLD_SIZE is not set above 1")
+    if world > 1 and getattr(args, "overlap_cp_update", False):
+        raise SystemExit(f"--overlap-cp-update with WORLD_SIZE={world}: the overlapped CP update's gradient all-reduce "
+                         "would race PPO's across processes; train in one process or use --no-overlap-cp-update")
     return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
 
 
@@ -362,6 +370,8 @@ def apply_resume(args) -> None:
         args.lr_max = float(info["lr_max"])
     if "bounds_loss_coef" in info and not given("bounds_loss_coef"):  # likewise its bounds loss
         args.bounds_loss_coef = float(info["bounds_loss_coef"])
+    if "overlap_cp_update" in info and not given("overlap_cp_update"):  # likewise how its CP update ran
+        args.overlap_cp_update = bool(info["overlap_cp_update"])
     if "kl_schedule" in info and not given("kl_schedule"):  # likewise the run's schedule
         args.kl_schedule = info["kl_schedule"]
     if args.raycast_scores is None:  # the maps its policy trained with, unless --raycast-scores is given
@@ -459,6 +469,7 @@ def build(args):
                          object_vocab=vocab if args.variant == "multitask" else None,
                          buffer_capacity=args.buffer_capacity, raycast_scores=raycast_scores)
     acfg.success_gate = args.success_gate
+    acfg.overlap_update = bool(getattr(args, "overlap_cp_update", False))
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     torch.manual_seed(args.seed)  # the Contact Predictor's initial weights (the same on every rank)
@@ -470,7 +481,7 @@ def build(args):
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
                 cp_precision=acfg.cp_precision, buffer_capacity=acfg.buffer_capacity, success_gate=acfg.success_gate,
-                raycast_scores=acfg.raycast_scores,
+                raycast_scores=acfg.raycast_scores, overlap_cp_update=acfg.overlap_update,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 encoder_activation=train_cfg["actor"]["pointnet_cfg"]["activation"],
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides),

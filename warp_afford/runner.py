@@ -221,11 +221,14 @@ class AffordRunner(OnPolicyRunner):
                 t1 = time.time()
                 self.alg.compute_returns(obs)
             timer.mark("returns")
+            if self.loop is not None:  # success rates, DGT snapshot; overlapped: the CP starts training beside PPO
+                self.loop.begin_update(it)
+                timer.mark("cp_update")  # stages of one name add up: the CP's two halves are one stage
             loss_dict = self.alg.update()
             timer.mark("ppo_update")
             stats = {}
             if self.loop is not None:
-                stats = self.loop.update(it)
+                stats = self.loop.finish_update()  # overlapped: "cp_update" is the part PPO did not hide
                 timer.mark("cp_update")
                 # The CP update changed the affordance maps: the next rollout starts from fresh observations.
                 with torch.inference_mode():

@@ -5,10 +5,12 @@ Per env step (a step hook of the env, on device):
   per-env affordance map gathered from the per-object CP scores; max-affordance point (MPO) in the
   robot frame -> MPR = weight * (1/(1+d^2))^2 (doubled within 0.1 m) -> reward; after the resets
   (a points hook) the MPO again, from the reset poses -> observation.
-Between PPO iterations (``update``):
+Between PPO iterations (``update``, or ``begin_update`` before the PPO update and ``finish_update``
+after it):
   DGT = dynamic_ground_truth(canonical clouds, buffers) per object; the Contact Predictor is trained
   with the success-weighted loss (gated until mean success passes the threshold); CP scores are
-  recomputed once per object (k objects, not k*n envs).
+  recomputed once per object (k objects, not k*n envs). With ``overlap_update`` the CP trains in a
+  second thread on its own CUDA stream while PPO updates the policy (they share no data).
 
 Frames: the CP sees each object's canonical cloud in the object frame at the closed pose
 (``points_obj0``); contact records are stored in the moving-part frame and mapped to
@@ -52,6 +54,11 @@ class AffordanceCfg:
     """Rounds per update; None picks the reference (6 doors, 2 drawers)."""
     cp_every: int = 1
     """Update the CP every k PPO iterations."""
+    overlap_update: bool = False
+    """Train the CP in a second thread on its own CUDA stream while the PPO update runs (the runner's
+    ``begin_update`` / ``finish_update``): the two share no data, so the results are those of the
+    sequential order; only the wall-clock changes (``affordance/overlap.py``). One process only: with
+    several, the CP's gradient all-reduce would race PPO's."""
     success_gate: float = 0.1
     objects_per_batch: int = 22
     cp_small: bool = False
@@ -162,6 +169,10 @@ class AffordanceLoop:
         self._cum_success = self._cum_count = None  # float32 [K] each, once update(cumulative_success=True) ran
         self.num_cp_updates = 0
         """CP updates made (gate passed) by this loop since it was built or loaded."""
+        self._pending = None
+        """(stats, CP job or None) between ``begin_update`` and ``finish_update``, else None."""
+        self._side_stream = None
+        """The CUDA stream of overlapped CP updates (made at the first one)."""
         env.use_mpo = c.uses_mpo
         if c.variant == "multitask":
             env.extra_obs = self._object_one_hot(env, c.object_vocab)
@@ -321,11 +332,21 @@ class AffordanceLoop:
                                     mask=self.dgt_mask)
 
     def update(self, iteration: int, cumulative_success: bool = False) -> dict:
-        """Per-object success EMA, then (every cp_every iterations) a gated CP update.
+        """Per-object success EMA, then (every cp_every iterations) a gated CP update: ``begin_update``
+        and ``finish_update`` at once.
 
         ``cumulative_success``: the success rate is the mean over every episode since the first such
         call instead of the EMA (a fixed policy's rate is stationary: the two-stage variant's stage 1).
         """
+        self.begin_update(iteration, cumulative_success)
+        return self.finish_update()
+
+    def begin_update(self, iteration: int, cumulative_success: bool = False) -> None:
+        """The first half of :meth:`update`, after a rollout: the success rates and this iteration's DGT
+        snapshot. With ``cfg.overlap_update`` it also starts the CP training in a second thread on a side
+        stream, so the caller can run the PPO update meanwhile; :meth:`finish_update` completes it."""
+        if self._pending is not None:
+            raise RuntimeError("begin_update called twice without finish_update in between")
         if cumulative_success:
             if self._cum_count is None:
                 self._cum_success, self._cum_count = torch.zeros_like(self._ep_success), torch.zeros_like(self._ep_count)
@@ -342,11 +363,42 @@ class AffordanceLoop:
         self._ep_count.zero_()
         stats = {"Affordance/mean_success": float(self.success_rate.mean()),
                  "Affordance/buffer_fill": float(self.buffer.counts.float().mean() / self.buffer.capacity)}
+        job = None
         if self.trainer is not None and not self.frozen and iteration % self.cfg.cp_every == 0:
-            out = self.trainer.update(self.points_obj0, self.dgt(), self.success_rate)
+            points_obj0, dgt, success_rate = self.points_obj0, self.dgt(), self.success_rate  # the job holds them
+            job = lambda: self._train_cp(points_obj0, dgt, success_rate)  # noqa: E731
+            if self.cfg.overlap_update:
+                from .overlap import SideStreamJob
+                from .trainer import _world
+
+                if _world() > 1:
+                    raise ValueError("overlap_update (--overlap-cp-update) runs the CP update in a second thread; "
+                                     f"with {_world()} processes its gradient all-reduce would race PPO's: "
+                                     "train in one process or leave the option off")
+                if self._side_stream is None and torch.device(self.env.device).type == "cuda":
+                    self._side_stream = torch.cuda.Stream(torch.device(self.env.device))
+                job = SideStreamJob(job, torch.device(self.env.device), self._side_stream)
+        self._pending = (stats, job)
+
+    def _train_cp(self, points_obj0: torch.Tensor, dgt: torch.Tensor, success_rate: torch.Tensor) -> dict:
+        """The CP's training on one DGT snapshot and, if it trained, the fresh per-object scores
+        (everything here touches only the CP, its optimiser and ``scores``)."""
+        out = self.trainer.update(points_obj0, dgt, success_rate)
+        if out.get("updated"):
+            self._refresh_scores()
+        return out
+
+    def finish_update(self) -> dict:
+        """The second half of :meth:`update`: runs (or, overlapped, waits for) the CP training, then
+        gathers the new scores into the envs' maps. Returns the iteration's affordance stats."""
+        if self._pending is None:
+            raise RuntimeError("finish_update called without begin_update")
+        stats, job = self._pending
+        self._pending = None
+        if job is not None:
+            out = job.result() if hasattr(job, "result") else job()
             if out.get("updated"):
                 self.num_cp_updates += 1
-                self._refresh_scores()
                 self._update_env_maps()
             stats["Affordance/cp_loss"] = float(out.get("loss") or 0.0)
             stats["Affordance/cp_updated"] = float(bool(out.get("updated")))
