@@ -279,3 +279,16 @@ def test_gpu_evidence_train_passes_train_flags_to_every_run(tmp_path):
         assert "done: 1 iterations" in log, log[-2000:]
         info = json.loads((tmp_path / "runs" / f"pull_drawer_{v}_s0" / "run_info.json").read_text())
         assert info["kl_schedule"] == "update"
+
+
+def test_bench_overlap_times_every_mode_and_trains_the_cp_in_each(tmp_path):
+    out = tmp_path / "overlap.json"
+    proc = _run("bench_overlap.py", "--device", "cpu", "--task", "pull_drawer", "--rounds", "1", "--out", str(out))
+    assert "[bench_overlap] round 1:" in proc.stdout
+    row = json.loads(out.read_text())
+    assert row["card"] == "cpu" and row["cp_rounds"] == 2 and row["num_objects"] == 2
+    for k in ("ppo_ms", "cp_ms", "sequential_ms", "overlapped_ms"):
+        assert len(row["all_ms"][k]) == 1 and row[k] > 0
+    assert math.isclose(row["overlap_speedup"], row["sequential_ms"] / row["overlapped_ms"])
+    # one warm-up update and one timed one per mode that trains the CP (cp, sequential, overlapped)
+    assert row["cp_updates"] == 6
