@@ -68,3 +68,14 @@ for m in ("ours", "rl"):
     tot = np.mean([sum(p["ms_per_iteration"].values()) for p in P])
     print(f"{m:4s} {parts}  sum {tot:6.0f}  env-steps/s {fmt([p['env_steps_per_s'] for p in P])}  "
           f"iterations {[p['iterations_timed'] + 1 for p in P]}")
+
+print("== equal iterations, the paper's eval: train ASR (%, mean action) of the snapshots that the best-snapshot "
+      "selection evaluated (eval_*_best/selection.csv; 16 episodes per env)")
+sel = {}
+for m in ("ours", "rl"):
+    for s in range(5):
+        for r in csv.DictReader(open(f"{D}/eval_{T}_{m}_s{s}_best/selection.csv")):
+            sel[(m, s, int(r["iteration"]))] = 100 * float(r["train_asr"])
+for it in (50, 200):
+    X, Y = [sel[("ours", s, it)] for s in range(5)], [sel[("rl", s, it)] for s in range(5)]
+    print(f"iteration {it:3d}: ours {fmt(X)}  rl {fmt(Y)}  p {permutation_p_value(X, Y):.2f}")
