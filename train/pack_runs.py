@@ -28,7 +28,8 @@ import tarfile
 
 import torch
 
-from warp_afford.parts import join_parts, write_parts
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))  # like the other train/ scripts
+from warp_afford.parts import join_parts, write_parts  # noqa: E402
 
 PART = "runs.part"
 
