@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 
+import numpy as np
 import pytest
 import torch
 
@@ -12,6 +13,7 @@ from warp_afford.affordance import (
     ContactPredictorConfig,
     ContactPredictorTrainer,
     affordance_concentration,
+    mpo_handle_distance,
     ball_query_torch,
     farthest_point_sample_torch,
     weighted_dgt_loss,
@@ -336,9 +338,46 @@ def test_loop_concentration_is_one_for_a_map_on_the_handle():
     assert float(loop.handle_half_extents_p[0].max()) > 0.1  # a long bar
     loop.scores.copy_(inside.float())
     torch.testing.assert_close(loop.concentration(), torch.ones(2))
+    torch.testing.assert_close(loop.mpo_handle_distance(), torch.zeros(2))  # the MPO: the mean of handle points
     far = (loop.points_part0 - loop.handle_center_p[:, None]).norm(dim=-1) > 0.5
     loop.scores.copy_(far.float())
     assert float(loop.concentration().max()) == 0.0
+    assert float(loop.mpo_handle_distance().min()) > 0.0
+
+
+def _mpo_handle_distance_numpy(points, scores, centre, half, delta):
+    out = []
+    for p, s, c, h in zip(points, scores, centre, half):
+        sel = [i for i in range(len(s)) if s[i] >= max(s) - delta]
+        mpo = np.mean([p[i] for i in sel], axis=0)
+        out.append(np.linalg.norm(np.maximum(np.abs(mpo - c) - h, 0.0)))
+    return np.array(out)
+
+
+def test_mpo_handle_distance_matches_numpy_and_its_edge_cases():
+    g = torch.Generator().manual_seed(0)
+    points = torch.rand(4, 9, 3, generator=g) - 0.5
+    scores = torch.rand(4, 9, generator=g)
+    scores[1] = 0.0  # all zero: every point selected (the centroid)
+    scores[2] = 0.513  # constant, as the untrained CP's map: the centroid again
+    centre = torch.rand(4, 3, generator=g) * 0.2
+    half = torch.tensor([[0.1, 0.01, 0.01], [0.0, 0.0, 0.0], [0.02, 0.3, 0.02], [0.0, 0.0, 0.0]])
+    got = mpo_handle_distance(points, scores, centre, half, delta=0.1)
+    want = _mpo_handle_distance_numpy(points.double().numpy(), scores.double().numpy(), centre.double().numpy(),
+                                      half.double().numpy(), 0.1)
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-5, atol=1e-6)
+    centroid = points[1].mean(0)
+    assert got[1].item() == pytest.approx(float((centroid - centre[1]).norm()), abs=1e-6)
+    # no box: the centre point; delta 0: the argmax point alone
+    top = scores[0].argmax()
+    d0 = mpo_handle_distance(points[:1], scores[:1], centre[:1], None, delta=0.0)
+    assert d0.item() == pytest.approx(float((points[0, top] - centre[0]).norm()), abs=1e-6)
+    # one point: the MPO is that point; inside the box: 0
+    one = torch.tensor([[[0.05, 0.0, 0.0]]])
+    assert mpo_handle_distance(one, torch.ones(1, 1), torch.zeros(1, 3), torch.tensor([[0.1, 0.1, 0.1]])).item() == 0.0
+    assert mpo_handle_distance(one, torch.ones(1, 1), torch.zeros(1, 3)).item() == pytest.approx(0.05)
+    with pytest.raises(ValueError, match="no points"):
+        mpo_handle_distance(torch.zeros(1, 0, 3), torch.zeros(1, 0), torch.zeros(1, 3))
 
 
 def test_warp_three_nn_gives_the_torch_interpolation():

@@ -419,6 +419,9 @@ def test_eval_maps_and_export_commands(tmp_path, short_episodes, monkeypatch):
     pngs = sorted((tmp_path / "maps").glob("*.png"))
     assert len(pngs) == 2 and pngs[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / "maps" / "maps.usda").exists()
+    rows = (tmp_path / "maps" / "concentration.csv").read_text().splitlines()
+    assert rows[0] == "object,concentration,mpo_handle_m,centroid_handle_m" and len(rows) == 3
+    assert all(float(x) >= 0 for row in rows[1:] for x in row.split(",")[1:])
     out = tmp_path / "policy.pt"
     export_policy.main(["--checkpoint", ck, "--out", str(out)])
     m = torch.jit.load(str(out))

@@ -5,7 +5,9 @@
 For every object of the split the CP predicts per-point scores on the object's canonical cloud
 (object frame, closed pose). Writes ``<object>.png`` (points coloured blue -> red by score),
 ``maps.usda`` (one Points prim per object, objects side by side along y) and ``concentration.csv``
-(share of affordance mass within 5 cm of the annotated handle, per object).
+(per object: the share of affordance mass within 5 cm of the annotated handle; ``mpo_handle_m``, the
+max-affordance point's distance to the handle box, which MPO and MPR use; ``centroid_handle_m``, the
+same for the cloud's centroid, the MPO of the untrained CP's constant map).
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ def main(argv=None):
     p.add_argument("--device", default=None)
     p.add_argument("--out", default="runs/maps")
     args = p.parse_args(argv)
+
+    import torch
 
     from warp_afford import make_env, resolve_device
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop
@@ -53,18 +57,25 @@ def main(argv=None):
     pts = loop.points_obj0.cpu().numpy()
     scores = loop.scores.cpu().numpy()
     conc = loop.concentration().cpu().numpy()
+    mpo_d = loop.mpo_handle_distance().cpu().numpy()
+    from warp_afford.affordance import mpo_handle_distance
+
+    # the untrained CP's map is constant: its MPO is the cloud's centroid (the reference distance)
+    centroid_d = mpo_handle_distance(loop.points_part0, torch.zeros_like(loop.scores), loop.handle_center_p,
+                                     loop.handle_half_extents_p).cpu().numpy()
     os.makedirs(args.out, exist_ok=True)
     usd = os.path.join(args.out, "maps.usda")
     if os.path.exists(usd):
         os.remove(usd)
     with open(os.path.join(args.out, "concentration.csv"), "w") as f:
-        f.write("object,concentration\n")
+        f.write("object,concentration,mpo_handle_m,centroid_handle_m\n")
         for i, o in enumerate(objs):
             render_png(pts[i], scores[i], os.path.join(args.out, f"{o.name}.png"))
             shifted = pts[i] + [0.0, 1.2 * i, 0.0]
             add_points(usd, shifted, affordance_colors(scores[i]), prim_path=f"/maps/{o.name}")
-            f.write(f"{o.name},{conc[i]:.4f}\n")
-    print(f"wrote {len(objs)} maps to {args.out} (mean concentration {conc.mean():.3f}); usdview {usd}")
+            f.write(f"{o.name},{conc[i]:.4f},{mpo_d[i]:.4f},{centroid_d[i]:.4f}\n")
+    print(f"wrote {len(objs)} maps to {args.out} (mean concentration {conc.mean():.3f}, max-affordance point "
+          f"{mpo_d.mean():.3f} m from the handle against {centroid_d.mean():.3f} m for the centroid); usdview {usd}")
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import os
 
 DEFAULT_TAGS = ("Episode/success_rate", "Train/mean_reward", "Affordance/mean_success", "Loss/learning_rate",
                 "Loss/kl_start", "Loss/kl_mean", "Loss/value", "Policy/mean_std", "Loss/value_target_std",
-                "Loss/mu_beyond_clip", "Episode/success_rate_*")
+                "Loss/mu_beyond_clip", "Affordance/mpo_handle_distance", "Episode/success_rate_*")
 """A tag ending in ``*`` stands for every logged tag that starts with the rest (here the per-family
 success rates, ``Episode/success_rate_<family>``, logged when a run holds several object families)."""
 

@@ -6,7 +6,7 @@ from .predictor import (
     ball_query_torch,
     farthest_point_sample_torch,
 )
-from .trainer import ContactPredictorTrainer, affordance_concentration, weighted_dgt_loss
+from .trainer import ContactPredictorTrainer, affordance_concentration, mpo_handle_distance, weighted_dgt_loss
 
 __all__ = [
     "ContactPredictor",
@@ -15,5 +15,6 @@ __all__ = [
     "affordance_concentration",
     "ball_query_torch",
     "farthest_point_sample_torch",
+    "mpo_handle_distance",
     "weighted_dgt_loss",
 ]

@@ -321,6 +321,13 @@ class AffordanceLoop:
 
         return affordance_concentration(self.points_part0, self.scores, self.handle_center_p, self.handle_half_extents_p)
 
+    def mpo_handle_distance(self) -> torch.Tensor:
+        """float32 [K]: each object's max-affordance point (canonical cloud, closed pose) to its handle box [m]."""
+        from . import mpo_handle_distance
+
+        return mpo_handle_distance(self.points_part0, self.scores, self.handle_center_p, self.handle_half_extents_p,
+                                   delta=self.cfg.mpo_delta)
+
     def dgt(self) -> torch.Tensor:
         """float32 [K, N]: the dynamic ground truth of every object from its buffer."""
         from ..kernels import dynamic_ground_truth
@@ -405,6 +412,7 @@ class AffordanceLoop:
         if self.predictor is not None:
             conc = self.concentration()
             stats["Affordance/concentration"] = float(conc.mean())
+            stats["Affordance/mpo_handle_distance"] = float(self.mpo_handle_distance().mean())
         self.last_stats = stats
         return stats
 

@@ -39,7 +39,7 @@ import torch.nn.functional as F
 
 from .predictor import ContactPredictor
 
-__all__ = ["ContactPredictorTrainer", "affordance_concentration", "weighted_dgt_loss"]
+__all__ = ["ContactPredictorTrainer", "affordance_concentration", "mpo_handle_distance", "weighted_dgt_loss"]
 
 _LOSSES = ("mse", "l2", "bce")
 
@@ -371,3 +371,34 @@ def affordance_concentration(
     total = s.sum(-1)
     inside = (s * near).sum(-1)
     return torch.where(total > 0, inside / total.clamp_min(1e-12), torch.zeros_like(total))
+
+
+def mpo_handle_distance(
+    points: torch.Tensor, scores: torch.Tensor, handle_center: torch.Tensor,
+    handle_half_extents: torch.Tensor | None = None, delta: float = 0.1,
+) -> torch.Tensor:
+    """Distance from each object's max-affordance point (MPO) to its annotated handle box [m].
+
+    The MPO is the one the policy sees and the MPR pulls the hand to: the mean of the points whose
+    score is within ``delta`` of the object's maximum (RLAfford: 0.1). A constant map selects every
+    point, so the MPO is the cloud's centroid (the untrained CP's map, whose scores are all equal).
+
+    Args:
+        points: ``[K, N, 3]``, in the frame of the handle box (the part frame, closed pose).
+        scores: ``[K, N]``.
+        handle_center: ``[K, 3]``: the box centre.
+        handle_half_extents: ``[K, 3]``: the box half extents along the frame's axes (None or 0: the
+            centre point only).
+        delta: the selection's margin below the maximum (0.1).
+
+    Returns:
+        ``[K]``: ``|max(|mpo - c| - h, 0)|`` (0 inside the box).
+    """
+    if points.shape[1] == 0:
+        raise ValueError("mpo_handle_distance: the clouds have no points")
+    sel = (scores >= scores.amax(-1, keepdim=True) - delta).to(points.dtype)  # [K, N], at least the argmax
+    mpo = (sel.unsqueeze(-1) * points).sum(1) / sel.sum(-1, keepdim=True)  # [K, 3]
+    gap = (mpo - handle_center).abs()
+    if handle_half_extents is not None:
+        gap = (gap - handle_half_extents).clamp_min(0)
+    return gap.norm(dim=-1)
