@@ -108,8 +108,11 @@ def main(argv=None) -> dict:
             loop.finish_update()
         return fn
 
-    modes = {"ppo_ms": alg.update, "cp_ms": lambda: loop.update(0), "sequential_ms": paired(False),
-             "overlapped_ms": paired(True)}
+    def cp_alone():
+        loop.cfg.overlap_update = False  # the previous round's overlapped mode left it on
+        loop.update(0)
+
+    modes = {"ppo_ms": alg.update, "cp_ms": cp_alone, "sequential_ms": paired(False), "overlapped_ms": paired(True)}
     for name, fn in modes.items():  # warm-up: compiles, captures, module loads, allocator pools
         timed(fn)
         print(f"[bench_overlap] warm-up {name} done", flush=True)

@@ -4,8 +4,7 @@ The runner uses it to train the Contact Predictor while the PPO update runs (``A
 The two share no tensors: the CP update reads the contact buffers, canonical clouds and success rates and
 writes the CP, its optimiser and the per-object scores; the PPO update reads the rollout storage and writes
 the policy and its optimiser. So running them at once gives the results of running them one after the
-other, only in less time when the card has room for both (at 352 envs one process fills a fraction of an
-H100).
+other, only in less time when the card has room for both (``train/bench_overlap.py`` measures it).
 
 Ordering across the streams, the only synchronisation needed:
 - start: the side stream waits for everything queued so far on the caller's stream (the rollout's
