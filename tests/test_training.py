@@ -1941,3 +1941,32 @@ def test_side_stream_job_returns_its_value_from_another_thread():
     assert job.result() == ("warp-afford-cp-update", 3)
     with pytest.raises(ValueError, match="needs a side stream"):
         SideStreamJob(lambda: None, torch.device("cuda:0"))
+
+
+def test_cp_every_trains_the_cp_on_every_kth_iteration_and_resumes_with_it(tmp_path):
+    r = make_runner(tmp_path / "a", "--task", "pull_drawer", "--cp-every", "2")
+    assert r.loop.cfg.cp_every == 2 and r.run_info["cp_every"] == 2
+    seen = []
+    finish = r.loop.finish_update
+
+    def recording():
+        out = finish()
+        seen.append(out["Affordance/cp_updated"])
+        return out
+
+    r.loop.finish_update = recording
+    r.learn(3)
+    assert seen == [1.0, 0.0, 1.0] and r.loop.num_cp_updates == 2  # iterations 0 and 2
+    import run
+
+    args = run.build_parser().parse_args(["--resume", str(tmp_path / "a" / "model_1.pt"), "--device", "cpu"])
+    run.check_args(args)
+    assert args.cp_every == 2  # the run's own
+    with pytest.raises(SystemExit, match=r"--cp-every 3 \(the run: 2\)"):
+        run.check_args(run.build_parser().parse_args(["--resume", str(tmp_path / "a" / "model_1.pt"), "--cp-every", "3"]))
+    with pytest.raises(SystemExit, match="--cp-every 0: give K >= 1"):
+        run.check_args(run.build_parser().parse_args(["--cp-every", "0"]))
+    from warp_afford.affordance.loop import AffordanceCfg
+
+    with pytest.raises(ValueError, match="cp_every must be at least 1"):
+        AffordanceCfg(cp_every=0)

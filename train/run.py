@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pretrained", default=None, help="two_stage: checkpoint of a trained 'rl' policy")
     p.add_argument("--success-gate", type=float, default=0.1,
                    help="mean success above which the Contact Predictor trains (the paper's 0.1)")
+    p.add_argument("--cp-every", type=int, default=1,
+                   help="train the Contact Predictor every K PPO iterations once its gate is open (the reference: "
+                        "1, after every iteration; K > 1 divides its cost per iteration by K; kept on resume)")
     p.add_argument("--stage1-iterations", type=int, default=50,
                    help="two_stage: iterations of stage 1 (the fixed pretrained policy's contacts train the CP)")
     p.add_argument("--buffer-capacity", type=int, default=512,
@@ -289,6 +292,8 @@ def check_args(args) -> None:
     """Checks that need no env (before a build of many seconds): conflicting or missing inputs, and
     ``--resume``'s settings taken from its checkpoint (:func:`apply_resume`)."""
     args.overrides = normalize_set(getattr(args, "overrides", None) or [])
+    if getattr(args, "cp_every", 1) < 1:
+        raise SystemExit(f"--cp-every {args.cp_every}: give K >= 1 (the Contact Predictor trains every K PPO iterations)")
     if args.num_envs is not None and args.replicas is not None:
         raise SystemExit(f"--num-envs {args.num_envs} and --replicas {args.replicas}: give one of them "
                          "(num_envs = objects x replicas)")
@@ -326,6 +331,8 @@ def apply_resume(args) -> None:
         wanted["small_cp"] = bool(info["cp_small"])
     if "success_gate" in info:
         wanted["success_gate"] = float(info["success_gate"])
+    if "cp_every" in info:
+        wanted["cp_every"] = int(info["cp_every"])
     world_run, world_now = int(info.get("world_size", 1)), int(os.environ.get("WORLD_SIZE", "1"))
     if world_run != world_now:
         raise SystemExit(f"--resume {args.resume}: the run had {world_run} process(es), this one {world_now}: "
@@ -469,6 +476,7 @@ def build(args):
                          object_vocab=vocab if args.variant == "multitask" else None,
                          buffer_capacity=args.buffer_capacity, raycast_scores=raycast_scores)
     acfg.success_gate = args.success_gate
+    acfg.cp_every = int(getattr(args, "cp_every", 1))
     acfg.overlap_update = bool(getattr(args, "overlap_cp_update", False))
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
@@ -481,7 +489,7 @@ def build(args):
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
                 cp_precision=acfg.cp_precision, buffer_capacity=acfg.buffer_capacity, success_gate=acfg.success_gate,
-                raycast_scores=acfg.raycast_scores, overlap_cp_update=acfg.overlap_update,
+                cp_every=acfg.cp_every, raycast_scores=acfg.raycast_scores, overlap_cp_update=acfg.overlap_update,
                 contact_source=args.contact_source, precision=precision, policy_kernel=policy_kernel,
                 encoder_activation=train_cfg["actor"]["pointnet_cfg"]["activation"],
                 num_mini_batches=train_cfg["algorithm"]["num_mini_batches"], set=list(args.overrides),

@@ -88,6 +88,8 @@ class AffordanceCfg:
             raise ValueError(f"Unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
         if self.raycast_scores not in RAYCAST_SCORES:
             raise ValueError(f"Unknown raycast_scores {self.raycast_scores!r}; choose one of {', '.join(RAYCAST_SCORES)}")
+        if int(self.cp_every) < 1:
+            raise ValueError(f"cp_every must be at least 1 (train the CP every k PPO iterations), got {self.cp_every}")
         if int(self.transfer_points) < 1:
             raise ValueError(f"transfer_points must be at least 1, got {self.transfer_points}")
 
@@ -385,6 +387,8 @@ class AffordanceLoop:
                 if self._side_stream is None and torch.device(self.env.device).type == "cuda":
                     self._side_stream = torch.cuda.Stream(torch.device(self.env.device))
                 job = SideStreamJob(job, torch.device(self.env.device), self._side_stream)
+        elif self.trainer is not None and not self.frozen:
+            stats["Affordance/cp_updated"] = 0.0  # not this iteration (cp_every)
         self._pending = (stats, job)
 
     def _train_cp(self, points_obj0: torch.Tensor, dgt: torch.Tensor, success_rate: torch.Tensor) -> dict:
