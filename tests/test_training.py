@@ -1873,15 +1873,17 @@ def test_encoder_activation_builds_the_shared_pointnet_with_it_and_resumes_with_
     assert "--encoder-activation: invalid choice: 'tanh'" in capsys.readouterr().err
 
 
-def test_overlapped_cp_update_reproduces_the_sequential_run_from_a_second_thread(tmp_path):
+@pytest.mark.parametrize("task,mode", [("pull_drawer", "presampled"), ("open_door", "raycast")])
+def test_overlapped_cp_update_reproduces_the_sequential_run_from_a_second_thread(tmp_path, task, mode):
     """--overlap-cp-update trains the CP beside the PPO update (a second thread; a side stream on CUDA):
-    policy, CP, scores and maps end bitwise where the sequential order puts them."""
+    policy, CP, scores and maps end bitwise where the sequential order puts them (ray-cast clouds: the
+    maps carried onto each step's points from the scores the CP thread wrote)."""
     import threading
 
     runs = {}
     for name, extra in (("seq", ()), ("overlap", ("--overlap-cp-update",))):
         torch.manual_seed(0)
-        r = make_runner(tmp_path / name, "--task", "pull_drawer", *extra)
+        r = make_runner(tmp_path / name, "--task", task, "--cloud-mode", mode, *extra)
         assert r.loop.cfg.overlap_update == (name == "overlap") and r.run_info["overlap_cp_update"] == (name == "overlap")
         threads = []
         train_cp = r.loop._train_cp
