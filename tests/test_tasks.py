@@ -38,3 +38,20 @@ def test_close_tasks_penalise_the_joint_position_with_weight_10():
         assert task.mode == "close"
         r0, r1 = (float(task.reward(view(q))[0]) for q in (0.1, 0.2))
         assert r1 - r0 == pytest.approx(-1.0, abs=1e-5), name
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_handle_weight_scales_only_the_hand_to_handle_term(task):
+    import dataclasses
+
+    base = TASKS[task]
+    for w in (0.0, 0.5):
+        t = dataclasses.replace(base, handle_weight=w)
+        for q, q_start, d, facing in ((0.05, 0.0, 0.1, 1.0), (0.2, 0.2, 0.7, -1.0)):
+            want = reference(task, q, q_start, d, facing) - (1 - w) * (1.0 / (1.0 + d * d)) ** 2 * (2.0 if d <= 0.12 else 1.0)
+            assert float(t.reward(view(q, q_start, d, facing))[0]) == pytest.approx(want, rel=1e-5, abs=1e-5)
+    # without the term, where the hand is does not matter
+    t0 = dataclasses.replace(base, handle_weight=0.0)
+    assert float(t0.reward(view(0.1, 0.0, 0.0))[0]) == float(t0.reward(view(0.1, 0.0, 2.0))[0])
+    with pytest.raises(ValueError, match="handle_weight must be >= 0"):
+        dataclasses.replace(base, handle_weight=-1.0)

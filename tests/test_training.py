@@ -1972,3 +1972,11 @@ def test_cp_every_trains_the_cp_on_every_kth_iteration_and_resumes_with_it(tmp_p
 
     with pytest.raises(ValueError, match="cp_every must be at least 1"):
         AffordanceCfg(cp_every=0)
+
+
+def test_set_handle_weight_reaches_the_env_task_and_run_info(tmp_path):
+    r = make_runner(tmp_path, "--task", "open_door", "--variant", "rl", "--set", "handle_weight=0")
+    assert r.env.task.handle_weight == 0.0 and r.run_info["set"] == ["handle_weight=0"]
+    r.learn(1)  # trains on the reward without the hand-to-handle term
+    assert r.completed_iterations == 1
+

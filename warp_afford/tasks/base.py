@@ -61,6 +61,10 @@ class Task:
     success_fraction: float | None = None
     """If set (open tasks), success needs q - lower >= fraction * (upper - lower) instead (stricter test)."""
     progress_weight: float = 10.0
+    handle_weight: float = 1.0
+    """Weight of the hand-to-handle distance term (RLAfford: 1). 0 drops it (``--set handle_weight=0``):
+    then only the progress term and, in the affordance variants, the MPR and MPO tell the policy where to
+    hold the part (an ablation beyond the paper: the handle term already gives rl the MPR's guidance)."""
     handle_near: float = 0.12
     orientation_weight: float = 0.5
     constant: float = -0.75
@@ -71,6 +75,8 @@ class Task:
         if self.success_fraction is not None and self.mode != "open":
             raise ValueError(f"success_fraction={self.success_fraction!r} applies to open tasks only; {self.name!r} "
                              "closes (its success test is q - lower <= success_threshold: set success_threshold instead)")
+        if not float(self.handle_weight) >= 0.0:
+            raise ValueError(f"handle_weight must be >= 0 (the hand-to-handle term's weight; 0 drops it), got {self.handle_weight!r}")
         if self.success_fraction is not None and not 0.0 < float(self.success_fraction) <= 1.0:
             raise ValueError(f"success_fraction must be in (0, 1] (a share of the joint range), got {self.success_fraction!r}")
 
@@ -92,7 +98,7 @@ class Task:
     def reward(self, v: TaskView) -> torch.Tensor:
         """float32 [E]: dense task reward (RLAfford)."""
         d = torch.linalg.norm(v.hand_tip_world - v.handle_world, dim=-1)
-        r = distance_reward(d, self.handle_near)
+        r = self.handle_weight * distance_reward(d, self.handle_near)
         r = r + self.orientation_weight * (-(v.hand_axis_world * v.part_front_world).sum(-1))
         if self.mode == "open":
             r = r + self.progress_weight * (v.part_q - v.part_q_start)
