@@ -223,7 +223,7 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
 
 def object_families(objs) -> dict:
     """``{object name: family}``: the object's variant (e.g. ``drawer_with_door``), else its category."""
-    return {o.name: (getattr(o, "variant", "") or getattr(o, "category", "") or "") for o in objs}
+    return {o.name: o.family for o in objs}
 
 
 @functools.lru_cache(maxsize=None)

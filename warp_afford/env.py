@@ -216,7 +216,7 @@ class AffordEnv(VecEnv):
         # Object families (ObjectSpec.variant, e.g. 'drawer' / 'drawer_with_door'): with more than
         # one, the success window is also kept per family, so a run that solves one family and not
         # the other shows it in its curves.
-        fams = [getattr(o, "variant", "") or getattr(o, "category", "") or "object" for o in objects]
+        fams = [o.family or "object" for o in objects]
         self.object_families = sorted(set(fams))
         """Names of the object families of this env's objects (sorted)."""
         fam_of_obj = torch.tensor([self.object_families.index(f) for f in fams], dtype=torch.long, device=dev)
@@ -399,8 +399,9 @@ class AffordEnv(VecEnv):
         # iteration); a per-step ratio would be diluted by the steps where no episode ends. An
         # episode cut short by broken physics is not a finished one.
         ok = ~broken
-        self._succ_window += (finished_success & ok).sum()
-        self._done_window += (dones & ok).sum()
+        succ_ok, done_ok = finished_success & ok, dones & ok
+        self._succ_window += succ_ok.sum()
+        self._done_window += done_ok.sum()
         log = {
             "success_rate": self._succ_window / self._done_window.clamp(min=1.0),
             "nonfinite_resets": self.num_nonfinite_resets.float(),
@@ -408,8 +409,8 @@ class AffordEnv(VecEnv):
             "solver_limit_steps": self.num_solver_limit_steps.float(),
         }
         if self._family_log_keys:  # per family: the same window over the envs of each family
-            self._succ_window_f += (self._family_mask & (finished_success & ok)).sum(1)
-            self._done_window_f += (self._family_mask & (dones & ok)).sum(1)
+            self._succ_window_f += (self._family_mask & succ_ok).sum(1)
+            self._done_window_f += (self._family_mask & done_ok).sum(1)
             rate_f = self._succ_window_f / self._done_window_f.clamp(min=1.0)
             log.update(zip(self._family_log_keys, rate_f.unbind()))
         return log

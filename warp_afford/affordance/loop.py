@@ -172,7 +172,7 @@ class AffordanceLoop:
         self.num_cp_updates = 0
         """CP updates made (gate passed) by this loop since it was built or loaded."""
         self._pending = None
-        """(stats, CP job or None) between ``begin_update`` and ``finish_update``, else None."""
+        """(stats, the CP training to run or wait for, or None) between ``begin_update`` and ``finish_update``."""
         self._side_stream = None
         """The CUDA stream of overlapped CP updates (made at the first one)."""
         env.use_mpo = c.uses_mpo
@@ -386,7 +386,7 @@ class AffordanceLoop:
                                      "train in one process or leave the option off")
                 if self._side_stream is None and torch.device(self.env.device).type == "cuda":
                     self._side_stream = torch.cuda.Stream(torch.device(self.env.device))
-                job = SideStreamJob(job, torch.device(self.env.device), self._side_stream)
+                job = SideStreamJob(job, torch.device(self.env.device), self._side_stream).result
         elif self.trainer is not None and not self.frozen:
             stats["Affordance/cp_updated"] = 0.0  # not this iteration (cp_every)
         self._pending = (stats, job)
@@ -407,7 +407,7 @@ class AffordanceLoop:
         stats, job = self._pending
         self._pending = None
         if job is not None:
-            out = job.result() if hasattr(job, "result") else job()
+            out = job()  # overlapped: waits for the CP thread and its stream
             if out.get("updated"):
                 self.num_cp_updates += 1
                 self._update_env_maps()

@@ -363,10 +363,8 @@ def affordance_concentration(
         ``[K]`` in [0, 1]: ``sum(scores[dist(p, box) <= r]) / sum(scores)`` (0 where all scores are
         0), ``dist(p, box) = |max(|p - c| - h, 0)|`` (0 inside the box).
     """
-    gap = (points - handle_center.unsqueeze(1)).abs()
-    if handle_half_extents is not None:
-        gap = (gap - handle_half_extents.unsqueeze(1)).clamp_min(0)
-    near = gap.norm(dim=-1) <= radius
+    near = _box_distance(points, handle_center.unsqueeze(1),
+                         None if handle_half_extents is None else handle_half_extents.unsqueeze(1)) <= radius
     s = scores.clamp_min(0)
     total = s.sum(-1)
     inside = (s * near).sum(-1)
@@ -394,11 +392,18 @@ def mpo_handle_distance(
     Returns:
         ``[K]``: ``|max(|mpo - c| - h, 0)|`` (0 inside the box).
     """
+    from ..kernels import max_affordance_point
+
     if points.shape[1] == 0:
         raise ValueError("mpo_handle_distance: the clouds have no points")
-    sel = (scores >= scores.amax(-1, keepdim=True) - delta).to(points.dtype)  # [K, N], at least the argmax
-    mpo = (sel.unsqueeze(-1) * points).sum(1) / sel.sum(-1, keepdim=True)  # [K, 3]
-    gap = (mpo - handle_center).abs()
-    if handle_half_extents is not None:
-        gap = (gap - handle_half_extents).clamp_min(0)
+    mpo = max_affordance_point(points, scores, delta=delta)  # [K, 3], the MPO the env computes
+    return _box_distance(mpo, handle_center, handle_half_extents)
+
+
+def _box_distance(p: torch.Tensor, center: torch.Tensor, half_extents: torch.Tensor | None) -> torch.Tensor:
+    """``|max(|p - c| - h, 0)|`` over the last axis: the distance to an axis-aligned box (0 inside;
+    ``half_extents`` None: to its centre). Shapes broadcast."""
+    gap = (p - center).abs()
+    if half_extents is not None:
+        gap = (gap - half_extents).clamp_min(0)
     return gap.norm(dim=-1)

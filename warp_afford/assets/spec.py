@@ -134,6 +134,11 @@ class ArticulatedObject:
             self.handle_half_extents = np.asarray(self.handle_half_extents, dtype=np.float64).reshape(3)
 
     @property
+    def family(self) -> str:
+        """The object's family for per-family results: its variant, else its category."""
+        return self.variant or self.category
+
+    @property
     def uses_meshes(self) -> bool:
         return bool(self.base.meshes or self.moving.meshes)
 
