@@ -1934,6 +1934,17 @@ def test_overlap_cp_update_refuses_several_processes(monkeypatch):
     assert run.distributed_rank(args)[2] == 2
 
 
+def test_overlap_cp_update_defaults_on_for_one_cuda_process_only():
+    import run
+
+    assert run.build_parser().parse_args([]).overlap_cp_update is None  # not given: the device decides
+    assert run.overlap_default(None, cpu=False, world=1) is True
+    assert run.overlap_default(None, cpu=True, world=1) is False
+    assert run.overlap_default(None, cpu=False, world=2) is False
+    assert run.overlap_default(False, cpu=False, world=1) is False  # --no-overlap-cp-update
+    assert run.overlap_default(True, cpu=True, world=1) is True  # --overlap-cp-update
+
+
 def test_side_stream_job_returns_its_value_from_another_thread():
     import threading
 

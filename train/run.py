@@ -72,10 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--small-cp", action="store_true", help="narrow Contact Predictor (default on CPU)")
     p.add_argument("--cp-precision", choices=("fp32", "bf16"), default="fp32",
                    help="Contact Predictor forward passes in float32 or under bf16 autocast (CUDA only)")
-    p.add_argument("--overlap-cp-update", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--overlap-cp-update", action=argparse.BooleanOptionalAction, default=None,
                    help="train the Contact Predictor in a second thread on its own CUDA stream while PPO updates "
                         "the policy: the same results as one after the other (they share no data), in less "
-                        "wall-clock where the card has room for both; one process only. --resume keeps the run's "
+                        "wall-clock where the card has room for both (H100: 1.08x env-steps/s at 4092 envs, "
+                        "docs/results/README.md, session 41). Default: on for one process on CUDA, off on the CPU "
+                        "(2 cores: 0.72x) and with several processes (refused there). --resume keeps the run's "
                         "setting unless this is given")
     p.add_argument("--precision", default=None, choices=["fp32", "tf32", "bf16"],
                    help="policy PointNet arithmetic on CUDA (default bf16: per-point MLP under bf16 autocast, "
@@ -172,6 +174,15 @@ def distributed_rank(args) -> tuple[int, int, int]:
         raise SystemExit(f"--overlap-cp-update with WORLD_SIZE={world}: the overlapped CP update's gradient all-reduce "
                          "would race PPO's across processes; train in one process or use --no-overlap-cp-update")
     return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
+
+
+def overlap_default(flag: bool | None, cpu: bool, world: int) -> bool:
+    """Whether the CP update overlaps the PPO update (``--[no-]overlap-cp-update``; None: not given).
+    Not given: on for one process on CUDA (measured faster there), off on the CPU and with several
+    processes (where ``distributed_rank`` refuses it when asked for)."""
+    if flag is not None:
+        return bool(flag)
+    return not cpu and world == 1
 
 
 def triton_available() -> bool:
@@ -477,7 +488,7 @@ def build(args):
                          buffer_capacity=args.buffer_capacity, raycast_scores=raycast_scores)
     acfg.success_gate = args.success_gate
     acfg.cp_every = int(getattr(args, "cp_every", 1))
-    acfg.overlap_update = bool(getattr(args, "overlap_cp_update", False))
+    acfg.overlap_update = overlap_default(getattr(args, "overlap_cp_update", None), cpu, world)
     if cpu:
         acfg.objects_per_batch = min(acfg.objects_per_batch, k)
     torch.manual_seed(args.seed)  # the Contact Predictor's initial weights (the same on every rank)
