@@ -189,6 +189,29 @@ def test_gpu_evidence_eval_runs_evaluates_each_kind_of_actions_asked(tmp_path):
     assert "_best" not in failures  # no selection unless EVAL_SELECT_EVERY is given
 
 
+def test_gpu_evidence_variants_picks_the_runs_and_is_checked(tmp_path):
+    """VARIANTS="ours" makes `eval-runs` (and `train`) take only ours' runs of each seed; VARIANTS must
+    name the env's variants (the same list as the affordance loop's), else nothing starts."""
+    from warp_afford.affordance.loop import VARIANTS
+
+    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
+    out = tmp_path / "o"
+    env = dict(os.environ, SEEDS="0 1", VARIANTS="ours", EVAL_TIMEOUT="200")
+    proc = subprocess.run(["bash", script, "eval-runs", str(out), "pull_drawer", str(tmp_path / "none")],
+                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    failures = (out / "failures.txt").read_text()
+    assert "eval pull_drawer_ours_s0 failed" in failures and "eval pull_drawer_ours_s1 failed" in failures
+    assert "rl_s" not in failures and not list(out.glob("eval_pull_drawer_rl_*"))
+    for stage, args in (("eval-runs", ["pull_drawer", str(tmp_path)]), ("train", ["1", "pull_drawer"])):
+        for bad, why in (("ours e2e", "VARIANTS holds 'e2e'"), (" ", "VARIANTS is empty")):
+            proc = subprocess.run(["bash", script, stage, str(tmp_path / "b"), *args], capture_output=True, text=True,
+                                  cwd=ROOT, env=dict(env, VARIANTS=bad), timeout=60)
+            assert proc.returncode == 2 and why in proc.stdout, (stage, bad, proc.stdout)
+    text = open(script).read()
+    assert all(f"{v}|" in text or f"|{v})" in text for v in VARIANTS)  # the script's list is the loop's
+
+
 def test_gpu_evidence_eval_runs_selects_the_best_checkpoint_when_asked(tmp_path):
     """EVAL_SELECT_EVERY=N adds one `eval.py --select-best --select-every N` per run directory (mean
     actions) into eval_*_best, joined on its own into eval_TASK_best (here no run exists: each fails by

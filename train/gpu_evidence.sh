@@ -10,7 +10,7 @@
 #   bash train/gpu_evidence.sh smoke   OUT_DIR            # SMOKE_ITERS (3) profiled iterations of SMOKE_VARIANTS ("ours rl") at 4092 envs (FLAGS: extra run.py flags; SMOKE_TIMEOUT: s per run)
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
 #        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
-#         SEEDS="0 1 2" runs every seed of both variants side by side; EVAL=1 evaluates them in the same call
+#         SEEDS="0 1 2" runs every seed of both variants side by side (VARIANTS="ours": only those variants); EVAL=1 evaluates them in the same call
 #         (the eval-runs stage: one process per checkpoint, EVAL_TIMEOUT each, default 300 s; TRAIN_TIMEOUT bounds each run);
 #         MPS=1 shares the card through an MPS daemon instead of time slices;
 #         TRAIN_FLAGS: more run.py flags for every run, e.g. "--kl-schedule update")
@@ -46,6 +46,15 @@ mps_start() {
          unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY; return 1; }
 }
 mps_stop() { echo quit | nvidia-cuda-mps-control; cat "$CUDA_MPS_LOG_DIRECTORY"/control.log >> "$out/mps_control.log" 2>/dev/null; }
+# VARIANTS (train, eval-runs): the run.py variants to run per seed, default "ours rl"
+variants_ok() {
+  set -- ${VARIANTS:-ours rl}
+  [ $# -gt 0 ] || { echo "$stage: VARIANTS is empty: name one or more of ours rl no_mpo no_mpr two_stage multitask"; exit 2; }
+  for v in ${VARIANTS:-ours rl}; do
+    case "$v" in ours|rl|no_mpo|no_mpr|two_stage|multitask) ;;
+      *) echo "$stage: VARIANTS holds '$v': use ours, rl, no_mpo, no_mpr, two_stage or multitask"; exit 2 ;; esac
+  done
+}
 case "$stage" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu.txt" 2>&1
@@ -158,6 +167,7 @@ case "$stage" in
   train)
     minutes=$1; task=${2:-pull_drawer}; seed=${3:-0}; runs=${4:-/tmp/runs}
     seeds=${SEEDS:-$seed}  # SEEDS="0 1 2": every variant x seed side by side on the one card
+    variants_ok
     # about one checkpoint a minute of a run sharing the card (session 7: ~48 iterations a minute at 352
     # envs, 6 runs): a run cut off by its timeout loses at most that
     nenv=${NUM_ENVS:-4092}; ckpt=$([ "$nenv" -lt 1000 ] && echo 50 || echo 25)
@@ -170,7 +180,7 @@ case "$stage" in
     mps_on=0
     [ "${MPS:-0}" = 1 ] && mps_start && mps_on=1
     echo "mps=$mps_on (asked: ${MPS:-0})" > "$out/mps.txt"
-    for s in $seeds; do for v in ours rl; do
+    for s in $seeds; do for v in ${VARIANTS:-ours rl}; do
       dir="$runs/${task}_${v}_s${s}"
       resume=(); [ -f "$dir/latest.pt" ] && resume=(--resume "$dir/latest.pt")
       # TRAIN_TIMEOUT (s): a bound on each run's process, its env build and first compile included
@@ -181,7 +191,7 @@ case "$stage" in
     wait
     [ "$mps_on" = 1 ] && mps_stop
     dirs=()
-    for s in $seeds; do for v in ours rl; do
+    for s in $seeds; do for v in ${VARIANTS:-ours rl}; do
       name="${task}_${v}_s${s}"; dirs+=("$runs/$name")
       cp "$runs/$name/perf.json" "$out/perf_$name.json" 2>/dev/null
       # the TensorBoard logs (every resumed part) and run info: learning curves without the checkpoints
@@ -244,6 +254,7 @@ PY
     # machine's rounds and latest.pt, each on the train objects, the best then on the test ones too),
     # mean actions, one process per run, EVAL_SELECT_TIMEOUT s each (default 900), into eval_*_best.
     task=$1; runs=$2; seeds=${SEEDS:-0}
+    variants_ok
     suffix() { [ "$1" = mean ] || echo "_$1"; }  # the folder suffix of an action kind
     for a in ${EVAL_ACTIONS:-mean}; do
       case "$a" in mean|sample) ;; *) echo "eval-runs: EVAL_ACTIONS holds '$a': use mean and/or sample"; exit 2 ;; esac
@@ -252,7 +263,7 @@ PY
     case "$sel" in ''|*[!0-9]*|0) [ -z "$sel" ] || { echo "eval-runs: EVAL_SELECT_EVERY must be a whole number >= 1 (got '$sel')"; exit 2; } ;; esac
     for a in ${EVAL_ACTIONS:-mean}; do
       sfx=$(suffix "$a")
-      for s in $seeds; do for v in ours rl; do
+      for s in $seeds; do for v in ${VARIANTS:-ours rl}; do
         name="${task}_${v}_s${s}"
         timeout ${EVAL_TIMEOUT:-300} python train/eval.py --checkpoint "$runs/$name/latest.pt" --cloud-mode train \
           --replicas ${EVAL_REPLICAS:-4} --episodes ${EVAL_EPISODES:-4} --actions "$a" ${EVAL_FLAGS:-} \
@@ -260,7 +271,7 @@ PY
       done; done
     done
     if [ -n "$sel" ]; then
-      for s in $seeds; do for v in ours rl; do
+      for s in $seeds; do for v in ${VARIANTS:-ours rl}; do
         name="${task}_${v}_s${s}"
         timeout ${EVAL_SELECT_TIMEOUT:-900} python train/eval.py --checkpoint "$runs/$name" --select-best \
           --select-every "$sel" --cloud-mode train --replicas ${EVAL_REPLICAS:-4} --episodes ${EVAL_EPISODES:-4} \
@@ -271,7 +282,7 @@ PY
     wait
     for a in ${EVAL_ACTIONS:-mean} ${sel:+best}; do
       sfx=$(suffix "$a"); tables=()
-      for s in $seeds; do for v in ours rl; do tables+=("$out/eval_${task}_${v}_s${s}$sfx/per_object.csv"); done; done
+      for s in $seeds; do for v in ${VARIANTS:-ours rl}; do tables+=("$out/eval_${task}_${v}_s${s}$sfx/per_object.csv"); done; done
       python train/eval.py --from-tables "${tables[@]}" --out "$out/eval_${task}$sfx" > "$out/eval_${task}$sfx.log" 2>&1 \
         || echo "eval join$sfx failed: $?" >> "$out/failures.txt"
     done
