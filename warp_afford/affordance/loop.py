@@ -58,7 +58,9 @@ class AffordanceCfg:
     """Train the CP in a second thread on its own CUDA stream while the PPO update runs (the runner's
     ``begin_update`` / ``finish_update``): the two share no data, so the results are those of the
     sequential order; only the wall-clock changes (``affordance/overlap.py``). One process only: with
-    several, the CP's gradient all-reduce would race PPO's."""
+    several, the CP's gradient all-reduce would race PPO's. ``train/run.py`` turns it on for one
+    process on CUDA unless ``--no-overlap-cp-update`` is given (H100, session 41: 1.08x env-steps/s
+    at 4092 envs); it stays off on the CPU, where the two threads share the cores."""
     success_gate: float = 0.1
     objects_per_batch: int = 22
     cp_small: bool = False
