@@ -245,6 +245,33 @@ def test_success_window_is_also_kept_per_object_family():
     assert not any(k.startswith("Episode/success_rate_") for k in ex["log"])
 
 
+def test_reward_terms_are_logged_per_step_over_the_unbroken_envs():
+    """extras["log"]["Reward/<term>"]: each weighted reward term's mean over this step's envs, the
+    extra reward (the learning code's MPR) as Reward/extra; they add up, with the task's constant,
+    to the mean reward; a broken env is left out of the means."""
+    env = small_env("pull_drawer", [0], replicas=3)
+    keys = [f"Reward/{k}" for k in env.task.REWARD_TERMS]
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        _, rew, _, ex = env.step(torch.rand(3, 11, generator=g) * 2 - 1)
+        log = ex["log"]
+        assert "Reward/extra" not in log
+        total = sum(float(log[k]) for k in keys) + env.task.constant
+        assert total == pytest.approx(float(rew.mean()), abs=1e-5)
+    assert float(log["Reward/orientation"]) != 0.0 and float(log["Reward/handle"]) > 0.0
+    env.extra_reward = lambda e: torch.arange(e.num_envs, dtype=torch.float32, device=e.device) * 0.01
+    _, rew, _, ex = env.step(torch.zeros(3, 11))
+    assert float(ex["log"]["Reward/extra"]) == pytest.approx(0.01)
+    total = sum(float(ex["log"][k]) for k in keys + ["Reward/extra"]) + env.task.constant
+    assert total == pytest.approx(float(rew.mean()), abs=1e-5)
+    env._qd[0, 3] = float("nan")  # env 0 breaks: reward 0, and it is not in the means
+    _, rew, dones, ex = env.step(torch.zeros(3, 11))
+    assert dones.tolist()[0] == 1 and float(rew[0]) == 0.0
+    assert float(ex["log"]["Reward/extra"]) == pytest.approx(0.015)
+    total = sum(float(ex["log"][k]) for k in keys + ["Reward/extra"]) + env.task.constant
+    assert total == pytest.approx(float(rew[1:].mean()), abs=1e-5)
+
+
 def test_nonfinite_physics_is_reset_and_counted():
     env = small_env("pull_drawer", [0], replicas=2)
     env.step(torch.zeros(2, 11))

@@ -55,3 +55,23 @@ def test_handle_weight_scales_only_the_hand_to_handle_term(task):
     assert float(t0.reward(view(0.1, 0.0, 0.0))[0]) == float(t0.reward(view(0.1, 0.0, 2.0))[0])
     with pytest.raises(ValueError, match="handle_weight must be >= 0"):
         dataclasses.replace(base, handle_weight=-1.0)
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_reward_is_its_terms_plus_the_constant_bitwise(task):
+    """reward_terms (logged by the env as Reward/<name>) are the weighted handle, orientation and
+    progress terms; reward is exactly their sum plus the constant, terms given or not."""
+    import dataclasses
+
+    t = TASKS[task]
+    assert t.REWARD_TERMS == ("handle", "orientation", "progress")
+    for q, q_start, d, facing in ((0.05, 0.0, 0.1, 1.0), (0.3, 0.2, 0.7, -0.3), (0.0, 0.0, 0.0, 0.0)):
+        v = view(q, q_start, d, facing)
+        h, o, p = t.reward_terms(v)
+        assert float(h[0]) == pytest.approx((1.0 / (1.0 + d * d)) ** 2 * (2.0 if d <= 0.12 else 1.0), rel=1e-6)
+        assert float(o[0]) == pytest.approx(0.5 * facing, abs=1e-6)
+        pw = 20.0 if task == "pull_drawer" else 10.0
+        assert float(p[0]) == pytest.approx(pw * (q - q_start) if t.mode == "open" else -10.0 * q, abs=1e-5)
+        assert torch.equal(t.reward(v), h + o + p + t.constant) and torch.equal(t.reward(v, (h, o, p)), t.reward(v))
+    h0 = dataclasses.replace(t, handle_weight=0.0).reward_terms(view(0.1, 0.0, 0.05))[0]
+    assert float(h0[0]) == 0.0

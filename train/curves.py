@@ -20,9 +20,11 @@ import os
 
 DEFAULT_TAGS = ("Episode/success_rate", "Train/mean_reward", "Affordance/mean_success", "Loss/learning_rate",
                 "Loss/kl_start", "Loss/kl_mean", "Loss/value", "Policy/mean_std", "Loss/value_target_std",
-                "Loss/mu_beyond_clip", "Affordance/mpo_handle_distance", "Episode/success_rate_*")
+                "Loss/mu_beyond_clip", "Affordance/mpo_handle_distance", "Affordance/cp_updated",
+                "Episode/success_rate_*", "Reward/*")
 """A tag ending in ``*`` stands for every logged tag that starts with the rest (here the per-family
-success rates, ``Episode/success_rate_<family>``, logged when a run holds several object families)."""
+success rates, ``Episode/success_rate_<family>``, logged when a run holds several object families,
+and the reward's terms, ``Reward/<term>``, each one's mean per env-step)."""
 
 
 def read_run(run_dir: str, tags) -> dict[str, dict[int, float]]:

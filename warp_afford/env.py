@@ -226,6 +226,8 @@ class AffordEnv(VecEnv):
         self._succ_window_f = torch.zeros(F, **f32)
         self._done_window_f = torch.zeros(F, **f32)
         self._family_log_keys = [f"Episode/success_rate_{name}" for name in self.object_families[:F]]
+        self._reward_log_keys = [f"Reward/{name}" for name in (*self.task.REWARD_TERMS, "extra")]
+        """Log keys of the reward's terms: the task's, then the extra reward (the learning code's MPR)."""
         self.extras: dict = {}
 
         from .clouds import PointClouds  # after the scene: needs objects and device
@@ -310,9 +312,9 @@ class AffordEnv(VecEnv):
 
         # 5. task reward and success, 6. episode bookkeeping and resets of finished or broken envs.
         extra = self.extra_reward(self) if self.extra_reward is not None else None
-        rewards, dones, success_any, finished_success = self._stage("reward_and_reset")(bad_physics, overflow, broken,
-                                                                                        extra)
-        log = self._count_steps(bad_physics, overflow, broken, solver_limit, dones, finished_success)
+        rewards, dones, success_any, finished_success, terms = self._stage("reward_and_reset")(bad_physics, overflow,
+                                                                                               broken, extra)
+        log = self._count_steps(bad_physics, overflow, broken, solver_limit, dones, finished_success, terms)
         self._reset_physics()  # the reset worlds' solver warm start and body poses (Newton)
         self.extras = {
             "time_outs": dones,  # time-out or broken: the value of the last state bootstraps
@@ -368,13 +370,17 @@ class AffordEnv(VecEnv):
         return bad_physics, overflow, broken, solver_limit
 
     def _reward_and_reset(self, bad_physics, overflow, broken, extra):
-        """Reward [E], dones bool [E], success_any bool [E] (before the resets) and the success of
-        the episodes that finished this step bool [E]; resets the torch-side state of the done envs
-        (``_reset_state``)."""
+        """Reward [E], dones bool [E], success_any bool [E] (before the resets), the success of
+        the episodes that finished this step bool [E] and the reward's terms float32 [T, E] (the
+        task's ``REWARD_TERMS``, then the extra reward if any); resets the torch-side state of the
+        done envs (``_reset_state``)."""
         view = self._task_view()
-        rewards = self.task.reward(view)
+        terms = self.task.reward_terms(view)
+        rewards = self.task.reward(view, terms)
         if extra is not None:
             rewards = rewards + extra
+            terms = (*terms, extra)
+        terms = torch.stack(terms)
         success = self.task.success(view) & ~broken
         self.success_any |= success
         rewards = torch.where(broken, torch.zeros_like(rewards), rewards)
@@ -385,9 +391,9 @@ class AffordEnv(VecEnv):
         success_any = self.success_any.clone()
         finished_success = success_any & dones
         self._reset_state(dones)
-        return rewards, dones, success_any, finished_success
+        return rewards, dones, success_any, finished_success, terms
 
-    def _count_steps(self, bad_physics, overflow, broken, solver_limit, dones, finished_success) -> dict:
+    def _count_steps(self, bad_physics, overflow, broken, solver_limit, dones, finished_success, terms) -> dict:
         """The counters summed over envs (this step included), and the log dict. Plain torch,
         outside the compiled stages, which keeps those per-env elementwise work: a Triton reduction
         took 481 us per step in the reward + resets segment at 4092 envs (H100, session 8), where
@@ -408,6 +414,10 @@ class AffordEnv(VecEnv):
             "overflow_resets": self.num_overflow_resets.float(),
             "solver_limit_steps": self.num_solver_limit_steps.float(),
         }
+        # Each reward term's mean over this step's envs (broken ones left out; rsl-rl's logger
+        # averages the steps of an iteration): what the policy is paid for, term by term.
+        term_mean = (terms * ok).sum(1) / ok.sum().clamp(min=1)
+        log.update(zip(self._reward_log_keys[: terms.shape[0]], term_mean.unbind()))
         if self._family_log_keys:  # per family: the same window over the envs of each family
             self._succ_window_f += (self._family_mask & succ_ok).sum(1)
             self._done_window_f += (self._family_mask & done_ok).sum(1)

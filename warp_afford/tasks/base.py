@@ -95,13 +95,23 @@ class Task:
             return opening >= self.threshold(v)
         return opening <= self.threshold(v)
 
-    def reward(self, v: TaskView) -> torch.Tensor:
-        """float32 [E]: dense task reward (RLAfford)."""
+    REWARD_TERMS = ("handle", "orientation", "progress")
+    """The names of :meth:`reward_terms` (the env logs each as ``Reward/<name>``)."""
+
+    def reward_terms(self, v: TaskView) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """float32 [E] each, weighted: the hand-to-handle distance term, the hand orientation term and
+        the joint progress term of :meth:`reward` (which adds ``constant`` to their sum)."""
         d = torch.linalg.norm(v.hand_tip_world - v.handle_world, dim=-1)
-        r = self.handle_weight * distance_reward(d, self.handle_near)
-        r = r + self.orientation_weight * (-(v.hand_axis_world * v.part_front_world).sum(-1))
+        handle = self.handle_weight * distance_reward(d, self.handle_near)
+        orientation = self.orientation_weight * (-(v.hand_axis_world * v.part_front_world).sum(-1))
         if self.mode == "open":
-            r = r + self.progress_weight * (v.part_q - v.part_q_start)
+            progress = self.progress_weight * (v.part_q - v.part_q_start)
         else:
-            r = r - self.progress_weight * (v.part_q - v.part_q_lower)
-        return r + self.constant
+            progress = -(self.progress_weight * (v.part_q - v.part_q_lower))
+        return handle, orientation, progress
+
+    def reward(self, v: TaskView, terms: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
+        """float32 [E]: dense task reward (RLAfford): the sum of :meth:`reward_terms` (``terms``, if
+        already computed for ``v``) and ``constant``."""
+        handle, orientation, progress = self.reward_terms(v) if terms is None else terms
+        return handle + orientation + progress + self.constant
