@@ -168,23 +168,28 @@ def test_gpu_evidence_background_stage_outlives_its_call_and_is_waited_for(tmp_p
         assert proc.returncode == 2 and why in proc.stdout, (args, proc.stdout)
 
 
+def _evidence(stage, out, *args, timeout=300, **env):
+    """``bash train/gpu_evidence.sh STAGE OUT ARGS...`` with ``env`` added to the environment."""
+    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
+    return subprocess.run(["bash", script, stage, str(out), *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, env=dict(os.environ, **env), timeout=timeout)
+
+
 def test_gpu_evidence_eval_runs_evaluates_each_kind_of_actions_asked(tmp_path):
     """`eval-runs` with EVAL_ACTIONS="mean sample" starts an eval.py per checkpoint and kind, the
     sampled ones with --actions sample into eval_*_sample, and joins each kind on its own (here no
     checkpoint exists: every eval and both joins fail by name); an unknown kind is refused."""
-    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
     out = tmp_path / "o"
-    env = dict(os.environ, SEEDS="0", EVAL_ACTIONS="mean sample", EVAL_TIMEOUT="200")
-    proc = subprocess.run(["bash", script, "eval-runs", str(out), "pull_drawer", str(tmp_path / "none")],
-                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    env = dict(SEEDS="0", EVAL_ACTIONS="mean sample", EVAL_TIMEOUT="200")
+    proc = _evidence("eval-runs", out, "pull_drawer", tmp_path / "none", **env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     failures = (out / "failures.txt").read_text()
     for name in ("ours_s0", "rl_s0", "ours_s0_sample", "rl_s0_sample"):
         assert f"eval pull_drawer_{name} failed" in failures
         assert "checkpoint not found" in (out / f"eval_pull_drawer_{name}.log").read_text()
     assert "eval join failed" in failures and "eval join_sample failed" in failures
-    proc = subprocess.run(["bash", script, "eval-runs", str(tmp_path / "o2"), "pull_drawer", str(tmp_path / "none")],
-                          capture_output=True, text=True, cwd=ROOT, env=dict(env, EVAL_ACTIONS="mean mode"), timeout=60)
+    proc = _evidence("eval-runs", tmp_path / "o2", "pull_drawer", tmp_path / "none", timeout=60,
+                     **dict(env, EVAL_ACTIONS="mean mode"))
     assert proc.returncode == 2 and "EVAL_ACTIONS holds 'mode': use mean and/or sample" in proc.stdout
     assert "_best" not in failures  # no selection unless EVAL_SELECT_EVERY is given
 
@@ -194,21 +199,18 @@ def test_gpu_evidence_variants_picks_the_runs_and_is_checked(tmp_path):
     name the env's variants (the same list as the affordance loop's), else nothing starts."""
     from warp_afford.affordance.loop import VARIANTS
 
-    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
     out = tmp_path / "o"
-    env = dict(os.environ, SEEDS="0 1", VARIANTS="ours", EVAL_TIMEOUT="200")
-    proc = subprocess.run(["bash", script, "eval-runs", str(out), "pull_drawer", str(tmp_path / "none")],
-                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    env = dict(SEEDS="0 1", VARIANTS="ours", EVAL_TIMEOUT="200")
+    proc = _evidence("eval-runs", out, "pull_drawer", tmp_path / "none", **env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     failures = (out / "failures.txt").read_text()
     assert "eval pull_drawer_ours_s0 failed" in failures and "eval pull_drawer_ours_s1 failed" in failures
     assert "rl_s" not in failures and not list(out.glob("eval_pull_drawer_rl_*"))
     for stage, args in (("eval-runs", ["pull_drawer", str(tmp_path)]), ("train", ["1", "pull_drawer"])):
         for bad, why in (("ours e2e", "VARIANTS holds 'e2e'"), (" ", "VARIANTS is empty")):
-            proc = subprocess.run(["bash", script, stage, str(tmp_path / "b"), *args], capture_output=True, text=True,
-                                  cwd=ROOT, env=dict(env, VARIANTS=bad), timeout=60)
+            proc = _evidence(stage, tmp_path / "b", *args, timeout=60, **dict(env, VARIANTS=bad))
             assert proc.returncode == 2 and why in proc.stdout, (stage, bad, proc.stdout)
-    text = open(script).read()
+    text = open(os.path.join(ROOT, "train", "gpu_evidence.sh")).read()
     assert all(f"{v}|" in text or f"|{v})" in text for v in VARIANTS)  # the script's list is the loop's
 
 
@@ -216,11 +218,9 @@ def test_gpu_evidence_eval_runs_selects_the_best_checkpoint_when_asked(tmp_path)
     """EVAL_SELECT_EVERY=N adds one `eval.py --select-best --select-every N` per run directory (mean
     actions) into eval_*_best, joined on its own into eval_TASK_best (here no run exists: each fails by
     name); a bad N is refused before anything starts."""
-    script = os.path.join(ROOT, "train", "gpu_evidence.sh")
     out = tmp_path / "o"
-    env = dict(os.environ, SEEDS="0", EVAL_SELECT_EVERY="2", EVAL_TIMEOUT="200", EVAL_SELECT_TIMEOUT="200")
-    proc = subprocess.run(["bash", script, "eval-runs", str(out), "pull_drawer", str(tmp_path / "none")],
-                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    env = dict(SEEDS="0", EVAL_SELECT_EVERY="2", EVAL_TIMEOUT="200", EVAL_SELECT_TIMEOUT="200")
+    proc = _evidence("eval-runs", out, "pull_drawer", tmp_path / "none", **env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     failures = (out / "failures.txt").read_text()
     for name in ("ours_s0_best", "rl_s0_best"):
@@ -229,8 +229,8 @@ def test_gpu_evidence_eval_runs_selects_the_best_checkpoint_when_asked(tmp_path)
         assert "checkpoint or run directory not found" in log and str(tmp_path / "none" / f"pull_drawer_{name[:-5]}") in log
     assert "eval join_best failed" in failures and "eval join failed" in failures
     for bad in ("0", "x", "1.5"):
-        proc = subprocess.run(["bash", script, "eval-runs", str(tmp_path / f"b{bad}"), "pull_drawer", str(tmp_path)],
-                              capture_output=True, text=True, cwd=ROOT, env=dict(env, EVAL_SELECT_EVERY=bad), timeout=60)
+        proc = _evidence("eval-runs", tmp_path / f"b{bad}", "pull_drawer", tmp_path, timeout=60,
+                         **dict(env, EVAL_SELECT_EVERY=bad))
         assert proc.returncode == 2 and f"EVAL_SELECT_EVERY must be a whole number >= 1 (got '{bad}')" in proc.stdout
 
 

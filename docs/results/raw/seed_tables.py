@@ -24,3 +24,28 @@ def per_seed(d, suffix="", task="pull_drawer", seeds=range(5)):
         for k in K:
             out[(m, k)] = [r[k] for r in rows]
     return out
+
+
+def fmt(X):
+    """``mean ± std [per seed]`` of per-seed percents."""
+    import numpy as np
+
+    return f"{np.mean(X):5.1f} ± {np.std(X, ddof=1):4.1f} {[round(float(v), 1) for v in X]}"
+
+
+def print_ours_vs_rl(x):
+    """One line per metric of :func:`per_seed`'s ``x``: ours, rl, their difference and the permutation p."""
+    import numpy as np
+
+    from warp_afford.metrics import permutation_p_value
+
+    for k in K:
+        X, Y = x[("ours", k)], x[("rl", k)]
+        print(f"{k:9s} ours {fmt(X)}  rl {fmt(Y)}  diff {np.mean(X) - np.mean(Y):+5.1f}  p {permutation_p_value(X, Y):.3f}")
+
+
+def print_low_seeds(rounds):
+    """``name: ours n/5  rl n/5`` for each ``(name, eval folder)``: the seeds below 5 % train ASR (mean action)."""
+    for name, d, task in rounds:
+        x = per_seed(d, task=task)
+        print(f"{name}: ours {sum(v < 5 for v in x[('ours', 'train_asr')])}/5  rl {sum(v < 5 for v in x[('rl', 'train_asr')])}/5")

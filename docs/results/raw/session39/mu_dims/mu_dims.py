@@ -2,19 +2,12 @@
 and the success of mean vs sampled actions on the same episodes (same resets).
 Run from the repository root: python docs/results/raw/session39/mu_dims/mu_dims.py RUN/latest.pt ... (8 train objects x 2 envs,
 one episode each, seeded resets; the runs of session 39 at 10 minutes, unpacked from ~/warp-afford-gpu/runs_bl10/)."""
-import sys, torch, numpy as np
-sys.path.insert(0, "train")
-import eval as E
-from warp_afford.tasks import get_task
+import os, sys, torch, numpy as np
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # docs/results/raw
+from policy_probe import policy_on_train_objects
 
 def run(path, n_obj=8, reps=2, steps=192, sample=False):
-    ck, info = E.load_checkpoint(path, "cpu")
-    task = get_task(info["task"])
-    objs = E.split_objects(info, task.category, "train", path)[:n_obj]
-    env, runner, maps = E.policy_env(ck, info, objs, reps, "cpu", info.get("cloud_mode", "presampled"))
-    pol = runner.get_inference_policy("cpu")
-    torch.manual_seed(0)
-    env.reset(); obs = env.get_observations()
+    _, env, runner, pol, obs = policy_on_train_objects(path, n_obj, reps)
     mus, succ = [], torch.zeros(env.num_envs, dtype=torch.bool)
     with torch.inference_mode():
         for t in range(steps):

@@ -12,16 +12,12 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # docs/results/raw
-from seed_tables import K, per_seed  # noqa: E402
+from seed_tables import fmt, per_seed, print_low_seeds, print_ours_vs_rl  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
 D = "docs/results/raw/session40/learning_od"
 T = "open_door"
-
-
-def fmt(X):
-    return f"{np.mean(X):5.1f} ± {np.std(X, ddof=1):4.1f} {[round(float(v), 1) for v in X]}"
 
 
 print("== ours vs rl at equal minutes (ASR / MP %, 5 seeds, mean ± std [per seed]; p: two-sided permutation)")
@@ -30,14 +26,10 @@ for name, d, suffix in (("10 min, mean action", D, ""), ("10 min, sampled action
                         ("16 min, mean action", f"{D}/eval16", ""), ("16 min, sampled actions", f"{D}/eval16", "_sample")):
     x = per_seed(d, suffix, task=T)
     print(f"-- {name}")
-    for k in K:
-        X, Y = x[("ours", k)], x[("rl", k)]
-        print(f"{k:9s} ours {fmt(X)}  rl {fmt(Y)}  diff {np.mean(X) - np.mean(Y):+5.1f}  p {permutation_p_value(X, Y):.3f}")
+    print_ours_vs_rl(x)
 
 print("== seeds with train ASR < 5 % (mean action)")
-for name, d in (("10 min", D), ("16 min", f"{D}/eval16")):
-    x = per_seed(d, task=T)
-    print(f"{name}: ours {sum(v < 5 for v in x[('ours', 'train_asr')])}/5  rl {sum(v < 5 for v in x[('rl', 'train_asr')])}/5")
+print_low_seeds([(name, d, T) for name, d in (("10 min", D), ("16 min", f"{D}/eval16"))])
 
 rows = list(csv.reader(gzip.open(f"{D}/curves_{T}_16min.csv.gz", "rt")))
 hdr = rows[0]

@@ -13,7 +13,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # docs/results/raw
-from seed_tables import K, per_seed  # noqa: E402
+from seed_tables import fmt, per_seed, print_low_seeds, print_ours_vs_rl  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
@@ -23,18 +23,12 @@ T = "open_door"
 GATE = 0.1  # AffordanceCfg.success_gate: a CP update needs the mean success EMA above it
 
 
-def fmt(X):
-    return f"{np.mean(X):5.1f} ± {np.std(X, ddof=1):4.1f} {[round(float(v), 1) for v in X]}"
-
-
 print("== ours vs rl, handle_weight=0, 10 min (ASR / MP %, 5 seeds, mean ± std [per seed]; p: two-sided permutation)")
 evals = (("mean action", ""), ("sampled actions", "_sample"), ("best snapshot (mean action)", "_best"))
 for name, suffix in evals:
     x = per_seed(D, suffix, task=T)
     print(f"-- {name}")
-    for k in K:
-        X, Y = x[("ours", k)], x[("rl", k)]
-        print(f"{k:9s} ours {fmt(X)}  rl {fmt(Y)}  diff {np.mean(X) - np.mean(Y):+5.1f}  p {permutation_p_value(X, Y):.3f}")
+    print_ours_vs_rl(x)
 
 print("== each method without the hand-to-handle term (this round) vs with it (session 40, same seeds, flags "
       "and 10 minutes; train / test ASR %)")
@@ -48,9 +42,7 @@ for name, suffix in evals:
                   f"p {permutation_p_value(X, Y):.3f}")
 
 print("== seeds with train ASR < 5 % (mean action)")
-for name, d in (("handle_weight=0", D), ("handle_weight=1 (session 40)", D40)):
-    x = per_seed(d, task=T)
-    print(f"{name}: ours {sum(v < 5 for v in x[('ours', 'train_asr')])}/5  rl {sum(v < 5 for v in x[('rl', 'train_asr')])}/5")
+print_low_seeds([(name, d, T) for name, d in (("handle_weight=0", D), ("handle_weight=1 (session 40)", D40))])
 
 rows = list(csv.reader(gzip.open(f"{D}/curves_{T}_10min.csv.gz", "rt")))
 hdr = rows[0]

@@ -6,25 +6,17 @@ steps), the door's opening at the end (rad) and the success. Run from the reposi
 python docs/results/raw/session41/reward_terms/reward_terms.py RUN/latest.pt ...
 (the runs: .gpu_keep/runs_odh for session 41, .gpu_keep/runs_od for session 40, unpacked with
 train/pack_runs.py load)."""
+import os
 import sys
 
 import torch
 
-sys.path.insert(0, "train")
-import eval as E  # noqa: E402
-
-from warp_afford.tasks import get_task  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # docs/results/raw
+from policy_probe import policy_on_train_objects  # noqa: E402
 
 
 def run(path, n_obj=8, reps=2, steps=192, sample=False):
-    ck, info = E.load_checkpoint(path, "cpu")
-    task = get_task(info["task"])
-    objs = E.split_objects(info, task.category, "train", path)[:n_obj]
-    env, runner, _ = E.policy_env(ck, info, objs, reps, "cpu", info.get("cloud_mode", "presampled"))
-    pol = runner.get_inference_policy("cpu")
-    torch.manual_seed(0)
-    env.reset()
-    obs = env.get_observations()
+    info, env, runner, pol, obs = policy_on_train_objects(path, n_obj, reps)
     logs, dist, succ = [], [], torch.zeros(env.num_envs, dtype=torch.bool)
     with torch.inference_mode():
         for _ in range(steps):
