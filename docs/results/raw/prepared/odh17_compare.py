@@ -1,0 +1,90 @@
+"""Prepared in session 42 (no GPU came), for the round that runs it: comparison tables (compare.txt): session 41's ten open_door runs without the hand-to-handle
+term (--value-norm --set handle_weight=0, 5 seeds x ours / rl, 10 minutes) resumed for 7 more minutes on the
+same card kind, envs and process count; ours vs rl at the longer budget, each run's 17-minute ASR against its
+own 10-minute ASR (paired), and whether a gate-closed ours seed or a collapsed rl seed recovers. Run from the
+repository root:
+python docs/results/raw/prepared/odh17_compare.py DIR > DIR/compare.txt  (DIR: the new round's raw folder)"""
+import csv
+import glob
+import gzip
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs/results/raw
+from seed_tables import fmt, per_seed, print_ours_vs_rl  # noqa: E402
+
+from warp_afford.metrics import permutation_p_value  # noqa: E402
+
+D10 = "docs/results/raw/session41/learning_odh"
+D = sys.argv[1]  # the new round's folder, e.g. docs/results/raw/session43/learning_odh17
+T = "open_door"
+GATE = 0.1  # AffordanceCfg.success_gate
+evals = (("mean action", ""), ("sampled actions", "_sample"))
+
+
+def paired_sign_flip_p(d):
+    """Two-sided exact sign-flip p of the mean of paired differences ``d`` (2^n flips)."""
+    d = np.asarray(d, float)
+    obs = abs(d.mean())
+    flips = np.array(np.meshgrid(*[[1, -1]] * len(d))).reshape(len(d), -1).T
+    return float(np.mean(np.abs((flips * d).mean(1)) >= obs - 1e-12))
+
+
+print("== ours vs rl, handle_weight=0, 17 min (10 + 7 resumed; ASR / MP %, 5 seeds, mean ± std [per seed]; "
+      "p: two-sided permutation)")
+for name, suffix in evals:
+    print(f"-- {name}")
+    print_ours_vs_rl(per_seed(D, suffix, task=T))
+print("== each run at 17 min against itself at 10 min (train / test ASR %; p: exact paired sign flip)")
+for name, suffix in evals:
+    x17, x10 = per_seed(D, suffix, task=T), per_seed(D10, suffix, task=T)
+    print(f"-- {name}")
+    for m in ("ours", "rl"):
+        for k in ("train_asr", "test_asr"):
+            a, b = x17[(m, k)], x10[(m, k)]
+            d = np.subtract(a, b)
+            print(f"{m:4s} {k:9s} 17 min {fmt(a)}  10 min {fmt(b)}  change {d.mean():+6.1f}  "
+                  f"p {paired_sign_flip_p(d):.3f}")
+
+
+def series(run, tag="Episode/success_rate"):
+    rows = list(csv.reader(gzip.open(f"{D}/curves_{T}_17min.csv.gz", "rt")))
+    c = rows[0].index(f"{T}_{run}:{tag}")
+    return {int(r[0]): float(r[c]) for r in rows[1:] if r[c] != ""}
+
+
+print(f"== ours' CP gate (mean success EMA > {GATE}) over the 17 minutes; rl's same statistic (no CP to gate)")
+asr = per_seed(D, task=T)
+for m in ("ours", "rl"):
+    for s in range(5):
+        ms = series(f"{m}_s{s}", "Affordance/mean_success")
+        open_its = [i for i, v in sorted(ms.items()) if v > GATE]
+        first = open_its[0] if open_its else None
+        print(f"{m:4s} s{s}: above the gate first at {first!s:>4s}, in {len(open_its):3d} of {len(ms)} iterations, "
+              f"max EMA {max(ms.values()):.3f}, train ASR at 17 min {asr[(m, 'train_asr')][s]:5.1f}")
+
+S = {(m, s): series(f"{m}_s{s}") for m in ("ours", "rl") for s in range(5)}
+print("== training success (stochastic policy, %, mean over the window): the last 50 iterations of the 10-minute "
+      "part and of the whole run")
+n10 = {}
+for m in ("ours", "rl"):
+    for s in range(5):
+        p = json.load(open(glob.glob(f"{D10}/perf10/perf_{T}_{m}_s{s}.json")[0]))
+        n10[(m, s)] = p["iterations_timed"] + 1
+for m in ("ours", "rl"):
+    a = [100 * np.mean([v for i, v in S[(m, s)].items() if n10[(m, s)] - 50 <= i < n10[(m, s)]]) for s in range(5)]
+    b = [100 * np.mean([v for i, v in S[(m, s)].items() if i > max(S[(m, s)]) - 50]) for s in range(5)]
+    print(f"{m:4s} at 10 min {fmt(a)}  at 17 min {fmt(b)}  iterations {[max(S[(m, s)]) + 1 for s in range(5)]}")
+X = [100 * np.mean([v for i, v in S[("ours", s)].items() if i > max(S[("ours", s)]) - 50]) for s in range(5)]
+Y = [100 * np.mean([v for i, v in S[("rl", s)].items() if i > max(S[("rl", s)]) - 50]) for s in range(5)]
+print(f"last 50 iterations, ours vs rl: p {permutation_p_value(X, Y):.2f}")
+
+print("== where an iteration goes in the resumed part (ms per iteration, perf/*.json; ten processes under MPS)")
+for f in sorted(glob.glob(f"{D}/perf/perf_{T}_*_s*.json")):
+    p = json.load(open(f))
+    parts = "  ".join(f"{k} {v:4.0f}" for k, v in p["ms_per_iteration"].items())
+    print(f"{os.path.basename(f)[5:-5]:17s} {parts}  sum {sum(p['ms_per_iteration'].values()):5.0f}  "
+          f"env-steps/s {p['env_steps_per_s']:6.0f}")
