@@ -4,6 +4,7 @@ scripts with a parser factory is parsed by that parser (a renamed or dropped fla
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
 import re
@@ -27,7 +28,9 @@ def _commands() -> list[tuple[int, str, list[str]]]:
     return out
 
 
+@functools.lru_cache(maxsize=None)
 def _module(script: str):
+    """``train/<script>.py`` imported once (its ``main`` is not run)."""
     spec = importlib.util.spec_from_file_location(f"readme_{script}", os.path.join(ROOT, "train", f"{script}.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
