@@ -49,3 +49,15 @@ def print_low_seeds(rounds):
     for name, d, task in rounds:
         x = per_seed(d, task=task)
         print(f"{name}: ours {sum(v < 5 for v in x[('ours', 'train_asr')])}/5  rl {sum(v < 5 for v in x[('rl', 'train_asr')])}/5")
+
+
+def print_perf(files):
+    """One line per ``perf_<task>_<method>_s<seed>.json`` of ``train/run.py --profile``: ms per iteration of
+    each stage, their sum, env-steps/s and the iterations the run reached."""
+    import json
+
+    for f in files:
+        p = json.load(open(f))
+        parts = "  ".join(f"{k} {v:4.0f}" for k, v in p["ms_per_iteration"].items())
+        print(f"{os.path.basename(f)[5:-5]:17s} {parts}  sum {sum(p['ms_per_iteration'].values()):5.0f}  "
+              f"env-steps/s {p['env_steps_per_s']:6.0f}  iterations {p['iterations_timed'] + 1}")

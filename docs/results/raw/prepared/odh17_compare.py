@@ -14,7 +14,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs/results/raw
-from seed_tables import fmt, per_seed, print_ours_vs_rl  # noqa: E402
+from seed_tables import fmt, per_seed, print_ours_vs_rl, print_perf  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
@@ -85,8 +85,4 @@ Y = [100 * np.mean([v for i, v in S[("rl", s)].items() if i > max(S[("rl", s)]) 
 print(f"last 50 iterations, ours vs rl: p {permutation_p_value(X, Y):.2f}")
 
 print("== where an iteration goes in the resumed part (ms per iteration, perf/*.json; ten processes under MPS)")
-for f in sorted(glob.glob(f"{D}/perf/perf_{T}_*_s*.json")):
-    p = json.load(open(f))
-    parts = "  ".join(f"{k} {v:4.0f}" for k, v in p["ms_per_iteration"].items())
-    print(f"{os.path.basename(f)[5:-5]:17s} {parts}  sum {sum(p['ms_per_iteration'].values()):5.0f}  "
-          f"env-steps/s {p['env_steps_per_s']:6.0f}")
+print_perf(sorted(glob.glob(f"{D}/perf/perf_{T}_*_s*.json")))

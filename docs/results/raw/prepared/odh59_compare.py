@@ -6,14 +6,13 @@ python docs/results/raw/prepared/odh59_compare.py DIR > DIR/compare.txt  (DIR: t
 import csv
 import glob
 import gzip
-import json
 import os
 import sys
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs/results/raw
-from seed_tables import K, fmt, per_seed  # noqa: E402
+from seed_tables import K, fmt, per_seed, print_perf  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
@@ -98,8 +97,4 @@ for a, b in ((0, 50), (50, 100), (100, 200), (200, 300), (n_ours - 50, n_ours)):
 print("== where an iteration goes, seeds 5-9 (ms per iteration, perf10/*.json; 352 envs x 16 steps; ten processes "
       "under MPS; ours' cp_update is the part the PPO update did not hide)")
 for m in ("ours", "rl"):
-    for f in sorted(glob.glob(f"{DNEW}/perf10/perf_{T}_{m}_s*.json")):
-        p = json.load(open(f))
-        parts = "  ".join(f"{k} {v:4.0f}" for k, v in p["ms_per_iteration"].items())
-        print(f"{os.path.basename(f)[5:-5]:17s} {parts}  sum {sum(p['ms_per_iteration'].values()):5.0f}  "
-              f"env-steps/s {p['env_steps_per_s']:6.0f}  iterations {p['iterations_timed'] + 1}")
+    print_perf(sorted(glob.glob(f"{DNEW}/perf10/perf_{T}_{m}_s*.json")))

@@ -13,7 +13,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # docs/results/raw
-from seed_tables import fmt, per_seed, print_low_seeds, print_ours_vs_rl  # noqa: E402
+from seed_tables import fmt, per_seed, print_low_seeds, print_ours_vs_rl, print_perf  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
@@ -81,11 +81,7 @@ for m in ("ours", "rl"):
 print("== where an iteration goes (ms per iteration, perf10/*.json; 352 envs x 16 steps; ten processes under MPS; "
       "ours' cp_update is the part the PPO update did not hide)")
 for m in ("ours", "rl"):
-    for f in sorted(glob.glob(f"{D}/perf10/perf_{T}_{m}_s*.json")):
-        p = json.load(open(f))
-        parts = "  ".join(f"{k} {v:4.0f}" for k, v in p["ms_per_iteration"].items())
-        print(f"{os.path.basename(f)[5:-5]:17s} {parts}  sum {sum(p['ms_per_iteration'].values()):5.0f}  "
-              f"env-steps/s {p['env_steps_per_s']:6.0f}  iterations {p['iterations_timed'] + 1}")
+    print_perf(sorted(glob.glob(f"{D}/perf10/perf_{T}_{m}_s*.json")))
 
 print("== train/bench_overlap.py, one process alone on the card (ms: PPO update alone, CP update alone, both in "
       "sequence, both overlapped; medians of the rounds)")
