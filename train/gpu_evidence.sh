@@ -47,10 +47,12 @@ mps_start() {
 }
 mps_stop() { echo quit | nvidia-cuda-mps-control; cat "$CUDA_MPS_LOG_DIRECTORY"/control.log >> "$out/mps_control.log" 2>/dev/null; }
 # VARIANTS (train, eval-runs): the run.py variants to run per seed, default "ours rl"
+# variants_ok checks them and sets $variants, which the stages' loops read.
 variants_ok() {
-  set -- ${VARIANTS:-ours rl}
+  variants=${VARIANTS:-ours rl}
+  set -- $variants
   [ $# -gt 0 ] || { echo "$stage: VARIANTS is empty: name one or more of ours rl no_mpo no_mpr two_stage multitask"; exit 2; }
-  for v in ${VARIANTS:-ours rl}; do
+  for v in $variants; do
     case "$v" in ours|rl|no_mpo|no_mpr|two_stage|multitask) ;;
       *) echo "$stage: VARIANTS holds '$v': use ours, rl, no_mpo, no_mpr, two_stage or multitask"; exit 2 ;; esac
   done
@@ -180,7 +182,7 @@ case "$stage" in
     mps_on=0
     [ "${MPS:-0}" = 1 ] && mps_start && mps_on=1
     echo "mps=$mps_on (asked: ${MPS:-0})" > "$out/mps.txt"
-    for s in $seeds; do for v in ${VARIANTS:-ours rl}; do
+    for s in $seeds; do for v in $variants; do
       dir="$runs/${task}_${v}_s${s}"
       resume=(); [ -f "$dir/latest.pt" ] && resume=(--resume "$dir/latest.pt")
       # TRAIN_TIMEOUT (s): a bound on each run's process, its env build and first compile included
@@ -191,7 +193,7 @@ case "$stage" in
     wait
     [ "$mps_on" = 1 ] && mps_stop
     dirs=()
-    for s in $seeds; do for v in ${VARIANTS:-ours rl}; do
+    for s in $seeds; do for v in $variants; do
       name="${task}_${v}_s${s}"; dirs+=("$runs/$name")
       cp "$runs/$name/perf.json" "$out/perf_$name.json" 2>/dev/null
       # the TensorBoard logs (every resumed part) and run info: learning curves without the checkpoints
@@ -263,7 +265,7 @@ PY
     case "$sel" in ''|*[!0-9]*|0) [ -z "$sel" ] || { echo "eval-runs: EVAL_SELECT_EVERY must be a whole number >= 1 (got '$sel')"; exit 2; } ;; esac
     for a in ${EVAL_ACTIONS:-mean}; do
       sfx=$(suffix "$a")
-      for s in $seeds; do for v in ${VARIANTS:-ours rl}; do
+      for s in $seeds; do for v in $variants; do
         name="${task}_${v}_s${s}"
         timeout ${EVAL_TIMEOUT:-300} python train/eval.py --checkpoint "$runs/$name/latest.pt" --cloud-mode train \
           --replicas ${EVAL_REPLICAS:-4} --episodes ${EVAL_EPISODES:-4} --actions "$a" ${EVAL_FLAGS:-} \
@@ -271,7 +273,7 @@ PY
       done; done
     done
     if [ -n "$sel" ]; then
-      for s in $seeds; do for v in ${VARIANTS:-ours rl}; do
+      for s in $seeds; do for v in $variants; do
         name="${task}_${v}_s${s}"
         timeout ${EVAL_SELECT_TIMEOUT:-900} python train/eval.py --checkpoint "$runs/$name" --select-best \
           --select-every "$sel" --cloud-mode train --replicas ${EVAL_REPLICAS:-4} --episodes ${EVAL_EPISODES:-4} \
@@ -282,7 +284,7 @@ PY
     wait
     for a in ${EVAL_ACTIONS:-mean} ${sel:+best}; do
       sfx=$(suffix "$a"); tables=()
-      for s in $seeds; do for v in ${VARIANTS:-ours rl}; do tables+=("$out/eval_${task}_${v}_s${s}$sfx/per_object.csv"); done; done
+      for s in $seeds; do for v in $variants; do tables+=("$out/eval_${task}_${v}_s${s}$sfx/per_object.csv"); done; done
       python train/eval.py --from-tables "${tables[@]}" --out "$out/eval_${task}$sfx" > "$out/eval_${task}$sfx.log" 2>&1 \
         || echo "eval join$sfx failed: $?" >> "$out/failures.txt"
     done
