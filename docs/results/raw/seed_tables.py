@@ -16,10 +16,10 @@ def row_of(d):
     return {k: float(val[hdr.index(k)].split()[0]) for k in K}
 
 
-def per_seed(d, suffix="", task="pull_drawer", seeds=range(5)):
-    """``{(method, metric): [per-seed percent]}`` for ours and rl of ``d/eval_<task>_<method>_s<seed><suffix>``."""
+def per_seed(d, suffix="", task="pull_drawer", seeds=range(5), methods=("ours", "rl")):
+    """``{(method, metric): [per-seed percent]}`` for each method of ``d/eval_<task>_<method>_s<seed><suffix>``."""
     out = {}
-    for m in ("ours", "rl"):
+    for m in methods:
         rows = [row_of(f"{d}/eval_{task}_{m}_s{s}{suffix}") for s in seeds]
         for k in K:
             out[(m, k)] = [r[k] for r in rows]
