@@ -667,6 +667,70 @@ def test_eval_uses_the_affordance_maps_the_run_trained_with():
     assert eval_cmd.build_parser().parse_args(["--checkpoint", "x"]).raycast_scores == "train"
 
 
+def test_eval_ablate_shows_the_policy_the_runs_untrained_cp(tmp_path, short_episodes, rl_checkpoint):
+    """--ablate: the run's initial CP (rebuilt from its seed, bitwise as run.py built it) scores the
+    objects in place of the checkpoint's, for the affordance channel (map), the MPO (mpo) or both;
+    the rest of what the policy sees stays the checkpoint's; the ablation is part of the maps column;
+    what cannot be ablated is refused by name."""
+    import eval as eval_cmd
+
+    r = make_runner(tmp_path / "run", "--task", "close_door", "--variant", "ours")
+    initial = {k: v.clone() for k, v in r.loop.predictor.state_dict().items()}  # before any CP update
+    r.learn(1)
+    ck, info = eval_cmd.load_checkpoint(str(tmp_path / "run" / "latest.pt"), "cpu")
+    # A CP trained to score one region of each object (a synthetic DGT), so that its map and its MPO
+    # differ from the initial CP's near-constant ones.
+    p = r.loop.points_obj0
+    dgt = ((p - p[:, :1]).norm(dim=-1) < 0.15).float()
+    r.loop.trainer.rounds = 1
+    for _ in range(20):
+        r.loop.trainer.update(p, dgt, torch.ones(p.shape[0]))
+    ck["affordance"]["predictor"] = r.loop.predictor.state_dict()
+    objs = eval_cmd.split_objects(info, "door", "train")
+    seen = {}
+    for ablate in (None, "map", "mpo", "both"):
+        env, runner, maps, loop = eval_cmd._build_policy_parts(ck, info, objs, 2, "cpu", "presampled", ablate=ablate)
+        assert all(torch.equal(loop.initial_predictor_state[k], initial[k]) for k in initial)
+        env.reset()
+        seen[ablate] = (env.affordance.clone(), env.mpo_robot.clone(), env.get_observations().clone(), maps)
+    def same(a, b):  # observations are TensorDicts
+        return all(torch.equal(a[k], b[k]) for k in a.keys())
+
+    none, abl_map, abl_mpo, both = (seen[a] for a in (None, "map", "mpo", "both"))
+    assert none[3] == "canonical" and abl_map[3] == "canonical (map: untrained CP)"
+    assert abl_mpo[3] == "canonical (MPO: untrained CP)" and both[3] == "canonical (map and MPO: untrained CP)"
+    assert not torch.equal(none[0], both[0]) and not torch.equal(none[1], both[1])  # the two CPs differ
+    assert torch.equal(abl_map[0], both[0]) and torch.equal(abl_map[1], none[1])  # map: channel ablated, MPO kept
+    assert torch.equal(abl_mpo[0], none[0]) and torch.equal(abl_mpo[1], both[1])  # mpo: the other way round
+    for a in ("map", "mpo", "both"):
+        assert not same(seen[a][2], none[2])  # the observation changed ...
+    # ... and "both" is exactly a checkpoint whose CP never trained
+    untrained = dict(ck, affordance=dict(ck["affordance"], predictor=initial))
+    env, _, _, _ = eval_cmd._build_policy_parts(untrained, info, objs, 2, "cpu", "presampled")
+    env.reset()
+    assert same(env.get_observations(), both[2])
+    # the command: a column of the tables, never pooled with an unablated evaluation
+    one = ["--checkpoint", str(tmp_path / "run" / "latest.pt"), "--device", "cpu", "--num-objects", "1",
+           "--episodes", "1", "--splits", "train", "--cloud-mode", "train"]
+    rows = eval_cmd.main(one + ["--ablate", "map", "--out", str(tmp_path / "e_map")])
+    assert rows[0]["maps"] == "canonical (map: untrained CP)"
+    eval_cmd.main(one + ["--out", str(tmp_path / "e_none")])
+    with pytest.raises(SystemExit, match="different task/variant/clouds/set/actions"):
+        eval_cmd.main(["--from-tables", str(tmp_path / "e_map" / "per_object.csv"),
+                       str(tmp_path / "e_none" / "per_object.csv"), "--out", str(tmp_path / "pooled")])
+    with pytest.raises(SystemExit, match="--ablate mpo: ray-cast clouds take the MPO from the observed map"):
+        eval_cmd.main(one[:-2] + ["--cloud-mode", "raycast", "--ablate", "mpo", "--out", str(tmp_path / "bad")])
+    with pytest.raises(SystemExit, match="variant 'rl' shows its policy no affordance to ablate"):
+        eval_cmd.main(["--checkpoint", rl_checkpoint, "--device", "cpu", "--num-objects", "1", "--episodes", "1",
+                       "--ablate", "both", "--out", str(tmp_path / "bad")])
+    with pytest.raises(SystemExit):
+        eval_cmd.main(one + ["--ablate", "cp", "--out", str(tmp_path / "bad")])
+    # ray-cast clouds: "both" loads the initial CP itself, which scores the transferred maps
+    env, _, maps, loop = eval_cmd._build_policy_parts(ck, info, objs, 1, "cpu", "raycast", ablate="both")
+    assert maps == "canonical (map and MPO: untrained CP)"
+    assert all(torch.equal(loop.predictor.state_dict()[k], initial[k]) for k in initial)
+
+
 def test_wall_clock_budget_stops_after_the_iteration_that_passes_it(tmp_path):
     r = make_runner(tmp_path, "--task", "pull_drawer", "--variant", "rl")
     r.max_seconds = 0.0

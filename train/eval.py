@@ -38,6 +38,15 @@ default, ``mean``; the kind is a column of every table, and the two are neither 
 ``--set`` the run trained with (``run.py --set``, kept in its run_info). The overrides in use are
 the ``set`` column of every table; checkpoints evaluated with different ones are neither pooled
 nor compared.
+
+``--ablate map|mpo|both`` (affordance variants) shows the policy what a Contact Predictor that never
+trained would show it: the run's own CP as initialised (rebuilt from the run's seed, as
+``train/run.py`` built it) scores the objects in place of the checkpoint's, for the affordance
+channel (``map``), the max-affordance point (``mpo``) or both. This is what a run whose CP gate never
+opened observes, so it asks whether a trained policy uses what its trained CP shows it. ``map`` and
+``mpo`` need pre-sampled clouds (in ray-cast mode the MPO is taken from the observed map); ``both``
+works with every cloud mode. The ablation is part of the ``maps`` column: an ablated evaluation is
+neither pooled with an unablated one nor compared against it.
 """
 
 from __future__ import annotations
@@ -75,6 +84,9 @@ EVAL_OWNED = {key: f"not an evaluation override (set by {by})" for key, by in {
 """``--set`` keys the evaluation sets itself, and what sets them (:func:`warp_afford.cli.refuse_owned`)."""
 ACTIONS = ("mean", "sample")
 """``--actions``: the policy's mean (deterministic, the paper's protocol) or samples of its Gaussian."""
+ABLATIONS = {"map": "map: untrained CP", "mpo": "MPO: untrained CP", "both": "map and MPO: untrained CP"}
+"""``--ablate``: what the run's initial (untrained) Contact Predictor scores in place of the checkpoint's, and
+how the ``maps`` column says so."""
 
 
 def run_overrides(info: dict, overrides: dict | None = None) -> dict:
@@ -86,19 +98,23 @@ def run_overrides(info: dict, overrides: dict | None = None) -> dict:
 
 
 def build_policy_env(ck: dict, info: dict, objs: list, replicas: int, device: str, cloud_mode: str,
-                     raycast_scores: str = "train", overrides: dict | None = None):
+                     raycast_scores: str = "train", overrides: dict | None = None, ablate: str | None = None):
     """(env, runner with the checkpoint's policy, maps) for ``objs`` x ``replicas`` envs: the env as the
     run observed it (points, extra observations such as the multitask one-hot over the run's object
     vocabulary), the checkpoint's Contact Predictor scoring these objects, frozen. ``maps``: the
     affordance maps the policy is shown (none, canonical, per_step). ``overrides``: task fields and env
     options of ``--set`` (e.g. ``success_fraction=0.75``; unknown ones are an error naming them), over
-    the run's own (:func:`run_overrides`)."""
-    env, runner, maps, _ = _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides)
+    the run's own (:func:`run_overrides`). ``ablate``: see :data:`ABLATIONS` (:func:`_ablate_maps`)."""
+    env, runner, maps, _ = _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides,
+                                               ablate)
     return env, runner, maps
 
 
-def _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_scores="train", overrides=None):
+def _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_scores="train", overrides=None,
+                        ablate=None):
     """:func:`build_policy_env` and its (frozen) affordance loop: ``(env, runner, maps, loop)``."""
+    import torch
+
     from warp_afford import make_env
     from warp_afford.affordance.loop import AffordanceCfg, AffordanceLoop, trained_raycast_scores
     from warp_afford.models import default_train_cfg
@@ -113,7 +129,22 @@ def _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_sc
                          cp_precision=info.get("cp_precision", "fp32"), object_vocab=info.get("object_vocab"),
                          raycast_scores=raycast_scores)
     maps = "none" if not acfg.uses_affordance else raycast_scores if cloud_mode == "raycast" else "canonical"
+    if ablate is not None:
+        if ablate not in ABLATIONS:
+            raise ValueError(f"ablate={ablate!r}: use one of {', '.join(ABLATIONS)}")
+        if not acfg.uses_affordance:
+            raise SystemExit(f"--ablate {ablate}: variant {acfg.variant!r} shows its policy no affordance to ablate")
+        if ablate == "mpo" and not acfg.uses_mpo:
+            raise SystemExit(f"--ablate mpo: variant {acfg.variant!r} has no MPO in its observation")
+        if ablate != "both" and cloud_mode == "raycast":
+            raise SystemExit(f"--ablate {ablate}: ray-cast clouds take the MPO from the observed map, so the map and "
+                             "the MPO cannot be ablated apart; use --cloud-mode presampled (or train, for a "
+                             "pre-sampled run) or --ablate both")
+        maps = f"{maps} ({ABLATIONS[ablate]})"
+    torch.manual_seed(int(info.get("seed", 0)))  # as train/run.py before its loop: the CP's initial weights
     loop = AffordanceLoop(env, acfg)
+    loop.initial_predictor_state = None if loop.predictor is None else copy.deepcopy(loop.predictor.state_dict())
+    loop.ablate = ablate
     loop.freeze()
     cfg = copy.deepcopy(ck.get("train_cfg") or default_train_cfg())
     for part in ("actor", "critic"):  # eval batches are small and their sizes vary: eager encoder
@@ -125,18 +156,43 @@ def _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_sc
 
 
 def _load_policy_weights(ck: dict, loop, runner) -> None:
-    """The checkpoint's Contact Predictor into ``loop`` (its scores and the env's maps refreshed) and its
-    actor into ``runner``, in place (captured step graphs keep reading the same tensors)."""
+    """The checkpoint's Contact Predictor into ``loop`` (its scores and the env's maps refreshed; then
+    ``loop.ablate``'s, :func:`_ablate_maps`) and its actor into ``runner``, in place (captured step
+    graphs keep reading the same tensors)."""
     aff = ck.get("affordance") or {}
     if loop.predictor is not None and "predictor" in aff:
         loop.predictor.load_state_dict(aff["predictor"])
         loop._refresh_scores()
         loop._update_env_maps()
+    if getattr(loop, "ablate", None):
+        _ablate_maps(loop, loop.ablate)
     runner.alg.load(ck, {"actor": True}, strict=True)
 
 
+def _ablate_maps(loop, ablate: str) -> None:
+    """Show the policy the scores of the run's initial Contact Predictor (``loop.initial_predictor_state``)
+    instead of the loaded one's: in the affordance channel (``map``), for the max-affordance point
+    (``mpo``) or both (``both``: the initial weights are loaded, so every cloud mode sees them)."""
+    if ablate == "both":
+        loop.predictor.load_state_dict(loop.initial_predictor_state)
+        loop._refresh_scores()
+        loop._update_env_maps()
+        return
+    trained = {k: v.clone() for k, v in loop.predictor.state_dict().items()}
+    scores_trained = loop.scores.clone()
+    loop.predictor.load_state_dict(loop.initial_predictor_state)
+    scores_initial = loop.trainer.predict(loop.points_obj0)
+    loop.predictor.load_state_dict(trained)
+    env = loop.env
+    # _update_env_maps: the channel and the MPO's selection from loop.scores; then the channel replaced.
+    loop.scores.copy_(scores_trained if ablate == "map" else scores_initial)
+    loop._update_env_maps()
+    env.affordance.copy_((scores_initial if ablate == "map" else scores_trained)[env.object_id])
+
+
 def policy_env(ck: dict, info: dict, objs: list, replicas: int, device: str, cloud_mode: str,
-               raycast_scores: str = "train", overrides: dict | None = None, cache: dict | None = None):
+               raycast_scores: str = "train", overrides: dict | None = None, cache: dict | None = None,
+               ablate: str | None = None):
     """:func:`build_policy_env`, reusing the env of the previous call through ``cache`` (a dict the
     caller keeps, e.g. over one run's ``--select-best`` candidates) when everything but the weights is
     the same (run_info, actor config, objects, replicas, clouds, maps, ``--set``): the env is put back
@@ -150,7 +206,7 @@ def policy_env(ck: dict, info: dict, objs: list, replicas: int, device: str, clo
     if cache is not None:
         has_cp = "predictor" in (ck.get("affordance") or {})
         key = json.dumps([info, (ck.get("train_cfg") or {}).get("actor"), [o.name for o in objs], replicas, device,
-                          cloud_mode, raycast_scores, sorted((overrides or {}).items()), has_cp],
+                          cloud_mode, raycast_scores, sorted((overrides or {}).items()), has_cp, ablate],
                          sort_keys=True, default=str)
         if cache.get("key") == key:
             env, runner, maps, loop = cache["parts"]
@@ -160,7 +216,7 @@ def policy_env(ck: dict, info: dict, objs: list, replicas: int, device: str, clo
             return env, runner, maps
         cache.clear()
     env, runner, maps, loop = _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_scores,
-                                                  overrides)
+                                                  overrides, ablate)
     if cache is not None:
         cache.update(key=key, parts=(env, runner, maps, loop), snapshot=env.state_dict())
     return env, runner, maps
@@ -168,12 +224,13 @@ def policy_env(ck: dict, info: dict, objs: list, replicas: int, device: str, clo
 
 def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
                         num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "train",
-                        overrides: dict | None = None, actions: str = "mean", cache: dict | None = None):
+                        overrides: dict | None = None, actions: str = "mean", cache: dict | None = None,
+                        ablate: str | None = None):
     """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split
     (``overrides``: ``--set`` task fields / env options, recorded as ``info["eval_set"]``; ``actions``:
     ``"mean"``, the deterministic policy of the paper's protocol, or ``"sample"``, actions drawn from
     the policy's Gaussian as in training, seeded by the run's seed: ``info["eval_actions"]``; ``cache``:
-    reuse the previous call's env, :func:`policy_env`)."""
+    reuse the previous call's env, :func:`policy_env`; ``ablate``: :data:`ABLATIONS`, in ``info["eval_maps"]``)."""
     import torch
 
     from warp_afford import resolve_device
@@ -198,7 +255,8 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
         print(f"[eval] {path}: no {split} objects to evaluate: split skipped", flush=True)
         return [], dict(info, eval_cloud_mode=cloud_mode, eval_maps="", eval_set=format_set(used),
                         eval_actions=actions, iteration=int(ck.get("iter", -1)))
-    env, runner, maps = policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides, cache)
+    env, runner, maps = policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides, cache,
+                                   ablate)
     info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, eval_set=format_set(used),
                 eval_actions=actions, iteration=int(ck.get("iter", -1)), object_families=object_families(objs))
     policy = runner.get_inference_policy(device)
@@ -348,10 +406,11 @@ def read_per_object_tables(paths) -> dict:
                                                                    "eval_set": r.get("set") or "",
                                                                    "eval_actions": r.get("actions") or "mean",
                                                                    "seed": r.get("seed") or None}))
-                if ((info["task"], info["variant"], info["eval_cloud_mode"], info["eval_set"], info["eval_actions"])
-                        != (r["task"], r["variant"], r["clouds"], r.get("set") or "", r.get("actions") or "mean")):
+                if ((info["task"], info["variant"], info["eval_cloud_mode"], info["eval_set"], info["eval_actions"],
+                     info["eval_maps"]) != (r["task"], r["variant"], r["clouds"], r.get("set") or "",
+                                            r.get("actions") or "mean", r.get("maps") or "")):
                     raise SystemExit(f"{path}: checkpoint {r['checkpoint']} appears with different "
-                                     "task/variant/clouds/set/actions")
+                                     "task/variant/clouds/set/actions/maps")
                 if any(x.object_id == r["object"] and x.split == r["split"] for x in table):
                     raise SystemExit(f"{path}: object {r['object']} ({r['split']}) of {r['checkpoint']} appears twice "
                                      "(the same evaluation given twice?)")
@@ -386,6 +445,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mean: the deterministic policy (the paper's protocol, default); sample: actions drawn from "
                         "the policy's Gaussian as in training (seeded by the run's seed), to see how much a policy "
                         "leans on its noise; a column of the tables: the two are neither pooled nor compared")
+    p.add_argument("--ablate", default=None, choices=list(ABLATIONS),
+                   help="show the policy the run's untrained (initial) Contact Predictor's scores instead of the "
+                        "checkpoint's: in the affordance channel (map), for the MPO (mpo) or both; what a run whose "
+                        "CP gate never opened sees. Part of the maps column (map / mpo need pre-sampled clouds)")
     p.add_argument("--baseline", default="rl",
                    help="method the others are compared with (difference of seed means, permutation p-value): "
                         "comparison.md / .csv when its checkpoints are among the given ones")
@@ -419,6 +482,8 @@ def main(argv=None):
     overrides = parse_set(args.overrides, EVAL_OWNED)
     if overrides and args.from_tables:
         parser.error("--set applies to evaluations; --from-tables reads tables whose 'set' column says how they were run")
+    if args.ablate and args.from_tables:
+        parser.error("--ablate applies to evaluations; --from-tables reads tables whose 'maps' column says how they were run")
 
     from warp_afford.metrics import (compare_methods, family_rows, object_rows, seed_metrics, summary_rows,
                                      write_csv_table, write_markdown_table)
@@ -464,7 +529,7 @@ def main(argv=None):
             rows, split_info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas,
                                                    args.num_objects, cloud_mode=args.cloud_mode,
                                                    raycast_scores=args.raycast_scores, overrides=overrides,
-                                                   actions=args.actions, cache=cache)
+                                                   actions=args.actions, cache=cache, ablate=args.ablate)
             families.update(split_info.get("object_families") or {})
             if rows or not info:  # a skipped (empty) split does not say how the others were evaluated
                 info = split_info
