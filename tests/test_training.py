@@ -688,7 +688,7 @@ def test_eval_ablate_shows_the_policy_the_runs_untrained_cp(tmp_path, short_epis
     ck["affordance"]["predictor"] = r.loop.predictor.state_dict()
     objs = eval_cmd.split_objects(info, "door", "train")
     seen = {}
-    for ablate in (None, "map", "mpo", "both"):
+    for ablate in (None, "map", "mpo", "both", "map_shuffled"):
         env, runner, maps, loop = eval_cmd._build_policy_parts(ck, info, objs, 2, "cpu", "presampled", ablate=ablate)
         assert all(torch.equal(loop.initial_predictor_state[k], initial[k]) for k in initial)
         env.reset()
@@ -702,8 +702,13 @@ def test_eval_ablate_shows_the_policy_the_runs_untrained_cp(tmp_path, short_epis
     assert not torch.equal(none[0], both[0]) and not torch.equal(none[1], both[1])  # the two CPs differ
     assert torch.equal(abl_map[0], both[0]) and torch.equal(abl_map[1], none[1])  # map: channel ablated, MPO kept
     assert torch.equal(abl_mpo[0], none[0]) and torch.equal(abl_mpo[1], both[1])  # mpo: the other way round
-    for a in ("map", "mpo", "both"):
+    for a in ("map", "mpo", "both", "map_shuffled"):
         assert not same(seen[a][2], none[2])  # the observation changed ...
+    # map_shuffled: each env's channel holds its own object's trained scores, permuted; the MPO is kept
+    shuf = seen["map_shuffled"]
+    assert shuf[3] == "canonical (map: trained scores shuffled over each object's points)"
+    assert torch.equal(shuf[1], none[1]) and not torch.equal(shuf[0], none[0])
+    assert torch.equal(shuf[0].sort(1).values, none[0].sort(1).values)
     # ... and "both" is exactly a checkpoint whose CP never trained
     untrained = dict(ck, affordance=dict(ck["affordance"], predictor=initial))
     env, _, _, _ = eval_cmd._build_policy_parts(untrained, info, objs, 2, "cpu", "presampled")

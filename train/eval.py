@@ -43,9 +43,11 @@ nor compared.
 trained would show it: the run's own CP as initialised (rebuilt from the run's seed, as
 ``train/run.py`` built it) scores the objects in place of the checkpoint's, for the affordance
 channel (``map``), the max-affordance point (``mpo``) or both. This is what a run whose CP gate never
-opened observes, so it asks whether a trained policy uses what its trained CP shows it. ``map`` and
-``mpo`` need pre-sampled clouds (in ray-cast mode the MPO is taken from the observed map); ``both``
-works with every cloud mode. The ablation is part of the ``maps`` column: an ablated evaluation is
+opened observes, so it asks whether a trained policy uses what its trained CP shows it.
+``--ablate map_shuffled`` is its control: the checkpoint's own scores of each object, moved to random
+points of that object (the values the policy trained on, without their location; the MPO kept).
+All but ``both`` need pre-sampled clouds (in ray-cast mode the MPO is taken from the observed map);
+``both`` works with every cloud mode. The ablation is part of the ``maps`` column: an ablated evaluation is
 neither pooled with an unablated one nor compared against it.
 """
 
@@ -84,9 +86,11 @@ EVAL_OWNED = {key: f"not an evaluation override (set by {by})" for key, by in {
 """``--set`` keys the evaluation sets itself, and what sets them (:func:`warp_afford.cli.refuse_owned`)."""
 ACTIONS = ("mean", "sample")
 """``--actions``: the policy's mean (deterministic, the paper's protocol) or samples of its Gaussian."""
-ABLATIONS = {"map": "map: untrained CP", "mpo": "MPO: untrained CP", "both": "map and MPO: untrained CP"}
-"""``--ablate``: what the run's initial (untrained) Contact Predictor scores in place of the checkpoint's, and
-how the ``maps`` column says so."""
+ABLATIONS = {"map": "map: untrained CP", "mpo": "MPO: untrained CP", "both": "map and MPO: untrained CP",
+             "map_shuffled": "map: trained scores shuffled over each object's points"}
+"""``--ablate``: what the run's initial (untrained) Contact Predictor scores in place of the checkpoint's (or,
+``map_shuffled``, the checkpoint's own scores moved to random points of the same object: the same values,
+no location), and how the ``maps`` column says so."""
 
 
 def run_overrides(info: dict, overrides: dict | None = None) -> dict:
@@ -136,7 +140,7 @@ def _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_sc
             raise SystemExit(f"--ablate {ablate}: variant {acfg.variant!r} shows its policy no affordance to ablate")
         if ablate == "mpo" and not acfg.uses_mpo:
             raise SystemExit(f"--ablate mpo: variant {acfg.variant!r} has no MPO in its observation")
-        if ablate != "both" and cloud_mode == "raycast":
+        if ablate != "both" and cloud_mode == "raycast":  # map_shuffled too: the ray-cast MPO follows the map
             raise SystemExit(f"--ablate {ablate}: ray-cast clouds take the MPO from the observed map, so the map and "
                              "the MPO cannot be ablated apart; use --cloud-mode presampled (or train, for a "
                              "pre-sampled run) or --ablate both")
@@ -145,6 +149,7 @@ def _build_policy_parts(ck, info, objs, replicas, device, cloud_mode, raycast_sc
     loop = AffordanceLoop(env, acfg)
     loop.initial_predictor_state = None if loop.predictor is None else copy.deepcopy(loop.predictor.state_dict())
     loop.ablate = ablate
+    loop.seed = int(info.get("seed", 0))
     loop.freeze()
     cfg = copy.deepcopy(ck.get("train_cfg") or default_train_cfg())
     for part in ("actor", "critic"):  # eval batches are small and their sizes vary: eager encoder
@@ -170,9 +175,21 @@ def _load_policy_weights(ck: dict, loop, runner) -> None:
 
 
 def _ablate_maps(loop, ablate: str) -> None:
+    import torch
+
     """Show the policy the scores of the run's initial Contact Predictor (``loop.initial_predictor_state``)
     instead of the loaded one's: in the affordance channel (``map``), for the max-affordance point
-    (``mpo``) or both (``both``: the initial weights are loaded, so every cloud mode sees them)."""
+    (``mpo``) or both (``both``: the initial weights are loaded, so every cloud mode sees them).
+    ``map_shuffled``: the channel holds the loaded CP's scores of each object permuted over that
+    object's points (one permutation per object, drawn from the run's seed), the MPO stays the loaded
+    CP's: the values the policy trained on, without their location."""
+    env = loop.env
+    if ablate == "map_shuffled":
+        g = torch.Generator(device="cpu").manual_seed(int(loop.seed) + 4099)
+        perm = torch.stack([torch.randperm(loop.scores.shape[1], generator=g) for _ in range(loop.scores.shape[0])])
+        shuffled = torch.gather(loop.scores, 1, perm.to(loop.scores.device))
+        env.affordance.copy_(shuffled[env.object_id])
+        return
     if ablate == "both":
         loop.predictor.load_state_dict(loop.initial_predictor_state)
         loop._refresh_scores()
@@ -183,7 +200,6 @@ def _ablate_maps(loop, ablate: str) -> None:
     loop.predictor.load_state_dict(loop.initial_predictor_state)
     scores_initial = loop.trainer.predict(loop.points_obj0)
     loop.predictor.load_state_dict(trained)
-    env = loop.env
     # _update_env_maps: the channel and the MPO's selection from loop.scores; then the channel replaced.
     loop.scores.copy_(scores_trained if ablate == "map" else scores_initial)
     loop._update_env_maps()
@@ -448,7 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ablate", default=None, choices=list(ABLATIONS),
                    help="show the policy the run's untrained (initial) Contact Predictor's scores instead of the "
                         "checkpoint's: in the affordance channel (map), for the MPO (mpo) or both; what a run whose "
-                        "CP gate never opened sees. Part of the maps column (map / mpo need pre-sampled clouds)")
+                        "CP gate never opened sees. map_shuffled: the checkpoint's scores moved to random points of "
+                        "the same object (its values without their location). Part of the maps column (all but "
+                        "both need pre-sampled clouds)")
     p.add_argument("--baseline", default="rl",
                    help="method the others are compared with (difference of seed means, permutation p-value): "
                         "comparison.md / .csv when its checkpoints are among the given ones")
