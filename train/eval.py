@@ -175,14 +175,14 @@ def _load_policy_weights(ck: dict, loop, runner) -> None:
 
 
 def _ablate_maps(loop, ablate: str) -> None:
-    import torch
-
     """Show the policy the scores of the run's initial Contact Predictor (``loop.initial_predictor_state``)
     instead of the loaded one's: in the affordance channel (``map``), for the max-affordance point
     (``mpo``) or both (``both``: the initial weights are loaded, so every cloud mode sees them).
     ``map_shuffled``: the channel holds the loaded CP's scores of each object permuted over that
     object's points (one permutation per object, drawn from the run's seed), the MPO stays the loaded
     CP's: the values the policy trained on, without their location."""
+    import torch
+
     env = loop.env
     if ablate == "map_shuffled":
         g = torch.Generator(device="cpu").manual_seed(int(loop.seed) + 4099)
