@@ -1,5 +1,6 @@
 """Per-seed ASR / MP (%) of the eval folders under docs/results/raw, for the sessions' compare.py scripts."""
 import csv
+import gzip
 import os
 
 K = ("train_asr", "test_asr", "train_mp", "test_mp")
@@ -61,3 +62,25 @@ def print_perf(files):
         parts = "  ".join(f"{k} {v:4.0f}" for k, v in p["ms_per_iteration"].items())
         print(f"{os.path.basename(f)[5:-5]:17s} {parts}  sum {sum(p['ms_per_iteration'].values()):5.0f}  "
               f"env-steps/s {p['env_steps_per_s']:6.0f}  iterations {p['iterations_timed'] + 1}")
+
+
+def curve(path, column):
+    """``{iteration: value}`` of one column (``<task>_<run>:<tag>``) of a curves CSV of ``train/curves.py``."""
+    with gzip.open(path, "rt") if path.endswith(".gz") else open(path) as f:
+        rows = list(csv.reader(f))
+    c = rows[0].index(column)
+    return {int(r[0]): float(r[c]) for r in rows[1:] if r[c] != ""}
+
+
+def paired_sign_flip_p(d, max_exact=16, samples=100_000, seed=0):
+    """Two-sided sign-flip p of the mean of paired differences ``d``: exact (all 2^n flips) for
+    n <= ``max_exact``, else ``samples`` random flips (plus the observed one)."""
+    import numpy as np
+
+    d = np.asarray(d, float)
+    obs = abs(d.mean())
+    if d.size <= max_exact:
+        flips = np.array(np.meshgrid(*[[1, -1]] * len(d))).reshape(len(d), -1).T
+        return float(np.mean(np.abs((flips * d).mean(1)) >= obs - 1e-12))
+    flips = np.random.default_rng(seed).choice([-1.0, 1.0], size=(samples, d.size))
+    return float((1 + np.sum(np.abs((flips * d).mean(1)) >= obs - 1e-12)) / (samples + 1))

@@ -5,16 +5,14 @@ flags (session 41's seeds 0-4, plus step 1's seeds 5-9 where that round ran). Do
 its CP trains from the start? Run from the repository root:
 python docs/results/raw/prepared/odg_compare.py DIR [DIR59] > DIR/compare.txt
 (DIR: the gate-0 round's raw folder; DIR59: step 1's folder with seeds 5-9 of the gated round, if it ran)"""
-import csv
 import glob
-import gzip
 import os
 import sys
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs/results/raw
-from seed_tables import K, fmt, per_seed, print_perf  # noqa: E402
+from seed_tables import K, curve, fmt, paired_sign_flip_p, per_seed, print_perf  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
@@ -25,14 +23,6 @@ SEEDS = range(10)
 T = "open_door"
 GATE = 0.1  # the gated rounds' AffordanceCfg.success_gate
 evals = (("mean action", ""), ("sampled actions", "_sample"), ("best snapshot (mean action)", "_best"))
-
-
-def paired_sign_flip_p(d):
-    """Two-sided exact sign-flip p of the mean of paired differences ``d`` (2^n flips)."""
-    d = np.asarray(d, float)
-    obs = abs(d.mean())
-    flips = np.array(np.meshgrid(*[[1, -1]] * len(d))).reshape(len(d), -1).T
-    return float(np.mean(np.abs((flips * d).mean(1)) >= obs - 1e-12))
 
 
 def gated(suffix):
@@ -72,9 +62,7 @@ print("== seeds with train ASR < 5 % (mean action): "
 
 
 def series(d, run, tag="Episode/success_rate"):
-    rows = list(csv.reader(gzip.open(f"{d}/curves_{T}_10min.csv.gz", "rt")))
-    c = rows[0].index(f"{T}_{run}:{tag}")
-    return {int(r[0]): float(r[c]) for r in rows[1:] if r[c] != ""}
+    return curve(f"{d}/curves_{T}_10min.csv.gz", f"{T}_{run}:{tag}")
 
 
 print("== per seed: the MPO's distance to the handle at the end (the centroid's is ~0.275 m), the success EMA's "

@@ -4,9 +4,7 @@ same card kind, envs and process count; ours vs rl at the longer budget, each ru
 own 10-minute ASR (paired), and whether a gate-closed ours seed or a collapsed rl seed recovers. Run from the
 repository root:
 python docs/results/raw/prepared/odh17_compare.py DIR > DIR/compare.txt  (DIR: the new round's raw folder)"""
-import csv
 import glob
-import gzip
 import json
 import os
 import sys
@@ -14,7 +12,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs/results/raw
-from seed_tables import fmt, per_seed, print_ours_vs_rl, print_perf  # noqa: E402
+from seed_tables import curve, fmt, paired_sign_flip_p, per_seed, print_ours_vs_rl, print_perf  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
@@ -25,14 +23,6 @@ CURVES = sorted(glob.glob(f"{D}/curves_{T}_*min.csv.gz"))[-1]  # e.g. curves_ope
 MIN = os.path.basename(CURVES).split("_")[-1][:-len("min.csv.gz")]  # the minutes of the resumed runs
 GATE = 0.1  # AffordanceCfg.success_gate
 evals = (("mean action", ""), ("sampled actions", "_sample"))
-
-
-def paired_sign_flip_p(d):
-    """Two-sided exact sign-flip p of the mean of paired differences ``d`` (2^n flips)."""
-    d = np.asarray(d, float)
-    obs = abs(d.mean())
-    flips = np.array(np.meshgrid(*[[1, -1]] * len(d))).reshape(len(d), -1).T
-    return float(np.mean(np.abs((flips * d).mean(1)) >= obs - 1e-12))
 
 
 print(f"== ours vs rl, handle_weight=0, {MIN} min (10 + {int(MIN) - 10} resumed; ASR / MP %, 5 seeds, mean ± std [per seed]; "
@@ -53,9 +43,7 @@ for name, suffix in evals:
 
 
 def series(run, tag="Episode/success_rate"):
-    rows = list(csv.reader(gzip.open(CURVES, "rt")))
-    c = rows[0].index(f"{T}_{run}:{tag}")
-    return {int(r[0]): float(r[c]) for r in rows[1:] if r[c] != ""}
+    return curve(CURVES, f"{T}_{run}:{tag}")
 
 
 print(f"== ours' CP gate (mean success EMA > {GATE}) over the {MIN} minutes; rl's same statistic (no CP to gate)")

@@ -3,16 +3,14 @@
 minutes and process count) into 10 vs 10; the CP gate of every ours seed against its ASR; where the iterations
 went. Run from the repository root:
 python docs/results/raw/prepared/odh59_compare.py DIR > DIR/compare.txt  (DIR: the new round's raw folder)"""
-import csv
 import glob
-import gzip
 import os
 import sys
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs/results/raw
-from seed_tables import K, fmt, per_seed, print_perf  # noqa: E402
+from seed_tables import K, curve, fmt, per_seed, print_perf  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
@@ -50,15 +48,8 @@ print("== seeds with train ASR < 5 % (mean action): "
       f"ours {sum(v < 5 for v in x[('ours', 'train_asr')])}/10  rl {sum(v < 5 for v in x[('rl', 'train_asr')])}/10")
 
 
-def curves(d):
-    rows = list(csv.reader(gzip.open(f"{d}/curves_{T}_10min.csv.gz", "rt")))
-    return rows[0], rows[1:]
-
-
 def series(d, run, tag="Episode/success_rate"):
-    hdr, rows = curves(d)
-    c = hdr.index(f"{T}_{run}:{tag}")
-    return {int(r[0]): float(r[c]) for r in rows if r[c] != ""}
+    return curve(f"{d}/curves_{T}_10min.csv.gz", f"{T}_{run}:{tag}")
 
 
 print(f"== ours' CP gate (mean success EMA > {GATE}): first open iteration, iterations open (= CP updates), "

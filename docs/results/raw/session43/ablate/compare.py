@@ -7,8 +7,12 @@ objects of the paired per-object success differences (100k random flips). Run fr
 python docs/results/raw/session43/ablate/compare.py > docs/results/raw/session43/ablate/compare.txt"""
 import csv
 import os
+import sys
 
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # docs/results/raw
+from seed_tables import paired_sign_flip_p  # noqa: E402
 
 D = os.path.dirname(os.path.abspath(__file__))
 RUNS = (("session 41, handle_weight=0, ours s1 (gate open)", "r2e2_s1"),
@@ -24,14 +28,6 @@ def per_object(folder):
     return {r["object"]: float(r["rate"]) for r in rows}, rows[0]["maps"], int(rows[0]["episodes"])
 
 
-def sign_flip_p(d, samples=100_000, seed=0):
-    d = np.asarray(d, float)
-    obs = abs(d.mean())
-    rng = np.random.default_rng(seed)
-    flips = rng.choice([-1.0, 1.0], size=(samples, d.size))
-    return float((1 + np.sum(np.abs((flips * d).mean(1)) >= obs - 1e-12)) / (samples + 1))
-
-
 print("train ASR (%) per condition; change against the unablated checkpoint, paired over the objects")
 for name, prefix in RUNS:
     if not os.path.exists(f"{D}/{prefix}_none/per_object.csv"):
@@ -45,4 +41,4 @@ for name, prefix in RUNS:
         d = np.array([x[o] - base[o] for o in base])
         print(f"--ablate {c:12s} ({maps}): {100 * np.mean(list(x.values())):5.1f}  change {100 * d.mean():+6.1f}  "
               f"objects worse / better / same {int((d < 0).sum())} / {int((d > 0).sum())} / {int((d == 0).sum())}  "
-              f"p {sign_flip_p(d):.4f}")
+              f"p {paired_sign_flip_p(d):.4f}")
