@@ -693,6 +693,7 @@ def test_eval_ablate_shows_the_policy_the_runs_untrained_cp(tmp_path, short_epis
         assert all(torch.equal(loop.initial_predictor_state[k], initial[k]) for k in initial)
         env.reset()
         seen[ablate] = (env.affordance.clone(), env.mpo_robot.clone(), env.get_observations().clone(), maps)
+
     def same(a, b):  # observations are TensorDicts
         return all(torch.equal(a[k], b[k]) for k in a.keys())
 
