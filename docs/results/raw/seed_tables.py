@@ -84,3 +84,31 @@ def paired_sign_flip_p(d, max_exact=16, samples=100_000, seed=0):
         return float(np.mean(np.abs((flips * d).mean(1)) >= obs - 1e-12))
     flips = np.random.default_rng(seed).choice([-1.0, 1.0], size=(samples, d.size))
     return float((1 + np.sum(np.abs((flips * d).mean(1)) >= obs - 1e-12)) / (samples + 1))
+
+
+def print_ablations(d, runs, conditions=("none", "map", "mpo", "both", "map_shuffled")):
+    """Train ASR (%) of each ``eval.py --ablate`` condition of each ``(name, prefix)`` in ``runs``, from
+    ``d/<prefix>_<condition>/per_object.csv``, against the unablated ``<prefix>_none``: the change, the
+    objects worse / better / same, and the sign-flip p of the paired per-object differences. Conditions
+    not evaluated are skipped."""
+    import numpy as np
+
+    def per_object(folder):
+        rows = list(csv.DictReader(open(f"{d}/{folder}/per_object.csv")))
+        return {r["object"]: float(r["rate"]) for r in rows}, rows[0]["maps"], int(rows[0]["episodes"])
+
+    print("train ASR (%) per condition; change against the unablated checkpoint, paired over the objects")
+    for name, prefix in runs:
+        if not os.path.exists(f"{d}/{prefix}_none/per_object.csv"):
+            continue
+        base, maps, eps = per_object(f"{prefix}_none")
+        print(f"== {name}: {len(base)} train objects x {eps} episodes, unablated ({maps}) "
+              f"{100 * np.mean(list(base.values())):.1f}")
+        for c in conditions[1:]:
+            if not os.path.exists(f"{d}/{prefix}_{c}/per_object.csv"):
+                continue
+            x, maps, _ = per_object(f"{prefix}_{c}")
+            diff = np.array([x[o] - base[o] for o in base])
+            print(f"--ablate {c:12s} ({maps}): {100 * np.mean(list(x.values())):5.1f}  change {100 * diff.mean():+6.1f}  "
+                  f"objects worse / better / same {int((diff < 0).sum())} / {int((diff > 0).sum())} / "
+                  f"{int((diff == 0).sum())}  p {paired_sign_flip_p(diff):.4f}")
