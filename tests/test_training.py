@@ -407,7 +407,27 @@ def test_eval_maps_and_export_commands(tmp_path, short_episodes, monkeypatch):
     torch.testing.assert_close(runs["mean", "a"], runs["mean", "b"], rtol=0, atol=0)
     torch.testing.assert_close(runs["sample", "a"], runs["sample", "b"], rtol=0, atol=0)
     assert (runs["sample", "a"] - runs["mean", "a"]).abs().mean() > 0.3  # std 1.0 draws, far from the mean
+    # --noise-scale S: mean + S * (draw - mean) from the same draws; S = 0 is exactly the mean action
+    for scale in ("0", "0.5"):
+        seen.clear()
+        rows = eval_cmd.main(one + ["--actions", "sample", "--noise-scale", scale,
+                                    "--out", str(tmp_path / f"act_scale_{scale}")])
+        assert rows[0]["actions"] == f"sample x{scale}" and len(seen) == 8
+        runs["scale", scale] = torch.stack(seen)
+    torch.testing.assert_close(runs["scale", "0"], runs["mean", "a"], rtol=0, atol=0)  # the whole episode
+    first = runs["mean", "a"][0]  # the first step sees the same observation in every run
+    torch.testing.assert_close(runs["scale", "0.5"][0] - first, 0.5 * (runs["sample", "a"][0] - first))
+    assert not torch.equal(runs["scale", "0.5"], runs["sample", "a"])
     monkeypatch.setattr(AffordEnv, "step", step)
+    with pytest.raises(SystemExit, match="different task/variant/clouds/set/actions"):
+        eval_cmd.main(["--from-tables", str(tmp_path / "act_sample_a" / "per_object.csv"),
+                       str(tmp_path / "act_scale_0.5" / "per_object.csv"), "--out", str(tmp_path / "pooled3")])
+    for bad, what in ((["--noise-scale", "0.5"], "use it with --actions sample"),
+                      (["--actions", "sample", "--noise-scale", "-1"], "must be a finite number >= 0")):
+        with pytest.raises(SystemExit):
+            eval_cmd.main(one + bad + ["--out", str(tmp_path / "bad")])
+        with pytest.raises(ValueError, match=what):
+            eval_cmd.actions_label(*(("mean", 0.5) if "-1" not in bad else ("sample", -1.0)))
     assert ",sample," in (tmp_path / "act_sample_a" / "per_object.csv").read_text()
     with pytest.raises(SystemExit, match="different task/variant/clouds/set/actions"):
         eval_cmd.main(["--from-tables", str(tmp_path / "act_mean_a" / "per_object.csv"),

@@ -32,6 +32,10 @@ policy trained with (``canonical`` for a pre-sampled run, whose maps are the can
 its mean (seeded by the run's seed): a policy whose stochastic success is far above its deterministic
 ASR leans on its noise (session 33's pull_drawer runs, std still 1.0). The paper's protocol is the
 default, ``mean``; the kind is a column of every table, and the two are neither pooled nor compared.
+``--noise-scale S`` (with ``sample``) draws ``mean + S * (sample - mean)``: the same draws with the
+noise scaled, from the mean (``S = 0``: exactly the mean action) to the training's (``S = 1``); the
+column then reads ``sample x<S>``. Between a policy that scores 0 with its mean and 34 % sampled
+(session 44's ours s7), a few scales tell how much noise its success needs.
 
 ``--set KEY=VALUE`` (repeatable) changes a task field or env option for the evaluation, e.g.
 ``--set success_fraction=0.75`` (an open task then needs 75 % of the joint range), on top of the
@@ -86,6 +90,18 @@ EVAL_OWNED = {key: f"not an evaluation override (set by {by})" for key, by in {
 """``--set`` keys the evaluation sets itself, and what sets them (:func:`warp_afford.cli.refuse_owned`)."""
 ACTIONS = ("mean", "sample")
 """``--actions``: the policy's mean (deterministic, the paper's protocol) or samples of its Gaussian."""
+
+
+def actions_label(actions: str, noise_scale: float = 1.0) -> str:
+    """The ``actions`` column: ``mean``, ``sample`` or, with the noise scaled, ``sample x<noise_scale>``."""
+    if actions not in ACTIONS:
+        raise ValueError(f"actions={actions!r}: use one of {', '.join(ACTIONS)}")
+    if not (noise_scale >= 0.0 and noise_scale != float("inf")):
+        raise ValueError(f"noise_scale={noise_scale!r}: must be a finite number >= 0")
+    if noise_scale != 1.0 and actions != "sample":
+        raise ValueError(f"noise_scale={noise_scale:g} scales the noise of sampled actions: use it with "
+                         f"--actions sample (got --actions {actions})")
+    return actions if noise_scale == 1.0 else f"sample x{noise_scale:g}"
 ABLATIONS = {"map": "map: untrained CP", "mpo": "MPO: untrained CP", "both": "map and MPO: untrained CP",
              "map_shuffled": "map: trained scores shuffled over each object's points"}
 """``--ablate``: what the run's initial (untrained) Contact Predictor scores in place of the checkpoint's (or,
@@ -241,12 +257,13 @@ def policy_env(ck: dict, info: dict, objs: list, replicas: int, device: str, clo
 def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int, replicas: int,
                         num_objects: int | None = None, cloud_mode: str = "raycast", raycast_scores: str = "train",
                         overrides: dict | None = None, actions: str = "mean", cache: dict | None = None,
-                        ablate: str | None = None):
+                        ablate: str | None = None, noise_scale: float = 1.0):
     """Per-object episode table (``metrics.ObjectSuccess`` rows) of one checkpoint on one split
     (``overrides``: ``--set`` task fields / env options, recorded as ``info["eval_set"]``; ``actions``:
     ``"mean"``, the deterministic policy of the paper's protocol, or ``"sample"``, actions drawn from
     the policy's Gaussian as in training, seeded by the run's seed: ``info["eval_actions"]``; ``cache``:
-    reuse the previous call's env, :func:`policy_env`; ``ablate``: :data:`ABLATIONS`, in ``info["eval_maps"]``)."""
+    reuse the previous call's env, :func:`policy_env`; ``ablate``: :data:`ABLATIONS`, in ``info["eval_maps"]``;
+    ``noise_scale``: with ``"sample"``, the draws' distance from the mean scaled by it, :func:`actions_label`)."""
     import torch
 
     from warp_afford import resolve_device
@@ -254,8 +271,7 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     from warp_afford.metrics import episode_success_table
     from warp_afford.tasks import get_task
 
-    if actions not in ACTIONS:
-        raise ValueError(f"actions={actions!r}: use one of {', '.join(ACTIONS)}")
+    label = actions_label(actions, noise_scale)
     overrides = dict(overrides or {})
     refuse_owned(overrides, EVAL_OWNED)
     device = resolve_device(device)
@@ -270,16 +286,22 @@ def evaluate_checkpoint(path: str, split: str, device: str | None, episodes: int
     if not objs:
         print(f"[eval] {path}: no {split} objects to evaluate: split skipped", flush=True)
         return [], dict(info, eval_cloud_mode=cloud_mode, eval_maps="", eval_set=format_set(used),
-                        eval_actions=actions, iteration=int(ck.get("iter", -1)))
+                        eval_actions=label, iteration=int(ck.get("iter", -1)))
     env, runner, maps = policy_env(ck, info, objs, replicas, device, cloud_mode, raycast_scores, overrides, cache,
                                    ablate)
     info = dict(info, eval_cloud_mode=cloud_mode, eval_maps=maps, eval_set=format_set(used),
-                eval_actions=actions, iteration=int(ck.get("iter", -1)), object_families=object_families(objs))
+                eval_actions=label, iteration=int(ck.get("iter", -1)), object_families=object_families(objs))
     policy = runner.get_inference_policy(device)
     if actions == "sample":  # the training's stochastic policy (the env clips to [-1, 1] as in training)
         torch.manual_seed(int(info.get("seed", 0)) + 2000)
         actor = policy
-        policy = lambda obs: actor(obs, stochastic_output=True)  # noqa: E731
+        if noise_scale == 1.0:
+            policy = lambda obs: actor(obs, stochastic_output=True)  # noqa: E731
+        else:
+            def policy(obs):  # the draw, then its distance from the mean (kept by the distribution) scaled
+                sample = actor(obs, stochastic_output=True)
+                mean = actor.distribution.mean
+                return mean + noise_scale * (sample - mean)
     env.reset()
     obs = env.get_observations()
     ids, succ = [], []
@@ -461,6 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mean: the deterministic policy (the paper's protocol, default); sample: actions drawn from "
                         "the policy's Gaussian as in training (seeded by the run's seed), to see how much a policy "
                         "leans on its noise; a column of the tables: the two are neither pooled nor compared")
+    p.add_argument("--noise-scale", type=float, default=1.0,
+                   help="with --actions sample: draw mean + S * (sample - mean), the noise scaled by S (0: the mean "
+                        "action, 1: the training's, default); the actions column reads 'sample xS'")
     p.add_argument("--ablate", default=None, choices=list(ABLATIONS),
                    help="show the policy the run's untrained (initial) Contact Predictor's scores instead of the "
                         "checkpoint's: in the affordance channel (map), for the MPO (mpo) or both; what a run whose "
@@ -502,6 +527,10 @@ def main(argv=None):
         parser.error("--set applies to evaluations; --from-tables reads tables whose 'set' column says how they were run")
     if args.ablate and args.from_tables:
         parser.error("--ablate applies to evaluations; --from-tables reads tables whose 'maps' column says how they were run")
+    try:
+        actions_label(args.actions, args.noise_scale)
+    except ValueError as e:
+        parser.error(f"--noise-scale: {e}")
 
     from warp_afford.metrics import (compare_methods, family_rows, object_rows, seed_metrics, summary_rows,
                                      write_csv_table, write_markdown_table)
@@ -547,7 +576,8 @@ def main(argv=None):
             rows, split_info = evaluate_checkpoint(ck, split, args.device, args.episodes, args.replicas,
                                                    args.num_objects, cloud_mode=args.cloud_mode,
                                                    raycast_scores=args.raycast_scores, overrides=overrides,
-                                                   actions=args.actions, cache=cache, ablate=args.ablate)
+                                                   actions=args.actions, cache=cache, ablate=args.ablate,
+                                                   noise_scale=args.noise_scale)
             families.update(split_info.get("object_families") or {})
             if rows or not info:  # a skipped (empty) split does not say how the others were evaluated
                 info = split_info
