@@ -1426,6 +1426,78 @@ def test_bounds_loss_adds_its_gradient_to_the_means_and_pulls_them_inside(tmp_pa
         run.runner_cfg(args_for(tmp_path, "--bounds-loss-coef", "-1"), 2, True)
 
 
+def test_log_std_lr_steps_the_std_at_its_own_rate_and_resumes_across_groupings(tmp_path):
+    """``--log-std-lr R``: the actor's std parameter is an optimiser group of its own whose every step
+    uses R while the KL schedule moves the other group's rate; Adam's first step moves every std
+    component by R (|m / sqrt(v)| = 1) and every other parameter by at most the schedule's rate.
+    run_info records R and a resume keeps it; a checkpoint of either grouping loads into the other
+    with each parameter's Adam state where it belongs; bad rates are refused."""
+    import copy
+
+    import run
+
+    r = make_runner(tmp_path / "s", "--task", "close_door", "--variant", "rl", "--log-std-lr", "0.01")
+    alg = r.alg
+    std = alg.actor.distribution.log_std_param
+    groups = alg.optimizer.param_groups
+    assert len(groups) == 2 and groups[1]["params"] == [std] and groups[1]["fixed_lr"]
+    assert all(q is not std for q in groups[0]["params"])
+    seen, first = [], {}
+
+    def before(opt, a, k):
+        if not first:
+            first["std"], first["w"] = std.detach().clone(), alg.actor.mlp[0].weight.detach().clone()
+
+    def after(opt, a, k):
+        seen.append((opt.param_groups[0]["lr"], opt.param_groups[1]["lr"]))
+        if "moved" not in first:
+            first["moved"] = ((std.detach() - first["std"]).abs(), (alg.actor.mlp[0].weight.detach() - first["w"]).abs(),
+                              opt.param_groups[0]["lr"])
+
+    h1, h2 = alg.optimizer.register_step_pre_hook(before), alg.optimizer.register_step_post_hook(after)
+    collect_rollout(r)
+    alg.update()
+    h1.remove(), h2.remove()
+    assert len(seen) == alg.num_learning_epochs * alg.num_mini_batches
+    assert all(b == 0.01 for _, b in seen) and len({a for a, _ in seen}) > 1  # fixed vs the schedule's
+    d_std, d_w, lr0 = first["moved"]
+    torch.testing.assert_close(d_std, torch.full_like(d_std, 0.01), rtol=1e-3, atol=0)
+    assert float(d_w.max()) <= lr0 * 1.001 < 0.01
+    r.save(str(tmp_path / "s" / "model_x.pt"))
+    ck = torch.load(tmp_path / "s" / "latest.pt", weights_only=False)
+    assert ck["run_info"]["log_std_lr"] == 0.01 and ck["train_cfg"]["algorithm"]["log_std_lr"] == 0.01
+    assert len(ck["optimizer_state_dict"]["param_groups"]) == 2
+    assert resumed_args(tmp_path / "s" / "latest.pt").log_std_lr == 0.01  # kept from the run
+    assert resumed_args(tmp_path / "s" / "latest.pt", "--log-std-lr", "0").log_std_lr == 0.0
+    # the Adam state of each parameter, by identity, across the two groupings
+    def moments(a):
+        return {id(q): a.optimizer.state[q]["exp_avg"].clone() for g in a.optimizer.param_groups for q in g["params"]
+                if q in a.optimizer.state}
+
+    def named(a):
+        ids = {id(q): n for n, q in list(a.actor.named_parameters()) + list(a.critic.named_parameters())}
+        return {ids[k]: v for k, v in moments(a).items()}
+
+    want = named(alg)
+    plain = make_runner(tmp_path / "p", "--task", "close_door", "--variant", "rl")
+    assert len(plain.alg.optimizer.param_groups) == 1
+    plain.alg.load(copy.deepcopy(ck), None, True)  # two groups into one
+    got = named(plain.alg)
+    assert got.keys() == want.keys() and all(torch.equal(got[n], want[n]) for n in want)
+    assert "fixed_lr" not in plain.alg.optimizer.param_groups[0]
+    plain.save(str(tmp_path / "p" / "model_x.pt"))
+    one = torch.load(tmp_path / "p" / "latest.pt", weights_only=False)
+    again = make_runner(tmp_path / "a", "--task", "close_door", "--variant", "rl", "--log-std-lr", "0.02")
+    again.alg.load(one, None, True)  # one group into two
+    back = named(again.alg)
+    assert back.keys() == want.keys() and all(torch.equal(back[n], want[n]) for n in want)
+    assert again.alg.optimizer.param_groups[1]["lr"] == 0.02
+    off = run.runner_cfg(args_for(tmp_path, "--log-std-lr", "0"), 2, True)[0]
+    assert "log_std_lr" not in off["algorithm"]  # 0: the schedule's rate, the config as before the flag
+    with pytest.raises(SystemExit, match=r"--log-std-lr -1: give a rate > 0"):
+        run.runner_cfg(args_for(tmp_path, "--log-std-lr", "-1"), 2, True)
+
+
 def test_lr_max_caps_the_schedule_without_winding_up_and_resumes_with_it(tmp_path):
     """``--lr-max`` caps the rate on its own: a schedule that always sees too small a KL climbs x 1.5
     per mini-batch only up to the ceiling and stays there; once the KL is too large it comes down

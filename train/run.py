@@ -134,6 +134,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "reference; rl_games uses 1e-4). The env clips actions to [-1, 1], and a mean far beyond "
                         "drives its joint at full rate whatever the noise draws (Loss/mu_beyond_clip logs the "
                         "share of means beyond the clip either way). A resumed run keeps its own unless this is given")
+    p.add_argument("--log-std-lr", type=float, default=None,
+                   help="a fixed learning rate for the policy's std parameter, in its own optimiser group apart from "
+                        "the adaptive KL schedule (default: off, the schedule's rate, as in the reference). Under the "
+                        "schedule's 1e-5..1e-4 the std barely leaves 1 in a 10-minute run (warp_afford.ppo). A "
+                        "resumed run keeps its own unless this is given (0 turns it off; the optimiser state is "
+                        "regrouped either way)")
     p.add_argument("--kl-schedule", choices=("minibatch", "update"), default=None,
                    help="when the adaptive learning rate changes: after every mini-batch (rsl-rl's, the default) or "
                         "once per PPO update on the whole update's KL (warp_afford.ppo). A resumed run keeps its own "
@@ -228,6 +234,12 @@ def runner_cfg(args, num_envs: int, cpu: bool):
             raise SystemExit(f"--bounds-loss-coef {bounds:g}: give a coefficient >= 0 (0 turns the bounds loss off)")
         if bounds > 0:
             train_cfg["algorithm"]["bounds_loss_coef"] = float(bounds)
+    std_lr = getattr(args, "log_std_lr", None)
+    if std_lr is not None:
+        if not (math.isfinite(std_lr) and std_lr >= 0):
+            raise SystemExit(f"--log-std-lr {std_lr:g}: give a rate > 0 (0 turns the std's own rate off)")
+        if std_lr > 0:
+            train_cfg["algorithm"]["log_std_lr"] = float(std_lr)
     if getattr(args, "kl_schedule", None) is not None:
         train_cfg["algorithm"]["kl_schedule"] = args.kl_schedule
     if getattr(args, "value_norm", None):
@@ -390,6 +402,8 @@ def apply_resume(args) -> None:
         args.bounds_loss_coef = float(info["bounds_loss_coef"])
     if "overlap_cp_update" in info and not given("overlap_cp_update"):  # likewise how its CP update ran
         args.overlap_cp_update = bool(info["overlap_cp_update"])
+    if info.get("log_std_lr") is not None and not given("log_std_lr"):  # likewise the std's own rate
+        args.log_std_lr = float(info["log_std_lr"])
     if "kl_schedule" in info and not given("kl_schedule"):  # likewise the run's schedule
         args.kl_schedule = info["kl_schedule"]
     if args.raycast_scores is None:  # the maps its policy trained with, unless --raycast-scores is given
@@ -508,6 +522,7 @@ def build(args):
                 lr_max=train_cfg["algorithm"].get("learning_rate_max"),
                 kl_schedule=train_cfg["algorithm"].get("kl_schedule", "minibatch"),
                 bounds_loss_coef=float(train_cfg["algorithm"].get("bounds_loss_coef", 0.0)),
+                log_std_lr=train_cfg["algorithm"].get("log_std_lr"),
                 value_norm=value_norm_mode(train_cfg["critic"].get("value_normalization", False)) or False)
     if info["value_norm"]:  # the iteration it began at (0, or where a raw-critic run was converted)
         info["value_norm_from"] = getattr(args, "value_norm_from", None) or 0

@@ -70,6 +70,16 @@ and bounds, on the KL between the rollout's action distributions and the updated
 ``num_mini_batches``-th transition (one extra forward pass over a mini-batch's worth of samples,
 without gradients; all-reduced across processes). ``Loss/kl_mean`` is then that KL, and there is no
 ``kl_start``.
+
+With ``log_std_lr`` (``train/run.py --log-std-lr``) the actor's learned std parameter gets its own
+optimiser group, stepped at that fixed rate whatever the KL schedule does to the rest (a step
+pre-hook puts it back after rsl-rl sets every group's rate). Under the schedule the std can hardly
+move: Adam moves a parameter by at most about its rate per step, and session 44's open_door runs,
+whose schedule held 1.5-7.6e-5, could have moved any log-std by at most 0.2-1.0 in 10 minutes (it
+moved 11-33 % of that); their policies still need their noise to succeed. The schedule still sees the
+KL of the std's change. Group 0 stays the schedule's (rsl-rl reads its rate back on load). A run
+resumed with or without the flag converts the optimiser's state between one group and two
+(:meth:`AffordPPO.load`), each parameter keeping its Adam moments. Off by default (the reference has one rate).
 """
 
 from __future__ import annotations
@@ -117,8 +127,23 @@ class AffordPPO(PPO):
     """PPO whose updates never see a transition of a broken env (see the module docstring)."""
 
     def __init__(self, *args, learning_rate_min: float = RSL_LR_MIN, learning_rate_max: float | None = None,
-                 kl_schedule: str = "minibatch", bounds_loss_coef: float = 0.0, **kwargs):
+                 kl_schedule: str = "minibatch", bounds_loss_coef: float = 0.0, log_std_lr: float | None = None,
+                 **kwargs):
         super().__init__(*args, **kwargs)
+        self.log_std_lr = None
+        """The fixed rate of the actor's std parameter (its own optimiser group), or None: the schedule's rate."""
+        self._single_order = self._optimizer_order()  # the parameters as rsl-rl's one group orders them
+        if log_std_lr is not None:
+            rate = float(log_std_lr)
+            if not (math.isfinite(rate) and rate > 0):
+                raise ValueError(f"log_std_lr={log_std_lr!r}: give a rate > 0 (or leave it out: the schedule's rate)")
+            self.log_std_lr = rate
+            std = self._std_parameter()
+            opt = self.optimizer
+            others = [q for q in self._single_order if q is not std]
+            self.optimizer = type(opt)([{"params": others}, {"params": [std], "lr": rate, "fixed_lr": True}],
+                                       **opt.defaults)
+            self.optimizer.register_step_pre_hook(self._fixed_rates)
         if not (math.isfinite(bounds_loss_coef) and bounds_loss_coef >= 0):
             raise ValueError(f"bounds_loss_coef={bounds_loss_coef!r}: give a coefficient >= 0 (0: no bounds loss)")
         self.bounds_loss_coef = float(bounds_loss_coef)
@@ -217,7 +242,54 @@ class AffordPPO(PPO):
 
     def _set_group_lr(self, lr: float) -> None:
         for g in self.optimizer.param_groups:
-            g["lr"] = lr
+            if not g.get("fixed_lr"):
+                g["lr"] = lr
+
+    def _std_parameter(self) -> torch.nn.Parameter:
+        """The actor's learned std parameter (rsl-rl's Gaussian: ``log_std_param`` or ``std_param``)."""
+        dist = getattr(self.actor, "distribution", None)
+        for name in ("log_std_param", "std_param"):
+            p = getattr(dist, name, None)
+            if isinstance(p, torch.nn.Parameter) and p.requires_grad:
+                return p
+        raise ValueError("log_std_lr: the actor's distribution has no learned std parameter "
+                         f"({type(dist).__name__}); leave --log-std-lr out")
+
+    def _optimizer_order(self) -> list[torch.nn.Parameter]:
+        """Every optimised parameter in the optimiser's order (its state's indices)."""
+        return [q for g in self.optimizer.param_groups for q in g["params"]]
+
+    def _fixed_rates(self, optimizer, args, kwargs) -> None:
+        """Optimiser step pre-hook: the std group's fixed rate (rsl-rl's schedule sets every group's)."""
+        for g in optimizer.param_groups:
+            if g.get("fixed_lr"):
+                g["lr"] = self.log_std_lr
+
+    def _regroup_optimizer_state(self, state: dict) -> dict:
+        """An optimiser state dict of a run with the other grouping (one group, or the std apart), in this
+        optimiser's: each parameter's Adam state moves to its index here; the hyper-parameters come from the
+        saved group 0 (the schedule's), the std group's rate is :attr:`log_std_lr`."""
+        saved = state["param_groups"]
+        two = len(saved) == 2
+        std = self._std_parameter()
+        if two:  # the saved order: the others, then the std
+            old_order = [q for q in self._single_order if q is not std] + [std]
+        else:
+            old_order = self._single_order
+        if sum(len(g["params"]) for g in saved) != len(old_order):
+            raise ValueError("optimizer state: the checkpoint's parameter count does not match this policy's")
+        new_order = self._optimizer_order()
+        old_ids = [i for g in saved for i in g["params"]]
+        index = {id(q): i for i, q in enumerate(new_order)}
+        remap = {old: index[id(old_order[k])] for k, old in enumerate(old_ids)}
+        groups = []
+        for g in self.optimizer.param_groups:
+            h = {k: v for k, v in saved[0].items() if k not in ("params", "fixed_lr")}
+            if g.get("fixed_lr"):
+                h.update(lr=self.log_std_lr, fixed_lr=True)
+            h["params"] = sorted(index[id(q)] for q in g["params"])
+            groups.append(h)
+        return {"state": {remap[i]: v for i, v in state["state"].items()}, "param_groups": groups}
 
     def process_env_step(self, obs, rewards, dones, extras) -> None:
         st = self.storage
@@ -243,7 +315,9 @@ class AffordPPO(PPO):
         """rsl-rl's load; a critic with a value normaliser given a checkpoint whose critic has none (a run
         on raw returns resumed with ``--value-norm``) gets a fresh normaliser (mean 0, std 1: its outputs
         are the raw values as before) and rescales its head at the first statistics update
-        (:func:`~warp_afford.models.value_norm.preserve_outputs`). ``self.value_norm_converted`` tells."""
+        (:func:`~warp_afford.models.value_norm.preserve_outputs`). ``self.value_norm_converted`` tells.
+        An optimiser state of the other grouping (one group, or the std apart: ``log_std_lr``) is
+        regrouped into this optimiser's first (:meth:`_regroup_optimizer_state`)."""
         vn = self.value_normalizer
         sd = loaded_dict.get("critic_state_dict")
         self.value_norm_converted = False
@@ -252,6 +326,10 @@ class AffordPPO(PPO):
             fresh = {f"value_normalizer.{k}": v for k, v in ValueNormalizer().state_dict().items()}  # mean 0, std 1
             loaded_dict = dict(loaded_dict, critic_state_dict={**sd, **fresh})
             self.value_norm_converted = True
+        osd = loaded_dict.get("optimizer_state_dict")
+        if (isinstance(osd, dict) and (load_cfg is None or load_cfg.get("optimizer"))
+                and len(osd.get("param_groups", ())) != len(self.optimizer.param_groups)):
+            loaded_dict = dict(loaded_dict, optimizer_state_dict=self._regroup_optimizer_state(osd))
         out = super().load(loaded_dict, load_cfg, strict)
         if self.value_norm_converted:
             vn.preserve_next = True
