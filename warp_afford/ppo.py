@@ -270,6 +270,9 @@ class AffordPPO(PPO):
         optimiser's: each parameter's Adam state moves to its index here; the hyper-parameters come from the
         saved group 0 (the schedule's), the std group's rate is :attr:`log_std_lr`."""
         saved = state["param_groups"]
+        if len(saved) not in (1, 2):
+            raise ValueError(f"optimizer state: {len(saved)} parameter groups; this policy's optimiser has one, "
+                             "or two with the std apart (log_std_lr)")
         two = len(saved) == 2
         std = self._std_parameter()
         if two:  # the saved order: the others, then the std
