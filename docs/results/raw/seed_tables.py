@@ -34,15 +34,20 @@ def fmt(X):
     return f"{np.mean(X):5.1f} ± {np.std(X, ddof=1):4.1f} {[round(float(v), 1) for v in X]}"
 
 
-def print_ours_vs_rl(x):
-    """One line per metric of :func:`per_seed`'s ``x``: ours, rl, their difference and the permutation p."""
+def diff_line(k, a, X, b, Y):
+    """``k a <fmt(X)>  b <fmt(Y)>  diff <mean X - mean Y>  p <two-sided permutation p, unpaired>``: one metric
+    ``k`` of two groups of per-seed percents labelled ``a`` and ``b``."""
     import numpy as np
 
     from warp_afford.metrics import permutation_p_value
 
+    return f"{k:9s} {a} {fmt(X)}  {b} {fmt(Y)}  diff {np.mean(X) - np.mean(Y):+5.1f}  p {permutation_p_value(X, Y):.3f}"
+
+
+def print_ours_vs_rl(x):
+    """One line per metric of :func:`per_seed`'s ``x``: ours, rl, their difference and the permutation p."""
     for k in K:
-        X, Y = x[("ours", k)], x[("rl", k)]
-        print(f"{k:9s} ours {fmt(X)}  rl {fmt(Y)}  diff {np.mean(X) - np.mean(Y):+5.1f}  p {permutation_p_value(X, Y):.3f}")
+        print(diff_line(k, "ours", x[("ours", k)], "rl", x[("rl", k)]))
 
 
 def print_low_seeds(rounds):

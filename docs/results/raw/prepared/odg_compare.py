@@ -12,7 +12,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs/results/raw
-from seed_tables import K, curve, fmt, paired_sign_flip_p, per_seed, print_perf  # noqa: E402
+from seed_tables import K, curve, diff_line, fmt, paired_sign_flip_p, per_seed, print_perf  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
@@ -31,11 +31,6 @@ def gated(suffix):
     return {k: sum((p[k] for p in parts), []) for k in parts[0]}
 
 
-def line(k, a, X, b, Y):
-    return (f"{k:9s} {a} {fmt(X)}  {b} {fmt(Y)}  diff {np.mean(X) - np.mean(Y):+5.1f}  "
-            f"p {permutation_p_value(X, Y):.3f}")
-
-
 n_gated = sum(len(s) for _, s in GATED)
 gated_seeds = [s for _, ss in GATED for s in ss]
 print(f"== ours, gate 0 (seeds 0-9) against the gated ours and rl (seeds {gated_seeds[0]}-{gated_seeds[-1]}), "
@@ -45,9 +40,9 @@ for name, suffix in evals:
     x = gated(suffix)
     print(f"-- {name}")
     for k in K:
-        print(line(k, "gate0", g0[("ours", k)], "gated", x[("ours", k)]))
+        print(diff_line(k, "gate0", g0[("ours", k)], "gated", x[("ours", k)]))
     for k in K:
-        print(line(k, "gate0", g0[("ours", k)], "rl   ", x[("rl", k)]))
+        print(diff_line(k, "gate0", g0[("ours", k)], "rl   ", x[("rl", k)]))
 print("== the same seed with and without the gate (train / test ASR %, mean action; p: exact paired sign flip)")
 g0 = per_seed(DG, task=T, seeds=SEEDS, methods=("ours",))
 x = gated("")

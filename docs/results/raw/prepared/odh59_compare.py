@@ -10,7 +10,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs/results/raw
-from seed_tables import K, curve, fmt, per_seed, print_perf  # noqa: E402
+from seed_tables import K, curve, diff_line, fmt, per_seed, print_perf  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
@@ -28,21 +28,17 @@ def pooled(suffix):
     return {k: parts[0][k] + parts[1][k] for k in parts[0]}
 
 
-def line(k, X, Y):
-    return f"{k:9s} ours {fmt(X)}  rl {fmt(Y)}  diff {np.mean(X) - np.mean(Y):+5.1f}  p {permutation_p_value(X, Y):.3f}"
-
-
 print("== ours vs rl, handle_weight=0, 10 min, seeds 0-9 pooled (ASR / MP %, mean ± std [per seed]; "
       "p: two-sided permutation, unpaired)")
 for name, suffix in evals:
     x = pooled(suffix)
     print(f"-- {name}")
     for k in K:
-        print(line(k, x[("ours", k)], x[("rl", k)]))
+        print(diff_line(k, "ours", x[("ours", k)], "rl", x[("rl", k)]))
 print("== each half alone (train ASR %, mean action): does seeds 5-9 repeat seeds 0-4?")
 for d, s in HALVES:
     x = per_seed(d, task=T, seeds=s)
-    print(f"seeds {s.start}-{s.stop - 1}: " + line("train_asr", x[("ours", "train_asr")], x[("rl", "train_asr")]))
+    print(f"seeds {s.start}-{s.stop - 1}: " + diff_line("train_asr", "ours", x[("ours", "train_asr")], "rl", x[("rl", "train_asr")]))
 x = pooled("")
 print("== seeds with train ASR < 5 % (mean action): "
       f"ours {sum(v < 5 for v in x[('ours', 'train_asr')])}/10  rl {sum(v < 5 for v in x[('rl', 'train_asr')])}/10")

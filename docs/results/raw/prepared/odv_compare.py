@@ -13,7 +13,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # docs/results/raw
-from seed_tables import K, curve, fmt, paired_sign_flip_p, per_seed, print_perf  # noqa: E402
+from seed_tables import K, curve, diff_line, fmt, paired_sign_flip_p, per_seed, print_perf  # noqa: E402
 
 from warp_afford.metrics import permutation_p_value  # noqa: E402
 
@@ -31,8 +31,7 @@ def tables(suffix):
 
 
 def line(k, a, X, b, Y):
-    return (f"{k:9s} {a:6s} {fmt(X)}  {b:6s} {fmt(Y)}  diff {np.mean(X) - np.mean(Y):+5.1f}  "
-            f"p {permutation_p_value(X, Y):.3f}")
+    return diff_line(k, f"{a:6s}", X, f"{b:6s}", Y)
 
 
 print("== no_mpr and no_mpo against ours, gate 0, handle_weight=0, 10 min, seeds 0-9 (ASR / MP %, mean ± std "
