@@ -60,6 +60,7 @@ from __future__ import annotations
 import argparse
 import copy
 import functools
+import math
 import os
 import sys
 
@@ -90,23 +91,23 @@ EVAL_OWNED = {key: f"not an evaluation override (set by {by})" for key, by in {
 """``--set`` keys the evaluation sets itself, and what sets them (:func:`warp_afford.cli.refuse_owned`)."""
 ACTIONS = ("mean", "sample")
 """``--actions``: the policy's mean (deterministic, the paper's protocol) or samples of its Gaussian."""
+ABLATIONS = {"map": "map: untrained CP", "mpo": "MPO: untrained CP", "both": "map and MPO: untrained CP",
+             "map_shuffled": "map: trained scores shuffled over each object's points"}
+"""``--ablate``: what the run's initial (untrained) Contact Predictor scores in place of the checkpoint's (or,
+``map_shuffled``, the checkpoint's own scores moved to random points of the same object: the same values,
+no location), and how the ``maps`` column says so."""
 
 
 def actions_label(actions: str, noise_scale: float = 1.0) -> str:
     """The ``actions`` column: ``mean``, ``sample`` or, with the noise scaled, ``sample x<noise_scale>``."""
     if actions not in ACTIONS:
         raise ValueError(f"actions={actions!r}: use one of {', '.join(ACTIONS)}")
-    if not (noise_scale >= 0.0 and noise_scale != float("inf")):
+    if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
         raise ValueError(f"noise_scale={noise_scale!r}: must be a finite number >= 0")
     if noise_scale != 1.0 and actions != "sample":
         raise ValueError(f"noise_scale={noise_scale:g} scales the noise of sampled actions: use it with "
                          f"--actions sample (got --actions {actions})")
     return actions if noise_scale == 1.0 else f"sample x{noise_scale:g}"
-ABLATIONS = {"map": "map: untrained CP", "mpo": "MPO: untrained CP", "both": "map and MPO: untrained CP",
-             "map_shuffled": "map: trained scores shuffled over each object's points"}
-"""``--ablate``: what the run's initial (untrained) Contact Predictor scores in place of the checkpoint's (or,
-``map_shuffled``, the checkpoint's own scores moved to random points of the same object: the same values,
-no location), and how the ``maps`` column says so."""
 
 
 def run_overrides(info: dict, overrides: dict | None = None) -> dict:

@@ -228,18 +228,15 @@ def runner_cfg(args, num_envs: int, cpu: bool):
             raise SystemExit(f"--lr-max {lr_max:g}: give a rate at least the schedule's floor {floor:g} "
                              "(--lr-min, default rsl-rl's 1e-5)")
         train_cfg["algorithm"]["learning_rate_max"] = float(lr_max)
-    bounds = getattr(args, "bounds_loss_coef", None)
-    if bounds is not None:
-        if not (math.isfinite(bounds) and bounds >= 0):
-            raise SystemExit(f"--bounds-loss-coef {bounds:g}: give a coefficient >= 0 (0 turns the bounds loss off)")
-        if bounds > 0:
-            train_cfg["algorithm"]["bounds_loss_coef"] = float(bounds)
-    std_lr = getattr(args, "log_std_lr", None)
-    if std_lr is not None:
-        if not (math.isfinite(std_lr) and std_lr >= 0):
-            raise SystemExit(f"--log-std-lr {std_lr:g}: give a rate > 0 (0 turns the std's own rate off)")
-        if std_lr > 0:
-            train_cfg["algorithm"]["log_std_lr"] = float(std_lr)
+    for dest, need in (("bounds_loss_coef", "a coefficient >= 0 (0 turns the bounds loss off)"),
+                       ("log_std_lr", "a rate > 0 (0 turns the std's own rate off)")):
+        v = getattr(args, dest, None)  # off by default; 0 is off too, and leaves the config as before the flag
+        if v is None:
+            continue
+        if not (math.isfinite(v) and v >= 0):
+            raise SystemExit(f"--{dest.replace('_', '-')} {v:g}: give {need}")
+        if v > 0:
+            train_cfg["algorithm"][dest] = float(v)
     if getattr(args, "kl_schedule", None) is not None:
         train_cfg["algorithm"]["kl_schedule"] = args.kl_schedule
     if getattr(args, "value_norm", None):
