@@ -201,6 +201,25 @@ def test_on_policy_runner_learn(share):
     assert math.isfinite(alg.learning_rate)
 
 
+def test_critical_max_backward_trains_the_same_policy():
+    """Two PPO iterations (rsl-rl's update, shared encoder, float32) with the max-pooled half's
+    gradient through its argmax points only end at the dense run's weights, to float32 rounding."""
+    runs = []
+    for mode in ("dense", "critical"):
+        cfg = default_train_cfg(share_encoder=True)
+        for part in ("actor", "critic"):
+            cfg[part]["pointnet_cfg"] = {**cfg[part].get("pointnet_cfg", {}), "max_backward": mode}
+        torch.manual_seed(0)
+        runner = OnPolicyRunner(FakePointEnv(seed=0), cfg, log_dir=None, device="cpu")
+        assert runner.alg.actor.cnns["points"].max_backward == mode
+        init = [p.detach().clone() for p in runner.alg.actor.parameters()]
+        runner.learn(2)
+        runs.append([p.detach().clone() for p in runner.alg.actor.parameters()])
+    step = max(float((a - b).abs().max()) for a, b in zip(runs[0], init))  # what training moved
+    apart = max(float((a - b).abs().max()) for a, b in zip(runs[0], runs[1]))
+    assert apart < 1e-3 * step, (apart, step)
+
+
 def test_runner_save_load_identical_actions(tmp_path):
     runner = _runner(0)
     runner.learn(1)
@@ -369,6 +388,89 @@ def test_compiled_encoder_matches_eager():
     for a, b in zip(comp.parameters(), enc.parameters()):
         torch.testing.assert_close(a.grad, b.grad, rtol=1e-8, atol=1e-9)
     assert comp.compile and comp._compiled is not None  # really compiled, not the eager fallback
+
+
+def _grads(enc, x, w):
+    y = enc(x)
+    return y, torch.autograd.grad((y * w).sum(), list(enc.parameters()))
+
+
+@pytest.mark.parametrize("activation", ["relu", "elu"])
+def test_critical_max_backward_matches_dense(activation):
+    """``max_backward='critical'`` gives the dense path's output and weight gradients (float64: equal
+    to rounding), for clouds of random points, one point, repeated points (a padded cloud: the copies
+    tie exactly), an all-dead ReLU channel, every channel max-pooled, and compiled; where no gradient
+    is recorded it is the dense path itself."""
+    torch.manual_seed(0)
+    kw = dict(activation=activation)
+    dense = PointNetEncoder(C, **kw).double()
+    crit = PointNetEncoder(C, max_backward="critical", **kw).double()
+    crit.load_state_dict(dense.state_dict())
+    g = torch.Generator().manual_seed(3)
+    w = torch.randn(128, dtype=torch.float64, generator=g)
+    x = torch.randn(4, 37, C, dtype=torch.float64, generator=g)
+    x[1, 20:] = x[1, :17]  # repeated points
+    x[2, 1:] = x[2, :1]  # one point, repeated 37 times
+    if activation == "relu":  # channel 5 dead everywhere: its max is 0 and its gradient 0 in both
+        with torch.no_grad():
+            crit.point_mlp[2].bias[5] = dense.point_mlp[2].bias[5] = -1e3
+    for xs in (x, x[:, :1]):
+        (y0, g0), (y1, g1) = _grads(dense, xs, w), _grads(crit, xs, w)
+        torch.testing.assert_close(y1, y0, rtol=1e-12, atol=1e-12)
+        for a, b in zip(g1, g0):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    if activation == "relu":
+        assert g0[2][5].abs().max() == 0 == g1[2][5].abs().max()  # the dead channel's weight row
+    with torch.no_grad():  # no gradient recorded: the plain path, bit for bit
+        assert torch.equal(crit(x), dense(x))
+    every = PointNetEncoder(C, max_channels=256).double()
+    every_c = PointNetEncoder(C, max_channels=256, max_backward="critical").double()
+    every_c.load_state_dict(every.state_dict())
+    (y0, g0), (y1, g1) = _grads(every, x, w), _grads(every_c, x, w)
+    torch.testing.assert_close(y1, y0, rtol=1e-12, atol=1e-12)
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    comp = PointNetEncoder(C, max_backward="critical", compile=True, **kw).double()
+    comp.load_state_dict(dense.state_dict())
+    (y1, g1), (y0, g0) = _grads(comp, x, w), _grads(dense, x, w)
+    assert comp._compiled is not None
+    torch.testing.assert_close(y1, y0, rtol=1e-9, atol=1e-9)
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-9)
+
+
+def test_critical_max_backward_sends_each_channel_to_its_argmax_point():
+    """Every channel max-pooled: the gradient reaching the last per-point layer's input is non-zero
+    exactly at each live channel's argmax point, as dense autograd's; and autograd keeps no
+    per-point output of that layer for the backward (the dense path keeps ``[B, P, 256]``), so the
+    two backward GEMMs over all points are really gone. Bad modes are refused."""
+    with pytest.raises(ValueError, match="max_backward must be one of"):
+        PointNetEncoder(C, max_backward="sparse")
+    from warp_afford.models.pointnet import pooled_critical
+
+    torch.manual_seed(0)
+    last = torch.nn.Linear(16, 256).double()  # the last per-point layer, fed [B, P, 16] inputs directly
+    enc = PointNetEncoder(C, max_channels=256, subtract_mean_coords=False, max_backward="critical")
+    enc.point_mlp = torch.nn.Sequential(last, torch.nn.ReLU())
+    h = torch.randn(2, 50, 16, dtype=torch.float64, requires_grad=True)
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(tuple(t.shape)) or t, lambda t: t):
+        last(h).relu().amax(dim=1)  # the dense path, for contrast
+    assert (2, 50, 256) in saved  # dense: the layer's per-point output is kept
+    saved.clear()
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(tuple(t.shape)) or t, lambda t: t):
+        pooled = pooled_critical(enc, h)
+    assert not [sh for sh in saved if len(sh) == 3 and sh[:2] == (2, 50) and sh[2] not in (0, 16)], saved
+    pooled.sum().backward()
+    out = last(h).relu()
+    got = h.grad.abs().sum(-1) > 0  # [2, 50]: the points that got a gradient
+    want = torch.zeros_like(got)
+    for b in range(2):
+        live = out[b].amax(dim=0) > 0  # channels whose max passes the ReLU
+        want[b, out[b].argmax(dim=0)[live]] = True
+    assert torch.equal(got, want) and got.sum() < got.numel()
+    dense_grad = torch.autograd.grad(out.amax(dim=1).sum(), h)[0]
+    torch.testing.assert_close(h.grad, dense_grad, rtol=1e-12, atol=1e-12)
 
 
 def test_compiled_encoder_pads_new_batch_sizes_to_one_bucket(monkeypatch):

@@ -905,6 +905,12 @@ def test_runner_cfg_per_device(monkeypatch):
     assert not cfg["actor"]["pointnet_cfg"]["fused"] and cfg["critic"]["pointnet_cfg"]["fused_inference"]
     cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-policy", "--fused-bwd-warps", "8"]), 4092, cpu=False)
     assert cfg["actor"]["pointnet_cfg"]["fused_bwd_warps"] == 8
+    assert cfg["actor"]["pointnet_cfg"]["max_backward"] == "dense"
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-max-backward", "critical"]), 4092, cpu=False)
+    assert comp == "compile+critical-max+fused-act"
+    assert cfg["actor"]["pointnet_cfg"]["max_backward"] == cfg["critic"]["pointnet_cfg"]["max_backward"] == "critical"
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-max-backward", "critical"]), 4, cpu=True)
+    assert comp == "eager+critical-max" and cfg["actor"]["pointnet_cfg"]["max_backward"] == "critical"
     from warp_afford.models.pointnet import PointNetEncoder
 
     with pytest.raises(ValueError, match="fused_bwd_warps must be 4 or 8, got 3"):

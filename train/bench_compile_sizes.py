@@ -10,6 +10,10 @@ output against the eager bf16 encoder with the same weights.
 ``--gemm-bound`` adds, per size, the time of the per-point layer's three dense bf16 GEMMs alone
 (``[B*P, 256] x [256, 256]`` forward, and the input and weight gradients of the backward): the
 floor a recomputing fused backward could approach, to set against the compiled encoder's fwd+bwd.
+``--max-backward dense,critical`` times both ways of recording the max-pooled half's gradient
+(:func:`warp_afford.models.pointnet.pooled_critical`), one encoder each, and reports for the critical
+one the cosine and relative error of its weight gradients against the dense one's (same weights and
+clouds, float32 eager): the two must agree to float32 rounding.
 Runs on a bare torch install too (no rsl-rl, Warp or Newton needed).
 """
 from __future__ import annotations
@@ -58,6 +62,30 @@ def gemm_bound_ms(rows: int, width: int, dev, sync, reps: int) -> float:
     return 1e3 * times[len(times) // 2]
 
 
+def grad_agreement(enc, dev, batch: int = 64, points: int = 2112) -> dict:
+    """Weight gradients of the critical-point max path against the dense one: float32 eager copies of
+    ``enc``, one batch of random clouds, a random linear function of the output. ``cosine`` and
+    ``rel_err`` over all parameters at once, ``out_rel_err`` of the outputs."""
+    import copy
+
+    from warp_afford.models.pointnet import PointNetEncoder
+
+    x = torch.randn(batch, points, 6, device=dev, generator=torch.Generator(dev).manual_seed(1))
+    w = torch.randn(enc.output_dim, device=dev, generator=torch.Generator(dev).manual_seed(2))
+    outs, grads = [], []
+    for mode in ("dense", "critical"):
+        e = PointNetEncoder(6, precision="fp32", max_backward=mode).to(dev)
+        e.load_state_dict(copy.deepcopy(enc.state_dict()))
+        y = e(x)
+        g = torch.autograd.grad((y * w).sum(), list(e.parameters()))
+        outs.append(y.detach())
+        grads.append(torch.cat([t.reshape(-1) for t in g]))
+    cos = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
+    return dict(grad_check="critical vs dense, fp32 eager", batch=batch, points=points, cosine=float(cos),
+                rel_err=float((grads[1] - grads[0]).norm() / grads[0].norm()),
+                out_rel_err=float((outs[1] - outs[0]).norm() / outs[0].norm()))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="8184,8150,8190,8184,7000")
@@ -67,7 +95,15 @@ def main() -> None:
     ap.add_argument("--backend", default="inductor", help="torch.compile backend (the tests use 'eager')")
     ap.add_argument("--gemm-bound", action="store_true", help="also time the per-point layer's dense GEMMs alone")
     ap.add_argument("--device", default="cuda", help="cuda (the measurement) or cpu (a smoke run: fp32)")
+    ap.add_argument("--max-backward", default="dense",
+                    help="comma-separated PointNetEncoder max_backward modes to time (dense, critical)")
     args = ap.parse_args()
+    modes = [m for m in args.max_backward.split(",") if m]
+    from warp_afford.models.pointnet import MAX_BACKWARDS
+
+    bad = [m for m in modes if m not in MAX_BACKWARDS]
+    if bad or not modes:
+        raise SystemExit(f"--max-backward {args.max_backward!r}: give modes from {MAX_BACKWARDS}")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("bench_compile_sizes needs a CUDA GPU (torch.cuda.is_available() is False); "
                          "--device cpu runs a float32 smoke test")
@@ -79,13 +115,19 @@ def main() -> None:
     dev = torch.device(args.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     torch.manual_seed(0)
-    enc = PointNetEncoder(6, precision="bf16", compile=True).to(dev)
-    enc.compile_backend = args.backend
     ref = PointNetEncoder(6, precision="bf16", compile=False).to(dev)
-    ref.load_state_dict(enc.state_dict())
+    encs = {}
+    for mode in modes:
+        encs[mode] = PointNetEncoder(6, precision="bf16", compile=True, max_backward=mode).to(dev)
+        encs[mode].load_state_dict(ref.state_dict())
+        encs[mode].compile_backend = args.backend
+    grad_check = grad_agreement(ref, dev) if "critical" in modes else None
+    if grad_check is not None:
+        print(json.dumps(grad_check), flush=True)
     rows = []
-    for B in [int(s) for s in args.sizes.split(",")]:
-        x = torch.randn(B, args.points, 6, device=dev)
+    for mode, B in [(m, int(s)) for m in modes for s in args.sizes.split(",")]:
+        enc = encs[mode]
+        x = torch.randn(B, args.points, 6, device=dev, generator=torch.Generator(dev).manual_seed(B))
         t0 = time.perf_counter()
         enc(x).sum().backward()
         sync()
@@ -97,11 +139,12 @@ def main() -> None:
             enc(x).sum().backward()
             sync()
             times.append(time.perf_counter() - t0)
+        y = enc(x).detach()  # recorded as in the update (the critical path runs only where a gradient is)
         with torch.no_grad():
-            y, y_ref = enc(x), ref(x)
+            y_ref = ref(x)
         rel = float((y - y_ref).norm() / y_ref.norm())
         times.sort()
-        row = dict(batch=B, ran_at=enc.compiled_size(B), unique_graphs=int(counters["stats"]["unique_graphs"]),
+        row = dict(max_backward=mode, batch=B, ran_at=enc.compiled_size(B), unique_graphs=int(counters["stats"]["unique_graphs"]),
                    first_call_s=round(first_s, 3), fwd_bwd_ms=round(1e3 * times[len(times) // 2], 3),
                    rel_err_vs_eager=rel, card=torch.cuda.get_device_name() if dev.type == "cuda" else "cpu")
         if args.gemm_bound:
@@ -110,7 +153,7 @@ def main() -> None:
         print(json.dumps(row), flush=True)
     if args.out:
         with open(args.out, "w") as f:
-            json.dump(rows, f, indent=1)
+            json.dump(rows if grad_check is None else {"grad_check": grad_check, "rows": rows}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -94,6 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="backward of --fused-policy: the Triton kernel, dense cuBLAS GEMMs per chunk of clouds "
                         "(warp_afford.models.fused_pointnet.gemm_backward), or those GEMMs replayed from a CUDA graph "
                         "(gemm_graph); train/bench_fused.py times them")
+    p.add_argument("--policy-max-backward", choices=("dense", "critical"), default="dense",
+                   help="how the compiled / eager policy PointNet records the max-pooled half's gradient in the PPO "
+                        "update: autograd through the whole [B, P, 128] block (dense) or through each channel's argmax "
+                        "point only (critical: warp_afford.models.pointnet.pooled_critical; the same output and weight "
+                        "gradients, one third fewer FLOPs in the last per-point layer; train/bench_compile_sizes.py "
+                        "--max-backward dense,critical times both)")
     p.add_argument("--gemm-chunk", type=int, default=None,
                    help="clouds per chunk of the gemm / gemm_graph backward (default "
                         "warp_afford.models.fused_pointnet.GEMM_CHUNK, 1024; train/bench_fused.py --gemm-chunks)")
@@ -203,7 +209,9 @@ def runner_cfg(args, num_envs: int, cpu: bool):
 
     ``policy_kernel`` is how the policy PointNet's per-point MLP + pooling runs: ``"fused"`` (the
     Triton kernels, ``--fused-policy``), ``"compile"`` (``torch.compile``) or ``"eager"``, with
-    ``"+fused-act"`` when the fused kernels act and the other path trains (``--fused-act``).
+    ``"+critical-max"`` when the update's max-pooled half goes through its argmax points only
+    (``--policy-max-backward critical``) and ``"+fused-act"`` when the fused kernels act and the other
+    path trains (``--fused-act``).
 
     CPU: float32, eager encoder, 2 minibatches. CUDA: bf16 per-point MLP + TF32 (``--precision``),
     ``torch.compile``d encoder (``--[no-]compile-policy``), and at least enough minibatches that
@@ -277,9 +285,12 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg[part]["pointnet_cfg"]["fused_backward"] = getattr(args, "fused_backward", "fused")
         train_cfg[part]["pointnet_cfg"]["fused_bwd_warps"] = getattr(args, "fused_bwd_warps", 4)
         train_cfg[part]["pointnet_cfg"]["gemm_chunk"] = getattr(args, "gemm_chunk", None)
+        train_cfg[part]["pointnet_cfg"]["max_backward"] = getattr(args, "policy_max_backward", "dense")
     bwd = getattr(args, "fused_backward", "fused")
     kernel = ("fused" if bwd == "fused" else f"fused-{bwd.replace('_', '-')}-bwd") if fused else (
         "compile" if compile_policy else "eager")
+    if not fused and getattr(args, "policy_max_backward", "dense") == "critical":
+        kernel += "+critical-max"
     return train_cfg, precision, kernel + ("+fused-act" if fused_act else "")
 
 

@@ -22,7 +22,10 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-__all__ = ["PointNetEncoder", "PlainPointNetEncoder"]
+__all__ = ["PointNetEncoder", "PlainPointNetEncoder", "pooled_critical", "MAX_BACKWARDS"]
+
+MAX_BACKWARDS = ("dense", "critical")
+"""``PointNetEncoder(max_backward=...)`` choices."""
 
 
 def _activation(name: str) -> nn.Module:
@@ -100,6 +103,14 @@ class PointNetEncoder(nn.Module):
             or ``"gemm_graph"`` (the same, replayed from a CUDA graph per minibatch layout).
         gemm_chunk: clouds per chunk of the ``"gemm"`` / ``"gemm_graph"`` backward (``None``:
             :data:`warp_afford.models.fused_pointnet.GEMM_CHUNK`).
+        max_backward: how the compiled / eager encoder records the max-pooled half's gradient where one
+            is recorded (the PPO update): ``"dense"`` (autograd through the whole ``[B, P, max_channels]``
+            block of the last per-point layer) or ``"critical"`` (:func:`pooled_critical`: that block
+            runs without a gradient to find each channel's argmax point, and only those ``max_channels``
+            points per cloud are recomputed with one; same output and weight gradients, one third
+            fewer FLOPs in the last per-point layer's forward + backward). No effect where no gradient
+            is recorded, nor on the fused kernels (their backward already sends a max channel's
+            gradient to its argmax point only).
         fused_inference: use the fused kernels only where no gradient is recorded (acting, values
             for the returns: rsl-rl runs them under ``torch.inference_mode``), and ``compile`` /
             eager for the PPO update. The fused forward is 1.5-2x faster than the compiled one
@@ -135,8 +146,12 @@ class PointNetEncoder(nn.Module):
         fused_backward: str = "fused",
         fused_bwd_warps: int = 4,
         gemm_chunk: int | None = None,
+        max_backward: str = "dense",
     ) -> None:
         super().__init__()
+        if max_backward not in MAX_BACKWARDS:
+            raise ValueError(f"max_backward must be one of {MAX_BACKWARDS}, got {max_backward!r}")
+        self.max_backward = max_backward
         from warp_afford.models.fused_pointnet import GEMM_CHUNK, check_backward
 
         gemm_chunk = GEMM_CHUNK if gemm_chunk is None else gemm_chunk
@@ -240,6 +255,8 @@ class PointNetEncoder(nn.Module):
         return out
 
     def _pooled_eager(self, points: torch.Tensor) -> torch.Tensor:
+        if self.max_backward == "critical" and self.max_channels > 0 and torch.is_grad_enabled():
+            return pooled_critical(self, points)
         return PlainPointNetEncoder.pooled(self, points)
 
     def _fused_blocker(self, points: torch.Tensor) -> str:
@@ -299,6 +316,42 @@ class PointNetEncoder(nn.Module):
         state["_compiled_sizes"] = set()
         state["_fused_checked"] = False
         return state
+
+
+def pooled_critical(enc: "PointNetEncoder | PlainPointNetEncoder", points: torch.Tensor) -> torch.Tensor:
+    """:meth:`PlainPointNetEncoder.pooled` with the max-pooled half's gradient through its critical
+    points only: ``[B, P, C] -> [B, point_dims[-1]]``, the same values.
+
+    A max-pooled channel's gradient reaches one point per cloud (its argmax), so autograd over the
+    whole ``[B, P, k]`` block of the last per-point layer (``k = max_channels``) spends two thirds of
+    that block's work (its two backward GEMMs and the ``[B, P, k]`` zeros-and-one gradient) on zeros.
+    Here the block runs without a gradient, only to find the argmax point of each channel, and each
+    channel is recomputed with a gradient from its own point's input row (``[B, k, D]``: one dot
+    product per channel). The mean-pooled half and the earlier layers are as in the dense path.
+
+    Same output (up to the rounding of a dot product against a GEMM's) and the same weight gradients:
+    exactly in exact arithmetic where each channel's maximum is attained at one point, and also where
+    it is attained at copies of one point (repeated points of a padded cloud: the copies' inputs are
+    equal, so giving the gradient to one of them or sharing it gives the same weight gradient). Only
+    ties between different points differ: dense ``amax`` shares the gradient among them, this gives it
+    to the first. Any activation (the maximum is taken after it, as in the dense path).
+    """
+    if enc.subtract_mean_coords:
+        points = _centre_xyz(points)
+    mlp = list(enc.point_mlp)  # [Linear, act, Linear, act, ...]
+    h = points
+    for layer in mlp[:-2]:
+        h = layer(h)  # [B, P, D]: the last per-point layer's input
+    last, act = mlp[-2], mlp[-1]
+    k = enc.max_channels
+    w_max, b_max = last.weight[:k], last.bias[:k]  # [k, D], [k]
+    mean_half = act(nn.functional.linear(h, last.weight[k:], last.bias[k:])).mean(dim=-2)  # [B, D_last - k]
+    with torch.no_grad():
+        idx = act(nn.functional.linear(h, w_max, b_max)).argmax(dim=-2)  # [B, k]: each channel's argmax point
+    h_crit = torch.gather(h, 1, idx.unsqueeze(-1).expand(-1, -1, h.shape[-1]))  # [B, k, D]: channel c's row
+    dt = torch.promote_types(h_crit.dtype, torch.float32)  # bf16 under autocast: sum in float32
+    max_half = act((h_crit.to(dt) * w_max.to(dt)).sum(dim=-1) + b_max.to(dt))  # [B, k]
+    return torch.cat([max_half.to(mean_half.dtype), mean_half], dim=-1)
 
 
 class PlainPointNetEncoder(nn.Module):
