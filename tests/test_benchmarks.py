@@ -66,6 +66,23 @@ def test_bench_compile_sizes_reuses_a_compiled_size(tmp_path):
     assert all(r["rel_err_vs_eager"] < 1e-5 and r["gemm_bound_ms"] > 0 and r["card"] == "cpu" for r in rows)
 
 
+def test_bench_compile_sizes_times_both_max_backwards(tmp_path):
+    """``--max-backward dense,critical``: one row per mode and size, and the critical path's weight
+    gradients checked against the dense path's (they agree to float32 rounding); a bad mode is
+    refused by name."""
+    out = tmp_path / "cs.json"
+    _run("bench_compile_sizes.py", "--device", "cpu", "--backend", "eager", "--sizes", "6", "--points", "16",
+         "--reps", "1", "--max-backward", "dense,critical", "--out", str(out))
+    got = json.loads(out.read_text())
+    assert [(r["max_backward"], r["batch"]) for r in got["rows"]] == [("dense", 6), ("critical", 6)]
+    assert all(r["rel_err_vs_eager"] < 1e-5 for r in got["rows"])
+    check = got["grad_check"]
+    assert check["cosine"] > 1 - 1e-6 and check["rel_err"] < 1e-5 and check["out_rel_err"] < 1e-5
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
+                          "--max-backward", "dense,sparse"], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode != 0 and "--max-backward 'dense,sparse': give modes from" in res.stderr
+
+
 def test_bench_share_torch_counts_every_worker(tmp_path):
     """Two workers meet at the start line and both report; the card's total is their sum; MPS and
     unknown modes are refused by name on the CPU."""

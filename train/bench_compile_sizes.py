@@ -98,19 +98,16 @@ def main() -> None:
     ap.add_argument("--max-backward", default="dense",
                     help="comma-separated PointNetEncoder max_backward modes to time (dense, critical)")
     args = ap.parse_args()
-    modes = [m for m in args.max_backward.split(",") if m]
-    from warp_afford.models.pointnet import MAX_BACKWARDS
+    _bare_models_package()
+    from warp_afford.models.pointnet import MAX_BACKWARDS, PointNetEncoder
 
-    bad = [m for m in modes if m not in MAX_BACKWARDS]
-    if bad or not modes:
+    modes = [m for m in args.max_backward.split(",") if m]
+    if not modes or any(m not in MAX_BACKWARDS for m in modes):
         raise SystemExit(f"--max-backward {args.max_backward!r}: give modes from {MAX_BACKWARDS}")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("bench_compile_sizes needs a CUDA GPU (torch.cuda.is_available() is False); "
                          "--device cpu runs a float32 smoke test")
     from torch._dynamo.utils import counters
-
-    _bare_models_package()
-    from warp_afford.models.pointnet import PointNetEncoder
 
     dev = torch.device(args.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
