@@ -7,7 +7,7 @@
 #   bash train/gpu_evidence.sh memory  OUT_DIR            # 1024 distinct objects x 4
 #   bash train/gpu_evidence.sh raycast OUT_DIR            # ray-cast maps: score transfer vs per-env CP forward; env vs physics with the loop
 #   bash train/gpu_evidence.sh fused   OUT_DIR            # fused policy-PointNet kernels vs torch (needs only torch + triton: no staging)
-#   bash train/gpu_evidence.sh smoke   OUT_DIR            # SMOKE_ITERS (3) profiled iterations of SMOKE_VARIANTS ("ours rl") at 4092 envs (FLAGS: extra run.py flags; SMOKE_TIMEOUT: s per run)
+#   bash train/gpu_evidence.sh smoke   OUT_DIR            # SMOKE_ITERS (3) profiled iterations of SMOKE_VARIANTS ("ours rl") at 4092 envs (FLAGS: extra run.py flags; SMOKE_TIMEOUT: s per run; SMOKE_EVAL=0: no eval)
 #   bash train/gpu_evidence.sh train   OUT_DIR MINUTES [TASK] [SEED] [RUNS_DIR]   # ours and rl, same budget, side by side
 #        (NUM_ENVS=352 for the reference's 44 objects x 8: ~10x more PPO iterations per minute than 4092;
 #         SEEDS="0 1 2" runs every seed of both variants side by side (VARIANTS="ours": only those variants); EVAL=1 evaluates them in the same call
@@ -162,9 +162,9 @@ case "$stage" in
         || echo "smoke $v failed: $?" >> "$out/failures.txt"
       cp /tmp/smoke_$v/perf.json "$out/smoke_perf_$v.json" 2>/dev/null
     done
-    # the eval scores the first variant's checkpoint
-    timeout 60 python train/eval.py --checkpoint /tmp/smoke_${variants%% *}/latest.pt --num-objects 4 --episodes 1 --splits test \
-      --out "$out/smoke_eval" > "$out/smoke_eval.log" 2>&1 || echo "smoke eval failed: $?" >> "$out/failures.txt"
+    # the eval scores the first variant's checkpoint (SMOKE_EVAL=0 skips it: a throughput A/B)
+    [ "${SMOKE_EVAL:-1}" = 1 ] && { timeout 60 python train/eval.py --checkpoint /tmp/smoke_${variants%% *}/latest.pt --num-objects 4 --episodes 1 --splits test \
+      --out "$out/smoke_eval" > "$out/smoke_eval.log" 2>&1 || echo "smoke eval failed: $?" >> "$out/failures.txt"; }
     ;;
   train)
     minutes=$1; task=${2:-pull_drawer}; seed=${3:-0}; runs=${4:-/tmp/runs}
