@@ -66,8 +66,6 @@ def grad_agreement(enc, dev, batch: int = 64, points: int = 2112) -> dict:
     """Weight gradients of the critical-point max path against the dense one: float32 eager copies of
     ``enc``, one batch of random clouds, a random linear function of the output. ``cosine`` and
     ``rel_err`` over all parameters at once, ``out_rel_err`` of the outputs."""
-    import copy
-
     from warp_afford.models.pointnet import PointNetEncoder
 
     x = torch.randn(batch, points, 6, device=dev, generator=torch.Generator(dev).manual_seed(1))
@@ -75,7 +73,7 @@ def grad_agreement(enc, dev, batch: int = 64, points: int = 2112) -> dict:
     outs, grads = [], []
     for mode in ("dense", "critical"):
         e = PointNetEncoder(6, precision="fp32", max_backward=mode).to(dev)
-        e.load_state_dict(copy.deepcopy(enc.state_dict()))
+        e.load_state_dict(enc.state_dict())  # copies the tensors
         y = e(x)
         g = torch.autograd.grad((y * w).sum(), list(e.parameters()))
         outs.append(y.detach())

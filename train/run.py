@@ -277,6 +277,7 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     if cpu and (fused or fused_act):
         flag = "--fused-policy" if fused else "--fused-act"
         raise SystemExit(f"{flag} needs a CUDA device (the fused PointNet kernels are Triton GPU kernels)")
+    max_backward = getattr(args, "policy_max_backward", "dense")
     for part in ("actor", "critic"):
         train_cfg[part]["pointnet_cfg"]["activation"] = activation
         train_cfg[part]["pointnet_cfg"]["compile"] = compile_policy
@@ -285,11 +286,11 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg[part]["pointnet_cfg"]["fused_backward"] = getattr(args, "fused_backward", "fused")
         train_cfg[part]["pointnet_cfg"]["fused_bwd_warps"] = getattr(args, "fused_bwd_warps", 4)
         train_cfg[part]["pointnet_cfg"]["gemm_chunk"] = getattr(args, "gemm_chunk", None)
-        train_cfg[part]["pointnet_cfg"]["max_backward"] = getattr(args, "policy_max_backward", "dense")
+        train_cfg[part]["pointnet_cfg"]["max_backward"] = max_backward
     bwd = getattr(args, "fused_backward", "fused")
     kernel = ("fused" if bwd == "fused" else f"fused-{bwd.replace('_', '-')}-bwd") if fused else (
         "compile" if compile_policy else "eager")
-    if not fused and getattr(args, "policy_max_backward", "dense") == "critical":
+    if not fused and max_backward == "critical":
         kernel += "+critical-max"
     return train_cfg, precision, kernel + ("+fused-act" if fused_act else "")
 
