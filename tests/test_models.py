@@ -443,7 +443,8 @@ def test_critical_max_backward_sends_each_channel_to_its_argmax_point():
     """Every channel max-pooled: the gradient reaching the last per-point layer's input is non-zero
     exactly at each live channel's argmax point, as dense autograd's; and autograd keeps no
     per-point output of that layer for the backward (the dense path keeps ``[B, P, 256]``), so the
-    two backward GEMMs over all points are really gone. Bad modes are refused."""
+    two backward GEMMs over all points are really gone; with an earlier layer in front, the backward
+    scatters nothing back over the points. Bad modes are refused."""
     with pytest.raises(ValueError, match="max_backward must be one of"):
         PointNetEncoder(C, max_backward="sparse")
     from warp_afford.models.pointnet import pooled_critical
@@ -471,6 +472,23 @@ def test_critical_max_backward_sends_each_channel_to_its_argmax_point():
     assert torch.equal(got, want) and got.sum() < got.numel()
     dense_grad = torch.autograd.grad(out.amax(dim=1).sum(), h)[0]
     torch.testing.assert_close(h.grad, dense_grad, rtol=1e-12, atol=1e-12)
+
+    # the reference layout (two per-point layers): the critical rows are recomputed from the input, so
+    # the backward scatters nothing into a [B, P, D] gradient (the argmax rows' gradient stays [B, k, .])
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Ops(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            ops.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    enc2 = PointNetEncoder(C, max_backward="critical").double()
+    x = torch.randn(3, 40, C, dtype=torch.float64)
+    y = pooled_critical(enc2, x)
+    ops = []
+    with Ops():
+        y.sum().backward()
+    assert ops and not [o for o in ops if "scatter" in o or "index_put" in o or "index_add" in o], ops
 
 
 def test_compiled_encoder_pads_new_batch_sizes_to_one_bucket(monkeypatch):

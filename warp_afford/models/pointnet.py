@@ -325,30 +325,42 @@ def pooled_critical(enc: "PointNetEncoder | PlainPointNetEncoder", points: torch
     A max-pooled channel's gradient reaches one point per cloud (its argmax), so autograd over the
     whole ``[B, P, k]`` block of the last per-point layer (``k = max_channels``) spends two thirds of
     that block's work (its two backward GEMMs and the ``[B, P, k]`` zeros-and-one gradient) on zeros.
-    Here the block runs without a gradient, only to find the argmax point of each channel, and each
-    channel is recomputed with a gradient from its own point's input row (``[B, k, D]``: one dot
-    product per channel). The mean-pooled half and the earlier layers are as in the dense path.
+    Here the block runs without a gradient, only to find the argmax point of each channel. Each
+    channel is then recomputed with a gradient from its own point: that point's input row is
+    gathered (``[B, k, C]``, no gradient: the points are data), the earlier per-point layers are run
+    again on those ``k`` rows only (``[B, k, D]``, ``k / P`` of their work: 6 % at 128 of 2112
+    points), and the channel is one dot product. So the max-pooled half's backward touches
+    ``[B, k, .]`` tensors only: nothing is scattered back into a ``[B, P, D]`` gradient (gathering
+    the last layer's input instead would write a zero ``[B, P, D]`` tensor and add it to the mean
+    half's in every backward). The mean-pooled half and the earlier layers' dense forward are as in
+    the dense path.
 
-    Same output (up to the rounding of a dot product against a GEMM's) and the same weight gradients:
-    exactly in exact arithmetic where each channel's maximum is attained at one point, and also where
-    it is attained at copies of one point (repeated points of a padded cloud: the copies' inputs are
-    equal, so giving the gradient to one of them or sharing it gives the same weight gradient). Only
-    ties between different points differ: dense ``amax`` shares the gradient among them, this gives it
-    to the first. Any activation (the maximum is taken after it, as in the dense path).
+    Same output (up to the rounding of a dot product and of the recomputed rows against a GEMM's) and
+    the same weight gradients: exactly in exact arithmetic where each channel's maximum is attained at
+    one point, and also where it is attained at copies of one point (repeated points of a padded
+    cloud: the copies' inputs are equal, so giving the gradient to one of them or sharing it gives the
+    same weight gradient). Only ties between different points differ: dense ``amax`` shares the
+    gradient among them, this gives it to the first. Any activation (the maximum is taken after it,
+    as in the dense path).
     """
     if enc.subtract_mean_coords:
         points = _centre_xyz(points)
     mlp = list(enc.point_mlp)  # [Linear, act, Linear, act, ...]
-    h = points
-    for layer in mlp[:-2]:
-        h = layer(h)  # [B, P, D]: the last per-point layer's input
-    last, act = mlp[-2], mlp[-1]
+    front, (last, act) = mlp[:-2], mlp[-2:]
+
+    def run_front(x: torch.Tensor) -> torch.Tensor:
+        for layer in front:
+            x = layer(x)
+        return x
+
+    h = run_front(points)  # [B, P, D]: the last per-point layer's input
     k = enc.max_channels
     w_max, b_max = last.weight[:k], last.bias[:k]  # [k, D], [k]
     mean_half = act(nn.functional.linear(h, last.weight[k:], last.bias[k:])).mean(dim=-2)  # [B, D_last - k]
     with torch.no_grad():
         idx = act(nn.functional.linear(h, w_max, b_max)).argmax(dim=-2)  # [B, k]: each channel's argmax point
-    h_crit = torch.gather(h, 1, idx.unsqueeze(-1).expand(-1, -1, h.shape[-1]))  # [B, k, D]: channel c's row
+    x_crit = torch.gather(points, 1, idx.unsqueeze(-1).expand(-1, -1, points.shape[-1]))  # [B, k, C]
+    h_crit = run_front(x_crit)  # [B, k, D]: channel c's input row, recomputed with a gradient
     dt = torch.promote_types(h_crit.dtype, torch.float32)  # bf16 under autocast: sum in float32
     max_half = act((h_crit.to(dt) * w_max.to(dt)).sum(dim=-1) + b_max.to(dt))  # [B, k]
     return torch.cat([max_half.to(mean_half.dtype), mean_half], dim=-1)
