@@ -68,19 +68,25 @@ def test_bench_compile_sizes_reuses_a_compiled_size(tmp_path):
 
 def test_bench_compile_sizes_times_both_max_backwards(tmp_path):
     """``--max-backward dense,critical``: one row per mode and size, and the critical path's weight
-    gradients checked against the dense path's (they agree to float32 rounding); a bad mode is
-    refused by name."""
+    gradients checked against the dense path's (they agree to float32 rounding); ``--compile-mode``
+    repeats the rows per torch.compile mode; a bad mode of either is refused by name."""
     out = tmp_path / "cs.json"
     _run("bench_compile_sizes.py", "--device", "cpu", "--backend", "eager", "--sizes", "6", "--points", "16",
-         "--reps", "1", "--max-backward", "dense,critical", "--out", str(out))
+         "--reps", "1", "--max-backward", "dense,critical", "--compile-mode", "default,max-autotune-no-cudagraphs",
+         "--out", str(out))
     got = json.loads(out.read_text())
-    assert [(r["max_backward"], r["batch"]) for r in got["rows"]] == [("dense", 6), ("critical", 6)]
+    assert [(r["compile_mode"], r["max_backward"], r["batch"]) for r in got["rows"]] == [
+        ("default", "dense", 6), ("default", "critical", 6),
+        ("max-autotune-no-cudagraphs", "dense", 6), ("max-autotune-no-cudagraphs", "critical", 6)]
     assert all(r["rel_err_vs_eager"] < 1e-5 for r in got["rows"])
     check = got["grad_check"]
     assert check["cosine"] > 1 - 1e-6 and check["rel_err"] < 1e-5 and check["out_rel_err"] < 1e-5
     res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
                           "--max-backward", "dense,sparse"], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode != 0 and "--max-backward 'dense,sparse': give modes from" in res.stderr
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
+                          "--compile-mode", "fastest"], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode != 0 and "--compile-mode 'fastest': give modes from" in res.stderr
 
 
 def test_bench_share_torch_counts_every_worker(tmp_path):

@@ -13,7 +13,10 @@ floor a recomputing fused backward could approach, to set against the compiled e
 ``--max-backward dense,critical`` times both ways of recording the max-pooled half's gradient
 (:func:`warp_afford.models.pointnet.pooled_critical`), one encoder each, and reports for the critical
 one the cosine and relative error of its weight gradients against the dense one's (same weights and
-clouds, float32 eager): the two must agree to float32 rounding.
+clouds, float32 eager): the two must agree to float32 rounding. ``--compile-mode
+default,max-autotune-no-cudagraphs`` repeats every row under each ``torch.compile`` mode
+(``PointNetEncoder.compile_mode``; max-autotune picks Triton GEMM templates and fuses the bias,
+activation and pooling work into their epilogues where it can; its first call autotunes for minutes).
 Runs on a bare torch install too (no rsl-rl, Warp or Newton needed).
 """
 from __future__ import annotations
@@ -95,6 +98,8 @@ def main() -> None:
     ap.add_argument("--device", default="cuda", help="cuda (the measurement) or cpu (a smoke run: fp32)")
     ap.add_argument("--max-backward", default="dense",
                     help="comma-separated PointNetEncoder max_backward modes to time (dense, critical)")
+    ap.add_argument("--compile-mode", default="default",
+                    help="comma-separated torch.compile modes to time (default, max-autotune-no-cudagraphs, ...)")
     args = ap.parse_args()
     _bare_models_package()
     from warp_afford.models.pointnet import MAX_BACKWARDS, PointNetEncoder
@@ -111,17 +116,24 @@ def main() -> None:
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     torch.manual_seed(0)
     ref = PointNetEncoder(6, precision="bf16", compile=False).to(dev)
+    cmodes = [c for c in args.compile_mode.split(",") if c]
+    known = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+    if not cmodes or any(c not in known for c in cmodes):
+        raise SystemExit(f"--compile-mode {args.compile_mode!r}: give modes from {known}")
     encs = {}
-    for mode in modes:
-        encs[mode] = PointNetEncoder(6, precision="bf16", compile=True, max_backward=mode).to(dev)
-        encs[mode].load_state_dict(ref.state_dict())
-        encs[mode].compile_backend = args.backend
+    for cmode in cmodes:
+        for mode in modes:
+            enc = PointNetEncoder(6, precision="bf16", compile=True, max_backward=mode).to(dev)
+            enc.load_state_dict(ref.state_dict())
+            enc.compile_backend = args.backend
+            enc.compile_mode = None if cmode == "default" else cmode
+            encs[cmode, mode] = enc
     grad_check = grad_agreement(ref, dev) if "critical" in modes else None
     if grad_check is not None:
         print(json.dumps(grad_check), flush=True)
     rows = []
-    for mode, B in [(m, int(s)) for m in modes for s in args.sizes.split(",")]:
-        enc = encs[mode]
+    for cmode, mode, B in [(c, m, int(s)) for c in cmodes for m in modes for s in args.sizes.split(",")]:
+        enc = encs[cmode, mode]
         x = torch.randn(B, args.points, 6, device=dev, generator=torch.Generator(dev).manual_seed(B))
         t0 = time.perf_counter()
         enc(x).sum().backward()
@@ -139,16 +151,16 @@ def main() -> None:
             y_ref = ref(x)
         rel = float((y - y_ref).norm() / y_ref.norm())
         times.sort()
-        row = dict(max_backward=mode, batch=B, ran_at=enc.compiled_size(B), unique_graphs=int(counters["stats"]["unique_graphs"]),
+        row = dict(max_backward=mode, compile_mode=cmode, batch=B, ran_at=enc.compiled_size(B), unique_graphs=int(counters["stats"]["unique_graphs"]),
                    first_call_s=round(first_s, 3), fwd_bwd_ms=round(1e3 * times[len(times) // 2], 3),
                    rel_err_vs_eager=rel, card=torch.cuda.get_device_name() if dev.type == "cuda" else "cpu")
         if args.gemm_bound:
             row["gemm_bound_ms"] = round(gemm_bound_ms(B * args.points, 256, dev, sync, args.reps), 3)
         rows.append(row)
         print(json.dumps(row), flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(rows if grad_check is None else {"grad_check": grad_check, "rows": rows}, f, indent=1)
+        if args.out:  # after every row: a run cut off by a timeout keeps the rows it finished
+            with open(args.out, "w") as f:
+                json.dump(rows if grad_check is None else {"grad_check": grad_check, "rows": rows}, f, indent=1)
 
 
 if __name__ == "__main__":

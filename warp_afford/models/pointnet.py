@@ -128,6 +128,11 @@ class PointNetEncoder(nn.Module):
     compile_backend: str = "inductor"
     """``torch.compile`` backend of ``compile=True`` (tests count Dynamo's graphs with ``"eager"``)."""
 
+    compile_mode: str | None = None
+    """``torch.compile`` mode of ``compile=True`` (``None``: inductor's default; e.g.
+    ``"max-autotune-no-cudagraphs"``: Triton GEMM templates with the elementwise work fused into their
+    epilogues, timed by ``train/bench_compile_sizes.py --compile-mode``)."""
+
     output_channels = None  # flat output, mirrors rsl-rl's CNN attribute
 
     def __init__(
@@ -240,7 +245,8 @@ class PointNetEncoder(nn.Module):
     def _pooled_compiled(self, points: torch.Tensor) -> torch.Tensor:
         if self._compiled is not None:
             return self._compiled(points)
-        compiled = torch.compile(self._pooled_eager, dynamic=False, backend=self.compile_backend)
+        mode = {} if self.compile_mode is None else {"mode": self.compile_mode}
+        compiled = torch.compile(self._pooled_eager, dynamic=False, backend=self.compile_backend, **mode)
         try:
             out = compiled(points)  # the first call compiles: a missing toolchain fails here
         except Exception as exc:
