@@ -911,8 +911,21 @@ def test_runner_cfg_per_device(monkeypatch):
     assert cfg["actor"]["pointnet_cfg"]["max_backward"] == cfg["critic"]["pointnet_cfg"]["max_backward"] == "critical"
     cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-max-backward", "critical"]), 4, cpu=True)
     assert comp == "eager+critical-max" and cfg["actor"]["pointnet_cfg"]["max_backward"] == "critical"
-    from warp_afford.models.pointnet import PointNetEncoder
+    assert cfg["actor"]["pointnet_cfg"]["compile_mode"] is None  # inductor's default unless asked
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-compile-mode", "max-autotune-no-cudagraphs"]), 4092, cpu=False)
+    assert comp == "compile+autotune+fused-act"
+    assert cfg["actor"]["pointnet_cfg"]["compile_mode"] == cfg["critic"]["pointnet_cfg"]["compile_mode"] == (
+        "max-autotune-no-cudagraphs")
+    for bad in (["--no-compile-policy"], ["--fused-policy"], []):
+        with pytest.raises(SystemExit, match="--policy-compile-mode max-autotune-no-cudagraphs: "):
+            run.runner_cfg(p.parse_args(["--policy-compile-mode", "max-autotune-no-cudagraphs", *bad]), 4,
+                           cpu=not bad)
+    from warp_afford.models.pointnet import COMPILE_MODES, PointNetEncoder
 
+    with pytest.raises(ValueError, match="compile_mode must be one of .*got 'max-autotune'"):
+        PointNetEncoder(6, compile_mode="max-autotune")
+    choices = next(a.choices for a in p._actions if a.dest == "policy_compile_mode")
+    assert tuple(choices) == ("default", *COMPILE_MODES[1:])  # run.py spells the choices out (lazy imports)
     with pytest.raises(ValueError, match="fused_bwd_warps must be 4 or 8, got 3"):
         PointNetEncoder(6, fused_bwd_warps=3)
     assert PointNetEncoder(6, fused=True, fused_bwd_warps=8).fused_bwd_warps == 8

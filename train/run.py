@@ -100,6 +100,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "point only (critical: warp_afford.models.pointnet.pooled_critical; the same output and weight "
                         "gradients, one third fewer FLOPs in the last per-point layer; train/bench_compile_sizes.py "
                         "--max-backward dense,critical times both)")
+    p.add_argument("--policy-compile-mode", choices=("default", "max-autotune-no-cudagraphs"), default="default",
+                   help="torch.compile mode of the compiled policy PointNet: inductor's default, or its autotuned Triton "
+                        "GEMM templates with the bias, activation and pooling work fused into their epilogues "
+                        "(max-autotune-no-cudagraphs; the first call of each mini-batch size autotunes for minutes; "
+                        "train/bench_compile_sizes.py --compile-mode times both)")
     p.add_argument("--gemm-chunk", type=int, default=None,
                    help="clouds per chunk of the gemm / gemm_graph backward (default "
                         "warp_afford.models.fused_pointnet.GEMM_CHUNK, 1024; train/bench_fused.py --gemm-chunks)")
@@ -210,7 +215,8 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     ``policy_kernel`` is how the policy PointNet's per-point MLP + pooling runs: ``"fused"`` (the
     Triton kernels, ``--fused-policy``), ``"compile"`` (``torch.compile``) or ``"eager"``, with
     ``"+critical-max"`` when the update's max-pooled half goes through its argmax points only
-    (``--policy-max-backward critical``) and ``"+fused-act"`` when the fused kernels act and the other
+    (``--policy-max-backward critical``), ``"+autotune"`` with ``--policy-compile-mode
+    max-autotune-no-cudagraphs`` and ``"+fused-act"`` when the fused kernels act and the other
     path trains (``--fused-act``).
 
     CPU: float32, eager encoder, 2 minibatches. CUDA: bf16 per-point MLP + TF32 (``--precision``),
@@ -278,6 +284,11 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         flag = "--fused-policy" if fused else "--fused-act"
         raise SystemExit(f"{flag} needs a CUDA device (the fused PointNet kernels are Triton GPU kernels)")
     max_backward = getattr(args, "policy_max_backward", "dense")
+    compile_mode = getattr(args, "policy_compile_mode", "default")
+    if compile_mode != "default" and (fused or not compile_policy):
+        why = "--fused-policy runs the Triton kernels" if fused else "the policy PointNet is not compiled"
+        raise SystemExit(f"--policy-compile-mode {compile_mode}: {why} (the mode applies to torch.compile's encoder; "
+                         "leave the flag out, or compile it: --compile-policy)")
     for part in ("actor", "critic"):
         train_cfg[part]["pointnet_cfg"]["activation"] = activation
         train_cfg[part]["pointnet_cfg"]["compile"] = compile_policy
@@ -287,11 +298,14 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg[part]["pointnet_cfg"]["fused_bwd_warps"] = getattr(args, "fused_bwd_warps", 4)
         train_cfg[part]["pointnet_cfg"]["gemm_chunk"] = getattr(args, "gemm_chunk", None)
         train_cfg[part]["pointnet_cfg"]["max_backward"] = max_backward
+        train_cfg[part]["pointnet_cfg"]["compile_mode"] = None if compile_mode == "default" else compile_mode
     bwd = getattr(args, "fused_backward", "fused")
     kernel = ("fused" if bwd == "fused" else f"fused-{bwd.replace('_', '-')}-bwd") if fused else (
         "compile" if compile_policy else "eager")
     if not fused and max_backward == "critical":
         kernel += "+critical-max"
+    if compile_mode != "default":
+        kernel += "+autotune"
     return train_cfg, precision, kernel + ("+fused-act" if fused_act else "")
 
 

@@ -22,10 +22,16 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-__all__ = ["PointNetEncoder", "PlainPointNetEncoder", "pooled_critical", "MAX_BACKWARDS"]
+__all__ = ["PointNetEncoder", "PlainPointNetEncoder", "pooled_critical", "MAX_BACKWARDS", "COMPILE_MODES"]
 
 MAX_BACKWARDS = ("dense", "critical")
 """``PointNetEncoder(max_backward=...)`` choices."""
+
+COMPILE_MODES = (None, "max-autotune-no-cudagraphs")
+"""``PointNetEncoder(compile_mode=...)`` choices: inductor's default, or its Triton GEMM templates with
+the elementwise work fused into their epilogues (autotuned at the first call of each batch size).
+The modes that capture CUDA graphs are left out: a replayed graph overwrites its outputs, which the
+actor-critic's output reuse and the padded mini-batches keep."""
 
 
 def _activation(name: str) -> nn.Module:
@@ -111,6 +117,8 @@ class PointNetEncoder(nn.Module):
             fewer FLOPs in the last per-point layer's forward + backward). No effect where no gradient
             is recorded, nor on the fused kernels (their backward already sends a max channel's
             gradient to its argmax point only).
+        compile_mode: ``torch.compile`` mode of ``compile=True``, one of :data:`COMPILE_MODES` (``None``:
+            inductor's default).
         fused_inference: use the fused kernels only where no gradient is recorded (acting, values
             for the returns: rsl-rl runs them under ``torch.inference_mode``), and ``compile`` /
             eager for the PPO update. The fused forward is 1.5-2x faster than the compiled one
@@ -129,9 +137,8 @@ class PointNetEncoder(nn.Module):
     """``torch.compile`` backend of ``compile=True`` (tests count Dynamo's graphs with ``"eager"``)."""
 
     compile_mode: str | None = None
-    """``torch.compile`` mode of ``compile=True`` (``None``: inductor's default; e.g.
-    ``"max-autotune-no-cudagraphs"``: Triton GEMM templates with the elementwise work fused into their
-    epilogues, timed by ``train/bench_compile_sizes.py --compile-mode``)."""
+    """``torch.compile`` mode of ``compile=True`` (the ``compile_mode`` argument; ``None``: inductor's
+    default). ``train/bench_compile_sizes.py`` sets any mode here, the CUDA-graph ones included."""
 
     output_channels = None  # flat output, mirrors rsl-rl's CNN attribute
 
@@ -152,10 +159,14 @@ class PointNetEncoder(nn.Module):
         fused_bwd_warps: int = 4,
         gemm_chunk: int | None = None,
         max_backward: str = "dense",
+        compile_mode: str | None = None,
     ) -> None:
         super().__init__()
         if max_backward not in MAX_BACKWARDS:
             raise ValueError(f"max_backward must be one of {MAX_BACKWARDS}, got {max_backward!r}")
+        if compile_mode not in COMPILE_MODES:
+            raise ValueError(f"compile_mode must be one of {COMPILE_MODES}, got {compile_mode!r}")
+        self.compile_mode = compile_mode
         self.max_backward = max_backward
         from warp_afford.models.fused_pointnet import GEMM_CHUNK, check_backward
 
