@@ -87,6 +87,9 @@ def test_bench_compile_sizes_times_both_max_backwards(tmp_path):
     res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
                           "--compile-mode", "fastest"], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode != 0 and "--compile-mode 'fastest': give modes from" in res.stderr
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
+                          "--first-layer-kernel", "maybe"], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode != 0 and "--first-layer-kernel 'maybe': give off, on or off,on" in res.stderr
 
 
 def test_bench_share_torch_counts_every_worker(tmp_path):

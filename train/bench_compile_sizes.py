@@ -17,6 +17,8 @@ clouds, float32 eager): the two must agree to float32 rounding. ``--compile-mode
 default,max-autotune-no-cudagraphs`` repeats every row under each ``torch.compile`` mode
 (``PointNetEncoder.compile_mode``; max-autotune picks Triton GEMM templates and fuses the bias,
 activation and pooling work into their epilogues where it can; its first call autotunes for minutes).
+``--first-layer-kernel off,on`` repeats them without and with the first per-point layer's Triton
+kernels (:mod:`warp_afford.models.first_layer`).
 Runs on a bare torch install too (no rsl-rl, Warp or Newton needed).
 """
 from __future__ import annotations
@@ -100,6 +102,9 @@ def main() -> None:
                     help="comma-separated PointNetEncoder max_backward modes to time (dense, critical)")
     ap.add_argument("--compile-mode", default="default",
                     help="comma-separated torch.compile modes to time (default, max-autotune-no-cudagraphs, ...)")
+    ap.add_argument("--first-layer-kernel", default="off",
+                    help="comma-separated off,on: time the encoder without and with its first-layer Triton kernels "
+                         "(warp_afford.models.first_layer)")
     args = ap.parse_args()
     _bare_models_package()
     from warp_afford.models.pointnet import MAX_BACKWARDS, PointNetEncoder
@@ -120,20 +125,26 @@ def main() -> None:
     known = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
     if not cmodes or any(c not in known for c in cmodes):
         raise SystemExit(f"--compile-mode {args.compile_mode!r}: give modes from {known}")
+    fls = [f for f in args.first_layer_kernel.split(",") if f]
+    if not fls or any(f not in ("off", "on") for f in fls):
+        raise SystemExit(f"--first-layer-kernel {args.first_layer_kernel!r}: give off, on or off,on")
     encs = {}
     for cmode in cmodes:
-        for mode in modes:
-            enc = PointNetEncoder(6, precision="bf16", compile=True, max_backward=mode).to(dev)
-            enc.load_state_dict(ref.state_dict())
-            enc.compile_backend = args.backend
-            enc.compile_mode = None if cmode == "default" else cmode
-            encs[cmode, mode] = enc
+        for fl in fls:
+            for mode in modes:
+                enc = PointNetEncoder(6, precision="bf16", compile=True, max_backward=mode,
+                                      first_layer_kernel=fl == "on").to(dev)
+                enc.load_state_dict(ref.state_dict())
+                enc.compile_backend = args.backend
+                enc.compile_mode = None if cmode == "default" else cmode
+                encs[cmode, fl, mode] = enc
     grad_check = grad_agreement(ref, dev) if "critical" in modes else None
     if grad_check is not None:
         print(json.dumps(grad_check), flush=True)
     rows = []
-    for cmode, mode, B in [(c, m, int(s)) for c in cmodes for m in modes for s in args.sizes.split(",")]:
-        enc = encs[cmode, mode]
+    for cmode, fl, mode, B in [(c, f, m, int(s)) for c in cmodes for f in fls for m in modes
+                               for s in args.sizes.split(",")]:
+        enc = encs[cmode, fl, mode]
         x = torch.randn(B, args.points, 6, device=dev, generator=torch.Generator(dev).manual_seed(B))
         t0 = time.perf_counter()
         enc(x).sum().backward()
@@ -151,7 +162,7 @@ def main() -> None:
             y_ref = ref(x)
         rel = float((y - y_ref).norm() / y_ref.norm())
         times.sort()
-        row = dict(max_backward=mode, compile_mode=cmode, batch=B, ran_at=enc.compiled_size(B), unique_graphs=int(counters["stats"]["unique_graphs"]),
+        row = dict(max_backward=mode, compile_mode=cmode, first_layer_kernel=fl, batch=B, ran_at=enc.compiled_size(B), unique_graphs=int(counters["stats"]["unique_graphs"]),
                    first_call_s=round(first_s, 3), fwd_bwd_ms=round(1e3 * times[len(times) // 2], 3),
                    rel_err_vs_eager=rel, card=torch.cuda.get_device_name() if dev.type == "cuda" else "cpu")
         if args.gemm_bound:

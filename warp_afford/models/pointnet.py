@@ -119,6 +119,12 @@ class PointNetEncoder(nn.Module):
             gradient to its argmax point only).
         compile_mode: ``torch.compile`` mode of ``compile=True``, one of :data:`COMPILE_MODES` (``None``:
             inductor's default).
+        first_layer_kernel: run the first per-point layer (``relu(x W1^T + b1)``, ``C`` inputs) of the
+            compiled / eager encoder as :func:`warp_afford.models.first_layer.first_layer_relu`: one
+            memory pass forward and one for the weight gradient, where unfused it is a ``K = C`` GEMM plus
+            a ReLU pass forward and a threshold pass plus a split-K GEMM backward. Needs ReLU, a first
+            width that is a multiple of 128 and CUDA (a warning says once where it cannot run, and
+            ``nn.Linear`` runs: same math). Off by default.
         fused_inference: use the fused kernels only where no gradient is recorded (acting, values
             for the returns: rsl-rl runs them under ``torch.inference_mode``), and ``compile`` /
             eager for the PPO update. The fused forward is 1.5-2x faster than the compiled one
@@ -160,6 +166,7 @@ class PointNetEncoder(nn.Module):
         gemm_chunk: int | None = None,
         max_backward: str = "dense",
         compile_mode: str | None = None,
+        first_layer_kernel: bool = False,
     ) -> None:
         super().__init__()
         if max_backward not in MAX_BACKWARDS:
@@ -203,6 +210,15 @@ class PointNetEncoder(nn.Module):
         self.max_channels = int(max_channels)
         self.output_dim = int(output_dim)
         self.point_mlp = _mlp(self.in_channels + (3 if subtract_mean_coords else 0), point_dims, activation, inplace=True)
+        self.first_layer_kernel = bool(first_layer_kernel)
+        self._first_layer_warned = False
+        if self.first_layer_kernel:
+            from warp_afford.models.first_layer import BD
+
+            if self.activation != "relu" or len(point_dims) < 2 or int(point_dims[0]) % BD:
+                raise ValueError(f"first_layer_kernel: the kernels implement a ReLU first layer of a multiple of {BD} "
+                                 f"channels followed by more per-point layers; got activation {activation!r}, "
+                                 f"point_dims {tuple(point_dims)}")
         self.global_mlp = _mlp(last, [*global_dims, output_dim], activation)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
@@ -272,9 +288,31 @@ class PointNetEncoder(nn.Module):
         return out
 
     def _pooled_eager(self, points: torch.Tensor) -> torch.Tensor:
+        kernel = self._first_layer_on(points)
         if self.max_backward == "critical" and self.max_channels > 0 and torch.is_grad_enabled():
-            return pooled_critical(self, points)
-        return PlainPointNetEncoder.pooled(self, points)
+            return pooled_critical(self, points, first_layer_kernel=kernel)
+        if not kernel:
+            return PlainPointNetEncoder.pooled(self, points)
+        if self.subtract_mean_coords:
+            points = _centre_xyz(points)
+        last, act = list(self.point_mlp)[-2:]
+        feat = act(last(_front(self, points, True)))  # [B, P, D]
+        k = self.max_channels
+        return torch.cat([feat[..., :k].amax(dim=-2), feat[..., k:].mean(dim=-2)], dim=-1)
+
+    def _first_layer_on(self, points: torch.Tensor) -> bool:
+        """Whether the first-layer kernels encode ``points`` (warns once where they are asked for and cannot)."""
+        if not self.first_layer_kernel:
+            return False
+        from warp_afford.models.first_layer import first_layer_available
+
+        ok, why = first_layer_available(points.device)
+        if not ok and not self._first_layer_warned:
+            import warnings
+
+            warnings.warn(f"first-layer kernels not used: {why}; nn.Linear runs (same math)")
+            self._first_layer_warned = True
+        return ok
 
     def _fused_blocker(self, points: torch.Tensor) -> str:
         """Why the fused kernels cannot encode ``points`` ('' when they can)."""
@@ -335,22 +373,68 @@ class PointNetEncoder(nn.Module):
         return state
 
 
-def pooled_critical(enc: "PointNetEncoder | PlainPointNetEncoder", points: torch.Tensor) -> torch.Tensor:
+def _front(enc, points: torch.Tensor, first_layer_kernel: bool = False) -> torch.Tensor:
+    """The per-point layers before the last one: ``[..., C] -> [..., D]`` (the last layer's input), the
+    first one through :func:`~warp_afford.models.first_layer.first_layer_relu` where asked."""
+    mlp = list(enc.point_mlp)[:-2]  # [Linear, act, Linear, act, ...] less the last pair
+    if first_layer_kernel:
+        from warp_afford.models.first_layer import first_layer_relu
+
+        # the autocast dtype of _encode, read from the encoder (no autocast query inside a compiled graph)
+        out_dtype = torch.bfloat16 if getattr(enc, "precision", "fp32") == "bf16" and points.is_cuda else points.dtype
+        points = first_layer_relu(points, mlp[0].weight, mlp[0].bias, out_dtype)
+        mlp = mlp[2:]
+    for layer in mlp:
+        points = layer(points)
+    return points
+
+
+def _act_grad(act: nn.Module, z: torch.Tensor) -> torch.Tensor | None:
+    """``act'(z)`` for the activations :class:`_MeanHalf` knows (ReLU as a bool mask), else ``None``."""
+    if isinstance(act, nn.ReLU):
+        return z > 0
+    if isinstance(act, nn.LeakyReLU):
+        return torch.where(z > 0, 1.0, act.negative_slope).to(z.dtype)
+    if isinstance(act, nn.ELU):
+        return torch.where(z > 0, 1.0, act.alpha * torch.exp(z.to(torch.promote_types(z.dtype, torch.float32)))).to(z.dtype)
+    return None
+
+
+class _MeanHalf(torch.autograd.Function):
+    """``act(z).mean(dim=-2)`` for a pre-activation ``z = h W^T + b`` computed without a gradient (one
+    GEMM shared with the max-pooled half), with the gradient of ``(h, W, b)`` written out: autograd
+    through a second GEMM of ``h`` would read the ``[B, P, D]`` input once more in the forward."""
+
+    @staticmethod
+    def forward(ctx, h, w, b, z, out, dact):  # out = act(z).mean(-2), dact = act'(z), both computed outside
+        ctx.save_for_backward(h, w, dact)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):  # g [B, k]
+        h, w, dact = ctx.saved_tensors
+        gz = dact.to(h.dtype) * (g / dact.shape[-2]).unsqueeze(-2).to(h.dtype)  # [B, P, k]
+        dw = gz.flatten(0, -2).t() @ h.flatten(0, -2)  # [k, D]
+        return gz @ w.to(h.dtype), dw.to(w.dtype), gz.sum(dim=tuple(range(gz.dim() - 1))).to(w.dtype), None, None, None
+
+
+def pooled_critical(enc: "PointNetEncoder | PlainPointNetEncoder", points: torch.Tensor,
+                    first_layer_kernel: bool = False) -> torch.Tensor:
     """:meth:`PlainPointNetEncoder.pooled` with the max-pooled half's gradient through its critical
     points only: ``[B, P, C] -> [B, point_dims[-1]]``, the same values.
 
     A max-pooled channel's gradient reaches one point per cloud (its argmax), so autograd over the
     whole ``[B, P, k]`` block of the last per-point layer (``k = max_channels``) spends two thirds of
     that block's work (its two backward GEMMs and the ``[B, P, k]`` zeros-and-one gradient) on zeros.
-    Here the block runs without a gradient, only to find the argmax point of each channel. Each
-    channel is then recomputed with a gradient from its own point: that point's input row is
-    gathered (``[B, k, C]``, no gradient: the points are data), the earlier per-point layers are run
-    again on those ``k`` rows only (``[B, k, D]``, ``k / P`` of their work: 6 % at 128 of 2112
-    points), and the channel is one dot product. So the max-pooled half's backward touches
-    ``[B, k, .]`` tensors only: nothing is scattered back into a ``[B, P, D]`` gradient (gathering
-    the last layer's input instead would write a zero ``[B, P, D]`` tensor and add it to the mean
-    half's in every backward). The mean-pooled half and the earlier layers' dense forward are as in
-    the dense path.
+    Here the whole last layer runs once without a gradient (one GEMM for both halves), only to find
+    the argmax point of each max channel and to give the mean half its value and ``act'``. Each max
+    channel is then recomputed with a gradient from its own point: that point's input row is gathered
+    (``[B, k, C]``, no gradient: the points are data), the earlier per-point layers are run again on
+    those ``k`` rows only (``[B, k, D]``, ``k / P`` of their work: 6 % at 128 of 2112 points), and the
+    channel is one dot product. So the max-pooled half's backward touches ``[B, k, .]`` tensors only:
+    nothing is scattered back into a ``[B, P, D]`` gradient. The mean half's gradient is written out
+    (:class:`_MeanHalf`) for ReLU, leaky ReLU and ELU; other activations run a second GEMM for it
+    under autograd.
 
     Same output (up to the rounding of a dot product and of the recomputed rows against a GEMM's) and
     the same weight gradients: exactly in exact arithmetic where each channel's maximum is attained at
@@ -362,22 +446,22 @@ def pooled_critical(enc: "PointNetEncoder | PlainPointNetEncoder", points: torch
     """
     if enc.subtract_mean_coords:
         points = _centre_xyz(points)
-    mlp = list(enc.point_mlp)  # [Linear, act, Linear, act, ...]
-    front, (last, act) = mlp[:-2], mlp[-2:]
-
-    def run_front(x: torch.Tensor) -> torch.Tensor:
-        for layer in front:
-            x = layer(x)
-        return x
-
-    h = run_front(points)  # [B, P, D]: the last per-point layer's input
+    last, act = list(enc.point_mlp)[-2:]
+    h = _front(enc, points, first_layer_kernel)  # [B, P, D]: the last per-point layer's input
     k = enc.max_channels
     w_max, b_max = last.weight[:k], last.bias[:k]  # [k, D], [k]
-    mean_half = act(nn.functional.linear(h, last.weight[k:], last.bias[k:])).mean(dim=-2)  # [B, D_last - k]
     with torch.no_grad():
-        idx = act(nn.functional.linear(h, w_max, b_max)).argmax(dim=-2)  # [B, k]: each channel's argmax point
+        z = nn.functional.linear(h, last.weight, last.bias)  # [B, P, D_last]: both halves, one GEMM
+        idx = act(z[..., :k]).argmax(dim=-2)  # [B, k]: each max channel's argmax point
+        z_mean = z[..., k:]
+        dact = _act_grad(act, z_mean) if z_mean.shape[-1] else None
+        mean_val = act(z_mean).mean(dim=-2) if dact is not None else None
+    if dact is not None:
+        mean_half = _MeanHalf.apply(h, last.weight[k:], last.bias[k:], z_mean, mean_val, dact)  # [B, D_last - k]
+    else:
+        mean_half = act(nn.functional.linear(h, last.weight[k:], last.bias[k:])).mean(dim=-2)
     x_crit = torch.gather(points, 1, idx.unsqueeze(-1).expand(-1, -1, points.shape[-1]))  # [B, k, C]
-    h_crit = run_front(x_crit)  # [B, k, D]: channel c's input row, recomputed with a gradient
+    h_crit = _front(enc, x_crit, first_layer_kernel)  # [B, k, D]: channel c's input row, recomputed with a gradient
     dt = torch.promote_types(h_crit.dtype, torch.float32)  # bf16 under autocast: sum in float32
     max_half = act((h_crit.to(dt) * w_max.to(dt)).sum(dim=-1) + b_max.to(dt))  # [B, k]
     return torch.cat([max_half.to(mean_half.dtype), mean_half], dim=-1)

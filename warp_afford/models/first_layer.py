@@ -1,0 +1,215 @@
+"""The policy PointNet's first per-point layer, ``relu(x @ W^T + b)`` over few input channels, as two
+memory-bound Triton kernels (forward, weight gradient) behind one autograd-aware torch op.
+
+With ``C = 9`` input channels (xyz centred, mask, affordance, finger flag, cloud mean) and ``D = 256``
+outputs, the layer has almost no FLOPs but writes a ``[B*P, D]`` activation: 8.8 GB in bf16 for an
+8184-cloud minibatch of 2112 points. Unfused (``torch.compile``), its forward is a cuBLAS GEMM with
+``K = 9`` that writes the pre-activation and a separate ReLU pass that reads and writes it again
+(~10.8 ms on an H100), and its backward a threshold pass (reads the incoming gradient and the
+activation, writes the pre-activation's gradient) and a split-K GEMM that reads that again
+(~11.4 ms; session 46's profile, ``docs/results/raw/session46/encoder/prof.txt``). Here:
+
+- forward: one pass that reads ``x`` and writes ``h = relu(x @ W^T + b)`` (``[N, D]``, the output
+  dtype: bf16 under autocast);
+- weight gradient: one pass that reads the incoming gradient ``dh`` and ``h`` (for the ReLU mask)
+  and accumulates ``dW = (dh * (h > 0))^T x`` and ``db`` per program (partials summed by torch:
+  deterministic, no atomics). ``x`` gets no gradient: it is an observation.
+
+The dot products run on the tensor cores in the dot dtype (``DT``: the output dtype on CUDA, so bf16
+inputs with float32 accumulation, which is what autocast does to the ``nn.Linear``); Triton's CPU
+interpreter (``TRITON_INTERPRET=1``, the tests) has no bf16 dot and uses float32. Where Triton cannot
+run (a plain CPU tensor) the op is the torch reference, :func:`reference_first_layer`.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+
+try:
+    import triton
+    import triton.language as tl
+except ImportError:  # pragma: no cover - exercised where triton is absent
+    triton = None
+    tl = None
+
+__all__ = ["first_layer_relu", "reference_first_layer", "first_layer_available", "BM", "BD", "MAX_ROW_PROGRAMS"]
+
+BM = 64
+"""Rows (points) per tile of both kernels."""
+BD = 128
+"""Output channels per program of both kernels (``D`` must be a multiple)."""
+MAX_ROW_PROGRAMS = 1024
+"""Row programs of the weight-gradient kernel at most (each walks a contiguous range of rows and
+writes one ``[BD, CP]`` partial; 1024 x 256 x 16 float32 = 16 MB of partials at D = 256)."""
+
+
+def first_layer_available(device: torch.device | str) -> tuple[bool, str]:
+    """Whether the Triton kernels can run for tensors on ``device``: (ok, reason when not)."""
+    device = torch.device(device)
+    if triton is None:
+        return False, "triton is not installed (CUDA builds of torch ship it)"
+    if device.type == "cuda" or os.environ.get("TRITON_INTERPRET") == "1":
+        return True, ""
+    return False, f"the first-layer kernels run on CUDA (or on the CPU under TRITON_INTERPRET=1), not on {device}"
+
+
+def reference_first_layer(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    """Plain-torch twin: ``relu(x @ w^T + b)`` with inputs rounded to ``out_dtype`` (as autocast does)."""
+    return torch.relu(torch.nn.functional.linear(x.to(out_dtype), w.to(out_dtype), b.to(out_dtype)))
+
+
+def _cp(c: int) -> int:
+    """Input channels padded for the dot (>= 16, a power of two)."""
+    return max(16, 1 << (int(c) - 1).bit_length())
+
+
+if triton is not None:
+
+    @triton.jit
+    def _fwd_kernel(x_ptr, w_ptr, b_ptr, h_ptr, N, C, D,
+                    BM: tl.constexpr, BD: tl.constexpr, CP: tl.constexpr, DT: tl.constexpr):
+        # thread-to-data: program (pm, pd) owns rows [pm*BM, pm*BM + BM) and channels [pd*BD, pd*BD + BD)
+        pm = tl.program_id(0).to(tl.int64)  # 64-bit offsets: N * D passes 2**31 at ~8k clouds of 2112 points
+        pd = tl.program_id(1)
+        rows = pm * BM + tl.arange(0, BM)
+        cols = pd * BD + tl.arange(0, BD)
+        ch = tl.arange(0, CP)
+        rmask = rows < N
+        xt = tl.load(x_ptr + rows[:, None] * C + ch[None, :], mask=rmask[:, None] & (ch[None, :] < C), other=0.0)
+        wt = tl.load(w_ptr + cols[None, :] * C + ch[:, None], mask=ch[:, None] < C, other=0.0)  # W^T: [CP, BD]
+        b = tl.load(b_ptr + cols).to(h_ptr.dtype.element_ty).to(tl.float32)
+        z = tl.dot(xt.to(h_ptr.dtype.element_ty).to(DT), wt.to(h_ptr.dtype.element_ty).to(DT)) + b[None, :]
+        tl.store(h_ptr + rows[:, None] * D + cols[None, :], tl.maximum(z, 0.0).to(h_ptr.dtype.element_ty),
+                 mask=rmask[:, None])
+
+    @triton.jit
+    def _wgrad_kernel(x_ptr, h_ptr, dh_ptr, dw_ptr, db_ptr, N, C, D, rows_per_prog,
+                      BM: tl.constexpr, BD: tl.constexpr, CP: tl.constexpr, DT: tl.constexpr):
+        # thread-to-data: program (pg, pd) owns rows [pg*rpp, pg*rpp + rpp) and channels [pd*BD, pd*BD + BD);
+        # it writes its partial dW^T [CP, BD] and db [BD] into slot pg of the partial buffers
+        pg = tl.program_id(0).to(tl.int64)
+        pd = tl.program_id(1)
+        cols = pd * BD + tl.arange(0, BD)
+        ch = tl.arange(0, CP)
+        acc_w = tl.zeros([CP, BD], tl.float32)
+        acc_b = tl.zeros([BD], tl.float32)
+        lo = pg * rows_per_prog
+        for r0 in range(0, rows_per_prog, BM):
+            rows = lo + r0 + tl.arange(0, BM)
+            rmask = rows < N
+            off = rows[:, None] * D + cols[None, :]
+            h = tl.load(h_ptr + off, mask=rmask[:, None], other=0.0)
+            dh = tl.load(dh_ptr + off, mask=rmask[:, None], other=0.0).to(tl.float32)
+            dz = tl.where(h > 0.0, dh, 0.0)  # [BM, BD]: the ReLU's mask (h is 0 exactly where it cut)
+            xt = tl.load(x_ptr + rows[:, None] * C + ch[None, :], mask=rmask[:, None] & (ch[None, :] < C), other=0.0)
+            xt = xt.to(h_ptr.dtype.element_ty).to(DT)
+            acc_w += tl.dot(tl.trans(xt), dz.to(h_ptr.dtype.element_ty).to(DT))  # [CP, BD]
+            acc_b += tl.sum(dz, axis=0)
+        tl.store(dw_ptr + pg * CP * D + ch[:, None] * D + cols[None, :], acc_w)
+        tl.store(db_ptr + pg * D + cols, acc_b)
+
+
+_DOT = {}
+if triton is not None:
+    _DOT = {torch.bfloat16: tl.bfloat16, torch.float16: tl.float16, torch.float32: tl.float32}
+
+
+def _dot_dtype(dtype: torch.dtype, device: torch.device):
+    if device.type != "cuda":  # the interpreter has no half-precision dot
+        return tl.float32
+    return _DOT[dtype]
+
+
+def _check(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> None:
+    if x.shape[-1] != w.shape[1] or w.shape[0] != b.shape[0]:
+        raise ValueError(f"first layer: x [..., {x.shape[-1]}], W {tuple(w.shape)}, b {tuple(b.shape)} do not fit")
+    if w.shape[0] % BD:
+        raise ValueError(f"first layer: {w.shape[0]} output channels; the kernels need a multiple of {BD}")
+
+
+def _fwd_triton(x2: torch.Tensor, w: torch.Tensor, b: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    N, C = x2.shape
+    D = w.shape[0]
+    h = torch.empty((N, D), device=x2.device, dtype=out_dtype)
+    if N:
+        _fwd_kernel[(triton.cdiv(N, BM), D // BD)](x2, w.contiguous(), b.contiguous(), h, N, C, D,
+                                                   BM=BM, BD=BD, CP=_cp(C), DT=_dot_dtype(out_dtype, x2.device))
+    return h
+
+
+def _wgrad_triton(x2: torch.Tensor, h2: torch.Tensor, dh2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    N, C = x2.shape
+    D = h2.shape[1]
+    cp = _cp(C)
+    tiles = triton.cdiv(max(N, 1), BM)
+    progs = min(tiles, MAX_ROW_PROGRAMS)
+    rpp = triton.cdiv(tiles, progs) * BM  # rows per program, whole tiles
+    progs = triton.cdiv(max(N, 1), rpp)
+    dw = torch.empty((progs, cp, D), device=x2.device, dtype=torch.float32)
+    db = torch.empty((progs, D), device=x2.device, dtype=torch.float32)
+    _wgrad_kernel[(progs, D // BD)](x2, h2, dh2.contiguous(), dw, db, N, C, D, rpp,
+                                    BM=BM, BD=BD, CP=cp, DT=_dot_dtype(h2.dtype, x2.device))
+    return dw.sum(0)[:C].t().contiguous(), db.sum(0)
+
+
+@torch.library.custom_op("warp_afford::first_layer_relu", mutates_args=())
+def _first_layer_op(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    x2 = x.reshape(-1, x.shape[-1]).contiguous()
+    if first_layer_available(x.device)[0]:
+        h = _fwd_triton(x2, w, b, out_dtype)
+    else:
+        h = reference_first_layer(x2, w, b, out_dtype)
+    return h.reshape(*x.shape[:-1], w.shape[0])
+
+
+@_first_layer_op.register_fake
+def _(x, w, b, out_dtype):
+    return x.new_empty((*x.shape[:-1], w.shape[0]), dtype=out_dtype)
+
+
+@torch.library.custom_op("warp_afford::first_layer_relu_wgrad", mutates_args=())
+def _wgrad_op(x: torch.Tensor, h: torch.Tensor, dh: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    x2 = x.reshape(-1, x.shape[-1]).contiguous()
+    h2 = h.reshape(-1, h.shape[-1])
+    dh2 = dh.reshape(-1, dh.shape[-1])
+    if first_layer_available(x.device)[0]:
+        dw, db = _wgrad_triton(x2, h2.contiguous(), dh2)
+    else:  # the same rounding as the kernels: dz and x in h's dtype, float32 sums
+        acc = torch.promote_types(h2.dtype, torch.float32)
+        dz = torch.where(h2 > 0, dh2.to(h2.dtype), torch.zeros((), dtype=h2.dtype, device=h2.device)).to(acc)
+        dw = dz.t() @ x2.to(h2.dtype).to(acc)
+        db = dz.sum(0)
+    return dw.to(w.dtype), db.to(w.dtype)
+
+
+@_wgrad_op.register_fake
+def _(x, h, dh, w):
+    return w.new_empty(w.shape), w.new_empty(w.shape[:1])
+
+
+def _setup(ctx, inputs, output):
+    x, w, _, _ = inputs
+    ctx.save_for_backward(x, output, w)
+
+
+def _backward(ctx, dh):
+    x, h, w = ctx.saved_tensors
+    dw, db = _wgrad_op(x, h, dh, w)
+    return None, dw, db, None
+
+
+_first_layer_op.register_autograd(_backward, setup_context=_setup)
+
+
+def first_layer_relu(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, out_dtype: torch.dtype | None = None) -> torch.Tensor:
+    """``relu(x @ w^T + b)``: ``x [..., C]`` (float32 observations; no gradient), ``w [D, C]``, ``b [D]``
+    (float32 parameters) -> ``[..., D]`` in ``out_dtype`` (default: the CUDA autocast dtype where
+    autocast is on, else ``x``'s dtype). Gradients reach ``w`` and ``b`` only."""
+    _check(x, w, b)
+    if out_dtype is None:
+        out_dtype = torch.get_autocast_dtype("cuda") if (x.is_cuda and torch.is_autocast_enabled("cuda")) else x.dtype
+    if x.requires_grad:
+        raise ValueError("first_layer_relu: x must not require a gradient (the points are observations)")
+    return _first_layer_op(x, w, b, out_dtype)
