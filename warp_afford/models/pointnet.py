@@ -462,8 +462,10 @@ def pooled_critical(enc: "PointNetEncoder | PlainPointNetEncoder", points: torch
         mean_half = act(nn.functional.linear(h, last.weight[k:], last.bias[k:])).mean(dim=-2)
     x_crit = torch.gather(points, 1, idx.unsqueeze(-1).expand(-1, -1, points.shape[-1]))  # [B, k, C]
     h_crit = _front(enc, x_crit, first_layer_kernel)  # [B, k, D]: channel c's input row, recomputed with a gradient
-    dt = torch.promote_types(h_crit.dtype, torch.float32)  # bf16 under autocast: sum in float32
-    max_half = act((h_crit.to(dt) * w_max.to(dt)).sum(dim=-1) + b_max.to(dt))  # [B, k]
+    # bf16 under autocast: the weights rounded to it as autocast's GEMM does, the sum in float32
+    dt = torch.promote_types(h_crit.dtype, torch.float32)
+    w_max, b_max = w_max.to(h_crit.dtype).to(dt), b_max.to(h_crit.dtype).to(dt)
+    max_half = act((h_crit.to(dt) * w_max).sum(dim=-1) + b_max)  # [B, k]
     return torch.cat([max_half.to(mean_half.dtype), mean_half], dim=-1)
 
 
