@@ -73,12 +73,13 @@ def test_bench_compile_sizes_times_both_max_backwards(tmp_path):
     out = tmp_path / "cs.json"
     _run("bench_compile_sizes.py", "--device", "cpu", "--backend", "eager", "--sizes", "6", "--points", "16",
          "--reps", "1", "--max-backward", "dense,critical", "--compile-mode", "default,max-autotune-no-cudagraphs",
-         "--out", str(out))
+         "--profile", "--out", str(out))
     got = json.loads(out.read_text())
     assert [(r["compile_mode"], r["max_backward"], r["batch"]) for r in got["rows"]] == [
         ("default", "dense", 6), ("default", "critical", 6),
         ("max-autotune-no-cudagraphs", "dense", 6), ("max-autotune-no-cudagraphs", "critical", 6)]
     assert all(r["rel_err_vs_eager"] < 1e-5 for r in got["rows"])
+    assert len(list(tmp_path.glob("cs.prof_*_off_*_6.txt"))) == 4  # one kernel table per row
     check = got["grad_check"]
     assert check["cosine"] > 1 - 1e-6 and check["rel_err"] < 1e-5 and check["out_rel_err"] < 1e-5
     res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",

@@ -18,7 +18,8 @@ default,max-autotune-no-cudagraphs`` repeats every row under each ``torch.compil
 (``PointNetEncoder.compile_mode``; max-autotune picks Triton GEMM templates and fuses the bias,
 activation and pooling work into their epilogues where it can; its first call autotunes for minutes).
 ``--first-layer-kernel off,on`` repeats them without and with the first per-point layer's Triton
-kernels (:mod:`warp_afford.models.first_layer`).
+kernels (:mod:`warp_afford.models.first_layer`). ``--profile`` writes each row's kernel table
+(``torch.profiler``, three fwd+bwd) beside ``--out``.
 Runs on a bare torch install too (no rsl-rl, Warp or Newton needed).
 """
 from __future__ import annotations
@@ -105,6 +106,8 @@ def main() -> None:
     ap.add_argument("--first-layer-kernel", default="off",
                     help="comma-separated off,on: time the encoder without and with its first-layer Triton kernels "
                          "(warp_afford.models.first_layer)")
+    ap.add_argument("--profile", action="store_true",
+                    help="also write each row's CUDA kernel table (torch.profiler, 3 fwd+bwd) next to --out")
     args = ap.parse_args()
     _bare_models_package()
     from warp_afford.models.pointnet import MAX_BACKWARDS, PointNetEncoder
@@ -169,6 +172,18 @@ def main() -> None:
             row["gemm_bound_ms"] = round(gemm_bound_ms(B * args.points, 256, dev, sync, args.reps), 3)
         rows.append(row)
         print(json.dumps(row), flush=True)
+        if args.profile and args.out:
+            from torch.profiler import ProfilerActivity, profile
+
+            acts = [ProfilerActivity.CUDA] if dev.type == "cuda" else [ProfilerActivity.CPU]
+            with profile(activities=acts) as prof:
+                for _ in range(3):
+                    enc(x).sum().backward()
+                sync()
+            key = "cuda_time_total" if dev.type == "cuda" else "cpu_time_total"
+            stem = args.out[:-5] if args.out.endswith(".json") else args.out
+            with open(f"{stem}.prof_{cmode}_{fl}_{mode}_{B}.txt", "w") as f:
+                f.write(prof.key_averages().table(sort_by=key, row_limit=30, max_name_column_width=90))
         if args.out:  # after every row: a run cut off by a timeout keeps the rows it finished
             with open(args.out, "w") as f:
                 json.dump(rows if grad_check is None else {"grad_check": grad_check, "rows": rows}, f, indent=1)
