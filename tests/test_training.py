@@ -920,6 +920,15 @@ def test_runner_cfg_per_device(monkeypatch):
         with pytest.raises(SystemExit, match="--policy-compile-mode max-autotune-no-cudagraphs: "):
             run.runner_cfg(p.parse_args(["--policy-compile-mode", "max-autotune-no-cudagraphs", *bad]), 4,
                            cpu=not bad)
+    assert cfg["actor"]["pointnet_cfg"]["first_layer_kernel"] is False  # off unless asked
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-first-layer-kernel", "--policy-max-backward", "critical"]),
+                                  4092, cpu=False)
+    assert comp == "compile+critical-max+fl-kernel+fused-act"
+    assert cfg["actor"]["pointnet_cfg"]["first_layer_kernel"] is cfg["critic"]["pointnet_cfg"]["first_layer_kernel"] is True
+    with pytest.raises(SystemExit, match="--policy-first-layer-kernel needs a CUDA device"):
+        run.runner_cfg(p.parse_args(["--policy-first-layer-kernel"]), 4, cpu=True)
+    with pytest.raises(SystemExit, match="--policy-first-layer-kernel implements ReLU only, not elu"):
+        run.runner_cfg(p.parse_args(["--policy-first-layer-kernel", "--encoder-activation", "elu"]), 4092, cpu=False)
     from warp_afford.models.pointnet import COMPILE_MODES, PointNetEncoder
 
     with pytest.raises(ValueError, match="compile_mode must be one of .*got 'max-autotune'"):

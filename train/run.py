@@ -105,6 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "GEMM templates with the bias, activation and pooling work fused into their epilogues "
                         "(max-autotune-no-cudagraphs; the first call of each mini-batch size autotunes for minutes; "
                         "train/bench_compile_sizes.py --compile-mode times both)")
+    p.add_argument("--policy-first-layer-kernel", action=argparse.BooleanOptionalAction, default=False,
+                   help="the compiled / eager policy PointNet's first per-point layer as two memory-bound Triton kernels "
+                        "(warp_afford.models.first_layer: one pass forward, one for the weight gradient, where unfused "
+                        "it is a K=9 GEMM plus a ReLU pass, and a threshold pass plus a split-K GEMM; CUDA and ReLU only; "
+                        "train/bench_compile_sizes.py --first-layer-kernel off,on times both; default off)")
     p.add_argument("--gemm-chunk", type=int, default=None,
                    help="clouds per chunk of the gemm / gemm_graph backward (default "
                         "warp_afford.models.fused_pointnet.GEMM_CHUNK, 1024; train/bench_fused.py --gemm-chunks)")
@@ -216,7 +221,7 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     Triton kernels, ``--fused-policy``), ``"compile"`` (``torch.compile``) or ``"eager"``, with
     ``"+critical-max"`` when the update's max-pooled half goes through its argmax points only
     (``--policy-max-backward critical``), ``"+autotune"`` with ``--policy-compile-mode
-    max-autotune-no-cudagraphs`` and ``"+fused-act"`` when the fused kernels act and the other
+    max-autotune-no-cudagraphs``, ``"+fl-kernel"`` with ``--policy-first-layer-kernel`` and ``"+fused-act"`` when the fused kernels act and the other
     path trains (``--fused-act``).
 
     CPU: float32, eager encoder, 2 minibatches. CUDA: bf16 per-point MLP + TF32 (``--precision``),
@@ -283,6 +288,10 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     if cpu and (fused or fused_act):
         flag = "--fused-policy" if fused else "--fused-act"
         raise SystemExit(f"{flag} needs a CUDA device (the fused PointNet kernels are Triton GPU kernels)")
+    first_layer = bool(getattr(args, "policy_first_layer_kernel", False))
+    if first_layer and (cpu or activation != "relu"):
+        why = "needs a CUDA device (Triton GPU kernels)" if cpu else f"implements ReLU only, not {activation}"
+        raise SystemExit(f"--policy-first-layer-kernel {why} (leave the flag out: nn.Linear runs, same math)")
     max_backward = getattr(args, "policy_max_backward", "dense")
     compile_mode = getattr(args, "policy_compile_mode", "default")
     if compile_mode != "default" and (fused or not compile_policy):
@@ -299,6 +308,7 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         train_cfg[part]["pointnet_cfg"]["gemm_chunk"] = getattr(args, "gemm_chunk", None)
         train_cfg[part]["pointnet_cfg"]["max_backward"] = max_backward
         train_cfg[part]["pointnet_cfg"]["compile_mode"] = None if compile_mode == "default" else compile_mode
+        train_cfg[part]["pointnet_cfg"]["first_layer_kernel"] = first_layer
     bwd = getattr(args, "fused_backward", "fused")
     kernel = ("fused" if bwd == "fused" else f"fused-{bwd.replace('_', '-')}-bwd") if fused else (
         "compile" if compile_policy else "eager")
@@ -306,6 +316,8 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         kernel += "+critical-max"
     if compile_mode != "default":
         kernel += "+autotune"
+    if first_layer and not fused:
+        kernel += "+fl-kernel"
     return train_cfg, precision, kernel + ("+fused-act" if fused_act else "")
 
 
