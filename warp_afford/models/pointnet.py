@@ -406,16 +406,16 @@ class _MeanHalf(torch.autograd.Function):
     through a second GEMM of ``h`` would read the ``[B, P, D]`` input once more in the forward."""
 
     @staticmethod
-    def forward(ctx, h, w, b, z, out, dact):  # out = act(z).mean(-2), dact = act'(z), both computed outside
+    def forward(ctx, h, w, b, out, dact):  # out = act(z).mean(-2) and dact = act'(z), computed without a gradient
         ctx.save_for_backward(h, w, dact)
-        return out
+        return out.clone()  # [B, k] (a fresh tensor, not an alias of an input)
 
     @staticmethod
     def backward(ctx, g):  # g [B, k]
         h, w, dact = ctx.saved_tensors
         gz = dact.to(h.dtype) * (g / dact.shape[-2]).unsqueeze(-2).to(h.dtype)  # [B, P, k]
         dw = gz.flatten(0, -2).t() @ h.flatten(0, -2)  # [k, D]
-        return gz @ w.to(h.dtype), dw.to(w.dtype), gz.sum(dim=tuple(range(gz.dim() - 1))).to(w.dtype), None, None, None
+        return gz @ w.to(h.dtype), dw.to(w.dtype), gz.sum(dim=tuple(range(gz.dim() - 1))).to(w.dtype), None, None
 
 
 def pooled_critical(enc: "PointNetEncoder | PlainPointNetEncoder", points: torch.Tensor,
@@ -457,7 +457,7 @@ def pooled_critical(enc: "PointNetEncoder | PlainPointNetEncoder", points: torch
         dact = _act_grad(act, z_mean) if z_mean.shape[-1] else None
         mean_val = act(z_mean).mean(dim=-2) if dact is not None else None
     if dact is not None:
-        mean_half = _MeanHalf.apply(h, last.weight[k:], last.bias[k:], z_mean, mean_val, dact)  # [B, D_last - k]
+        mean_half = _MeanHalf.apply(h, last.weight[k:], last.bias[k:], mean_val, dact)  # [B, D_last - k]
     else:
         mean_half = act(nn.functional.linear(h, last.weight[k:], last.bias[k:])).mean(dim=-2)
     x_crit = torch.gather(points, 1, idx.unsqueeze(-1).expand(-1, -1, points.shape[-1]))  # [B, k, C]
