@@ -49,9 +49,16 @@ def main() -> None:
     case("dead channels", 2 * fl.BM, dead=True)
     case("4 input channels, 128 outputs", 50, c=4, d=128)
     case("17 input channels (padded dot of 32)", 70, c=17)
-    fl.MAX_ROW_PROGRAMS = 2  # each weight-gradient program walks several tiles, the last one partial
+    fl.configure(MAX_ROW_PROGRAMS=2)  # each weight-gradient program walks several tiles, the last one partial
     case("several tiles per program", 5 * fl.BM + 7)
     case("several tiles per program, dead", 4 * fl.BM, dead=True)
+    fl.configure(WGRAD_MASK="recompute")  # the mask from x W^T + b instead of the saved activation
+    case("mask recomputed", 5 * fl.BM + 7)
+    case("mask recomputed, dead", 4 * fl.BM, dead=True)
+    case("mask recomputed, one point", 1)
+    fl.configure(BM=16, BD=256, MAX_ROW_PROGRAMS=3, WGRAD_MASK="saved")  # other tiles: the same math
+    case("16-row tiles, 256 channels a program", 70)
+    fl.configure(BM=64, BD=128, MAX_ROW_PROGRAMS=1024)
     # the encoder: the kernels give the plain path's output and weight gradients, dense and critical
     torch.manual_seed(0)
     x = torch.randn(3, 40, 6)

@@ -91,6 +91,24 @@ def test_bench_compile_sizes_times_both_max_backwards(tmp_path):
     res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
                           "--first-layer-kernel", "maybe"], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode != 0 and "--first-layer-kernel 'maybe': give off, on or off,on" in res.stderr
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
+                          "--first-layer-configs", "BM=48"], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode != 0 and "--first-layer-configs 'BM=48': BM=48: give a power of two" in res.stderr
+
+
+def test_bench_compile_sizes_sweeps_first_layer_configs(tmp_path):
+    """``--first-layer-configs``: one row per setting on the kernel rows (each names its setting), one
+    row without the kernels."""
+    out = tmp_path / "cs.json"
+    _run("bench_compile_sizes.py", "--device", "cpu", "--backend", "eager", "--sizes", "4", "--points", "16",
+         "--reps", "1", "--first-layer-kernel", "off,on", "--first-layer-configs",
+         "WGRAD_MASK=recompute;WGRAD_WARPS=8,MAX_ROW_PROGRAMS=4096", "--out", str(out))
+    rows = json.loads(out.read_text())
+    assert [r["first_layer_kernel"] for r in rows] == ["off", "on", "on"]
+    assert rows[0]["first_layer_config"] is None
+    assert rows[1]["first_layer_config"]["WGRAD_MASK"] == "recompute" and rows[1]["first_layer_config"]["WGRAD_WARPS"] == 4
+    assert rows[2]["first_layer_config"]["WGRAD_MASK"] == "saved"
+    assert (rows[2]["first_layer_config"]["WGRAD_WARPS"], rows[2]["first_layer_config"]["MAX_ROW_PROGRAMS"]) == (8, 4096)
 
 
 def test_bench_share_torch_counts_every_worker(tmp_path):

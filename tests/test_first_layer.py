@@ -75,3 +75,18 @@ def test_encoder_first_layer_kernel_flag(monkeypatch):
                     (dict(point_dims=(256,), max_channels=128), r"\(256,\)")):
         with pytest.raises(ValueError, match=f"first_layer_kernel: .*{bad}"):
             PointNetEncoder(6, first_layer_kernel=True, **kw)
+
+
+def test_first_layer_configure_refuses_bad_settings():
+    """Launch settings are checked by name and value, and handed back for restoring."""
+    from warp_afford.models import first_layer as fl
+
+    for kw, msg in ((dict(BLOCK=3), "unknown settings \\['BLOCK'\\]"), (dict(BM=48), "BM=48: give a power of two"),
+                    (dict(BD=8), "BD=8: the dots need tiles of at least 16"), (dict(WGRAD_WARPS=0), "integer >= 1"),
+                    (dict(WGRAD_MASK="guess"), "WGRAD_MASK='guess': give one of")):
+        with pytest.raises(ValueError, match=msg):
+            fl.configure(**kw)
+    old = fl.configure(MAX_ROW_PROGRAMS=3, WGRAD_WARPS=8)
+    assert fl.config()["MAX_ROW_PROGRAMS"] == 3 and fl.config()["WGRAD_WARPS"] == 8
+    fl.configure(**old)
+    assert fl.config() == old and old["WGRAD_MASK"] == "saved"

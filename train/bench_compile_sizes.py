@@ -19,7 +19,8 @@ default,max-autotune-no-cudagraphs`` repeats every row under each ``torch.compil
 activation and pooling work into their epilogues where it can; its first call autotunes for minutes).
 ``--first-layer-kernel off,on`` repeats them without and with the first per-point layer's Triton
 kernels (:mod:`warp_afford.models.first_layer`). ``--profile`` writes each row's kernel table
-(``torch.profiler``, three fwd+bwd) beside ``--out``.
+(``torch.profiler``, three fwd+bwd) beside ``--out``. ``--first-layer-configs`` sweeps the kernels'
+launch settings (``warp_afford.models.first_layer.configure``) on the rows with the kernels on.
 Runs on a bare torch install too (no rsl-rl, Warp or Newton needed).
 """
 from __future__ import annotations
@@ -106,6 +107,10 @@ def main() -> None:
     ap.add_argument("--first-layer-kernel", default="off",
                     help="comma-separated off,on: time the encoder without and with its first-layer Triton kernels "
                          "(warp_afford.models.first_layer)")
+    ap.add_argument("--first-layer-configs", default="",
+                    help="semicolon-separated launch settings of the first-layer kernels to sweep on the 'on' rows, each "
+                         "comma-separated KEY=VALUE of warp_afford.models.first_layer.configure (e.g. "
+                         "'WGRAD_MASK=recompute;WGRAD_WARPS=8,MAX_ROW_PROGRAMS=4096'); empty: the defaults")
     ap.add_argument("--profile", action="store_true",
                     help="also write each row's CUDA kernel table (torch.profiler, 3 fwd+bwd) next to --out")
     args = ap.parse_args()
@@ -131,6 +136,19 @@ def main() -> None:
     fls = [f for f in args.first_layer_kernel.split(",") if f]
     if not fls or any(f not in ("off", "on") for f in fls):
         raise SystemExit(f"--first-layer-kernel {args.first_layer_kernel!r}: give off, on or off,on")
+    from warp_afford.models import first_layer as first_layer_mod
+
+    fl_configs = [{}]
+    for spec in [c for c in args.first_layer_configs.split(";") if c.strip()]:
+        try:
+            cfg = {k.strip(): (v.strip() if k.strip() == "WGRAD_MASK" else int(v))
+                   for k, v in (kv.split("=", 1) for kv in spec.split(",") if kv.strip())}
+            first_layer_mod.configure(**first_layer_mod.configure(**cfg))  # checked, then put back
+        except ValueError as exc:
+            raise SystemExit(f"--first-layer-configs {spec!r}: {exc} (give KEY=VALUE,... per setting)")
+        fl_configs.append(cfg)
+    if len(fl_configs) > 1:
+        fl_configs = fl_configs[1:]
     encs = {}
     for cmode in cmodes:
         for fl in fls:
@@ -145,9 +163,12 @@ def main() -> None:
     if grad_check is not None:
         print(json.dumps(grad_check), flush=True)
     rows = []
-    for cmode, fl, mode, B in [(c, f, m, int(s)) for c in cmodes for f in fls for m in modes
-                               for s in args.sizes.split(",")]:
+    defaults = first_layer_mod.config()
+    grid = [(c, f, k, m, int(s)) for c in cmodes for f in fls
+            for k in (range(len(fl_configs)) if f == "on" else [0]) for m in modes for s in args.sizes.split(",")]
+    for cmode, fl, ki, mode, B in grid:
         enc = encs[cmode, fl, mode]
+        first_layer_mod.configure(**{**defaults, **(fl_configs[ki] if fl == "on" else {})})
         x = torch.randn(B, args.points, 6, device=dev, generator=torch.Generator(dev).manual_seed(B))
         t0 = time.perf_counter()
         enc(x).sum().backward()
@@ -165,7 +186,8 @@ def main() -> None:
             y_ref = ref(x)
         rel = float((y - y_ref).norm() / y_ref.norm())
         times.sort()
-        row = dict(max_backward=mode, compile_mode=cmode, first_layer_kernel=fl, batch=B, ran_at=enc.compiled_size(B), unique_graphs=int(counters["stats"]["unique_graphs"]),
+        row = dict(max_backward=mode, compile_mode=cmode, first_layer_kernel=fl,
+                   first_layer_config=first_layer_mod.config() if fl == "on" else None, batch=B, ran_at=enc.compiled_size(B), unique_graphs=int(counters["stats"]["unique_graphs"]),
                    first_call_s=round(first_s, 3), fwd_bwd_ms=round(1e3 * times[len(times) // 2], 3),
                    rel_err_vs_eager=rel, card=torch.cuda.get_device_name() if dev.type == "cuda" else "cpu")
         if args.gemm_bound:
@@ -182,7 +204,8 @@ def main() -> None:
                 sync()
             key = "cuda_time_total" if dev.type == "cuda" else "cpu_time_total"
             stem = args.out[:-5] if args.out.endswith(".json") else args.out
-            with open(f"{stem}.prof_{cmode}_{fl}_{mode}_{B}.txt", "w") as f:
+            tag = f"{fl}{ki}" if len(fl_configs) > 1 and fl == "on" else fl
+            with open(f"{stem}.prof_{cmode}_{tag}_{mode}_{B}.txt", "w") as f:
                 f.write(prof.key_averages().table(sort_by=key, row_limit=30, max_name_column_width=90))
         if args.out:  # after every row: a run cut off by a timeout keeps the rows it finished
             with open(args.out, "w") as f:

@@ -34,7 +34,8 @@ except ImportError:  # pragma: no cover - exercised where triton is absent
     triton = None
     tl = None
 
-__all__ = ["first_layer_relu", "reference_first_layer", "first_layer_available", "BM", "BD", "MAX_ROW_PROGRAMS"]
+__all__ = ["first_layer_relu", "reference_first_layer", "first_layer_available", "configure", "config",
+           "BM", "BD", "MAX_ROW_PROGRAMS", "FWD_WARPS", "WGRAD_WARPS", "WGRAD_MASK"]
 
 BM = 64
 """Rows (points) per tile of both kernels."""
@@ -43,6 +44,17 @@ BD = 128
 MAX_ROW_PROGRAMS = 1024
 """Row programs of the weight-gradient kernel at most (each walks a contiguous range of rows and
 writes one ``[BD, CP]`` partial; 1024 x 256 x 16 float32 = 16 MB of partials at D = 256)."""
+FWD_WARPS = 4
+"""Warps per program of the forward kernel."""
+WGRAD_WARPS = 4
+"""Warps per program of the weight-gradient kernel."""
+WGRAD_MASK = "saved"
+"""Where the weight-gradient kernel takes the ReLU's mask from: ``"saved"`` (reads the forward's
+activation ``h``) or ``"recompute"`` (recomputes ``x W^T + b`` from ``x``, as the forward does: reads
+only the incoming gradient, 8.8 GB less at 8184 x 2112 in bf16). H100, session 46, ``"saved"`` with
+the defaults above: 9.8 ms per fwd+bwd against ~2.7 ms for one read of the gradient; the module
+attributes are what ``train/bench_compile_sizes.py --first-layer-configs`` sweeps."""
+WGRAD_MASKS = ("saved", "recompute")
 
 
 def first_layer_available(device: torch.device | str) -> tuple[bool, str]:
@@ -85,8 +97,9 @@ if triton is not None:
                  mask=rmask[:, None])
 
     @triton.jit
-    def _wgrad_kernel(x_ptr, h_ptr, dh_ptr, dw_ptr, db_ptr, N, C, D, rows_per_prog,
-                      BM: tl.constexpr, BD: tl.constexpr, CP: tl.constexpr, DT: tl.constexpr):
+    def _wgrad_kernel(x_ptr, w_ptr, b_ptr, h_ptr, dh_ptr, dw_ptr, db_ptr, N, C, D, rows_per_prog,
+                      BM: tl.constexpr, BD: tl.constexpr, CP: tl.constexpr, DT: tl.constexpr,
+                      MASK_FROM_X: tl.constexpr):
         # thread-to-data: program (pg, pd) owns rows [pg*rpp, pg*rpp + rpp) and channels [pd*BD, pd*BD + BD);
         # it writes its partial dW^T [CP, BD] and db [BD] into slot pg of the partial buffers
         pg = tl.program_id(0).to(tl.int64)
@@ -95,16 +108,23 @@ if triton is not None:
         ch = tl.arange(0, CP)
         acc_w = tl.zeros([CP, BD], tl.float32)
         acc_b = tl.zeros([BD], tl.float32)
+        if MASK_FROM_X:  # the forward's W^T and bias, rounded as the forward rounds them
+            wt = tl.load(w_ptr + cols[None, :] * C + ch[:, None], mask=ch[:, None] < C, other=0.0)
+            wt = wt.to(h_ptr.dtype.element_ty).to(DT)
+            b = tl.load(b_ptr + cols).to(h_ptr.dtype.element_ty).to(tl.float32)
         lo = pg * rows_per_prog
         for r0 in range(0, rows_per_prog, BM):
             rows = lo + r0 + tl.arange(0, BM)
             rmask = rows < N
             off = rows[:, None] * D + cols[None, :]
-            h = tl.load(h_ptr + off, mask=rmask[:, None], other=0.0)
             dh = tl.load(dh_ptr + off, mask=rmask[:, None], other=0.0).to(tl.float32)
-            dz = tl.where(h > 0.0, dh, 0.0)  # [BM, BD]: the ReLU's mask (h is 0 exactly where it cut)
             xt = tl.load(x_ptr + rows[:, None] * C + ch[None, :], mask=rmask[:, None] & (ch[None, :] < C), other=0.0)
             xt = xt.to(h_ptr.dtype.element_ty).to(DT)
+            if MASK_FROM_X:  # z = x W^T + b as in the forward kernel: relu(z) > 0 exactly where z > 0
+                alive = (tl.dot(xt, wt) + b[None, :]) > 0.0
+            else:  # h is 0 exactly where the ReLU cut
+                alive = tl.load(h_ptr + off, mask=rmask[:, None], other=0.0) > 0.0
+            dz = tl.where(alive & rmask[:, None], dh, 0.0)  # [BM, BD]
             acc_w += tl.dot(tl.trans(xt), dz.to(h_ptr.dtype.element_ty).to(DT))  # [CP, BD]
             acc_b += tl.sum(dz, axis=0)
         tl.store(dw_ptr + pg * CP * D + ch[:, None] * D + cols[None, :], acc_w)
@@ -135,11 +155,13 @@ def _fwd_triton(x2: torch.Tensor, w: torch.Tensor, b: torch.Tensor, out_dtype: t
     h = torch.empty((N, D), device=x2.device, dtype=out_dtype)
     if N:
         _fwd_kernel[(triton.cdiv(N, BM), D // BD)](x2, w.contiguous(), b.contiguous(), h, N, C, D,
-                                                   BM=BM, BD=BD, CP=_cp(C), DT=_dot_dtype(out_dtype, x2.device))
+                                                   BM=BM, BD=BD, CP=_cp(C), DT=_dot_dtype(out_dtype, x2.device),
+                                                   num_warps=FWD_WARPS)
     return h
 
 
-def _wgrad_triton(x2: torch.Tensor, h2: torch.Tensor, dh2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _wgrad_triton(x2: torch.Tensor, w: torch.Tensor, b: torch.Tensor, h2: torch.Tensor,
+                  dh2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     N, C = x2.shape
     D = h2.shape[1]
     cp = _cp(C)
@@ -149,8 +171,9 @@ def _wgrad_triton(x2: torch.Tensor, h2: torch.Tensor, dh2: torch.Tensor) -> tupl
     progs = triton.cdiv(max(N, 1), rpp)
     dw = torch.empty((progs, cp, D), device=x2.device, dtype=torch.float32)
     db = torch.empty((progs, D), device=x2.device, dtype=torch.float32)
-    _wgrad_kernel[(progs, D // BD)](x2, h2, dh2.contiguous(), dw, db, N, C, D, rpp,
-                                    BM=BM, BD=BD, CP=cp, DT=_dot_dtype(h2.dtype, x2.device))
+    _wgrad_kernel[(progs, D // BD)](x2, w.contiguous(), b.contiguous(), h2, dh2.contiguous(), dw, db, N, C, D, rpp,
+                                    BM=BM, BD=BD, CP=cp, DT=_dot_dtype(h2.dtype, x2.device),
+                                    MASK_FROM_X=WGRAD_MASK == "recompute", num_warps=WGRAD_WARPS)
     return dw.sum(0)[:C].t().contiguous(), db.sum(0)
 
 
@@ -170,12 +193,13 @@ def _(x, w, b, out_dtype):
 
 
 @torch.library.custom_op("warp_afford::first_layer_relu_wgrad", mutates_args=())
-def _wgrad_op(x: torch.Tensor, h: torch.Tensor, dh: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _wgrad_op(x: torch.Tensor, h: torch.Tensor, dh: torch.Tensor, w: torch.Tensor,
+              b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     x2 = x.reshape(-1, x.shape[-1]).contiguous()
     h2 = h.reshape(-1, h.shape[-1])
     dh2 = dh.reshape(-1, dh.shape[-1])
     if first_layer_available(x.device)[0]:
-        dw, db = _wgrad_triton(x2, h2.contiguous(), dh2)
+        dw, db = _wgrad_triton(x2, w, b, h2.contiguous(), dh2)
     else:  # the same rounding as the kernels: dz and x in h's dtype, float32 sums
         acc = torch.promote_types(h2.dtype, torch.float32)
         dz = torch.where(h2 > 0, dh2.to(h2.dtype), torch.zeros((), dtype=h2.dtype, device=h2.device)).to(acc)
@@ -185,19 +209,48 @@ def _wgrad_op(x: torch.Tensor, h: torch.Tensor, dh: torch.Tensor, w: torch.Tenso
 
 
 @_wgrad_op.register_fake
-def _(x, h, dh, w):
+def _(x, h, dh, w, b):
     return w.new_empty(w.shape), w.new_empty(w.shape[:1])
 
 
 def _setup(ctx, inputs, output):
-    x, w, _, _ = inputs
-    ctx.save_for_backward(x, output, w)
+    x, w, b, _ = inputs
+    ctx.save_for_backward(x, output, w, b)
 
 
 def _backward(ctx, dh):
-    x, h, w = ctx.saved_tensors
-    dw, db = _wgrad_op(x, h, dh, w)
+    x, h, w, b = ctx.saved_tensors
+    dw, db = _wgrad_op(x, h, dh, w, b)
     return None, dw, db, None
+
+
+def config() -> dict:
+    """The kernels' launch settings now (the module attributes)."""
+    return dict(BM=BM, BD=BD, MAX_ROW_PROGRAMS=MAX_ROW_PROGRAMS, FWD_WARPS=FWD_WARPS, WGRAD_WARPS=WGRAD_WARPS,
+                WGRAD_MASK=WGRAD_MASK)
+
+
+def configure(**settings) -> dict:
+    """Set launch settings (``BM``, ``BD``, ``MAX_ROW_PROGRAMS``, ``FWD_WARPS``, ``WGRAD_WARPS``,
+    ``WGRAD_MASK``) and return the previous ones; ValueError naming a bad key or value. The same math
+    for every setting (the tile shapes change only the order of float32 sums)."""
+    g = globals()
+    bad = [k for k in settings if k not in config()]
+    if bad:
+        raise ValueError(f"first-layer kernels: unknown settings {bad}; known: {sorted(config())}")
+    for k, v in settings.items():
+        if k == "WGRAD_MASK":
+            if v not in WGRAD_MASKS:
+                raise ValueError(f"WGRAD_MASK={v!r}: give one of {WGRAD_MASKS}")
+        elif not (isinstance(v, int) and v >= 1):
+            raise ValueError(f"{k}={v!r}: give an integer >= 1")
+        elif k != "MAX_ROW_PROGRAMS" and v & (v - 1):
+            raise ValueError(f"{k}={v}: give a power of two")
+        elif k in ("BM", "BD") and v < 16:
+            raise ValueError(f"{k}={v}: the dots need tiles of at least 16")
+    old = config()
+    g.update(settings)
+    return old
 
 
 _first_layer_op.register_autograd(_backward, setup_context=_setup)
