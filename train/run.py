@@ -221,8 +221,8 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     Triton kernels, ``--fused-policy``), ``"compile"`` (``torch.compile``) or ``"eager"``, with
     ``"+critical-max"`` when the update's max-pooled half goes through its argmax points only
     (``--policy-max-backward critical``), ``"+autotune"`` with ``--policy-compile-mode
-    max-autotune-no-cudagraphs``, ``"+fl-kernel"`` with ``--policy-first-layer-kernel`` and ``"+fused-act"`` when the fused kernels act and the other
-    path trains (``--fused-act``).
+    max-autotune-no-cudagraphs``, ``"+fl-kernel"`` with ``--policy-first-layer-kernel`` and
+    ``"+fused-act"`` when the fused kernels act and the other path trains (``--fused-act``).
 
     CPU: float32, eager encoder, 2 minibatches. CUDA: bf16 per-point MLP + TF32 (``--precision``),
     ``torch.compile``d encoder (``--[no-]compile-policy``), and at least enough minibatches that

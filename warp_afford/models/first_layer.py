@@ -43,7 +43,7 @@ BD = 128
 """Output channels per program of both kernels (``D`` must be a multiple)."""
 MAX_ROW_PROGRAMS = 1024
 """Row programs of the weight-gradient kernel at most (each walks a contiguous range of rows and
-writes one ``[BD, CP]`` partial; 1024 x 256 x 16 float32 = 16 MB of partials at D = 256)."""
+writes one ``[CP, BD]`` partial per channel block; 1024 x 16 x 256 float32 = 16 MB at D = 256)."""
 FWD_WARPS = 4
 """Warps per program of the forward kernel."""
 WGRAD_WARPS = 4
