@@ -56,9 +56,14 @@ def main() -> None:
     case("mask recomputed", 5 * fl.BM + 7)
     case("mask recomputed, dead", 4 * fl.BM, dead=True)
     case("mask recomputed, one point", 1)
-    fl.configure(BM=16, BD=256, MAX_ROW_PROGRAMS=3, WGRAD_MASK="saved")  # other tiles: the same math
+    fl.configure(BM=16, WGRAD_BM=16, BD=256, MAX_ROW_PROGRAMS=3, WGRAD_MASK="saved")  # other tiles: the same math
     case("16-row tiles, 256 channels a program", 70)
-    fl.configure(BM=64, BD=128, MAX_ROW_PROGRAMS=1024)
+    fl.configure(BM=64, WGRAD_BM=8, BD=128, MAX_ROW_PROGRAMS=3, WGRAD_SUM="fma")  # multiply-adds instead of the dot
+    case("fma sums", 70)
+    fl.configure(WGRAD_MASK="recompute")
+    case("fma sums, dead, mask recomputed", 4 * 8 + 5, dead=True)
+    case("fma sums, 17 input channels", 40, c=17)
+    fl.configure(BM=64, WGRAD_BM=64, BD=128, MAX_ROW_PROGRAMS=1024, WGRAD_MASK="saved", WGRAD_SUM="dot")
     # the encoder: the kernels give the plain path's output and weight gradients, dense and critical
     torch.manual_seed(0)
     x = torch.randn(3, 40, 6)

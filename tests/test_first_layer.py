@@ -83,10 +83,13 @@ def test_first_layer_configure_refuses_bad_settings():
 
     for kw, msg in ((dict(BLOCK=3), "unknown settings \\['BLOCK'\\]"), (dict(BM=48), "BM=48: give a power of two"),
                     (dict(BD=8), "BD=8: the dots need tiles of at least 16"), (dict(WGRAD_WARPS=0), "integer >= 1"),
-                    (dict(WGRAD_MASK="guess"), "WGRAD_MASK='guess': give one of")):
+                    (dict(WGRAD_MASK="guess"), "WGRAD_MASK='guess': give one of"),
+                    (dict(WGRAD_SUM="mma"), "WGRAD_SUM='mma': give one of"),
+                    (dict(WGRAD_BM=8), "WGRAD_BM=8: the dots need tiles of at least 16"),
+                    (dict(WGRAD_BM=4, WGRAD_SUM="fma"), "WGRAD_BM=4: the fma sums need tiles of at least 8")):
         with pytest.raises(ValueError, match=msg):
             fl.configure(**kw)
     old = fl.configure(MAX_ROW_PROGRAMS=3, WGRAD_WARPS=8)
     assert fl.config()["MAX_ROW_PROGRAMS"] == 3 and fl.config()["WGRAD_WARPS"] == 8
     fl.configure(**old)
-    assert fl.config() == old and old["WGRAD_MASK"] == "saved"
+    assert fl.config() == old and (old["WGRAD_MASK"], old["WGRAD_SUM"]) == ("saved", "dot")

@@ -141,7 +141,7 @@ def main() -> None:
     fl_configs = [{}]
     for spec in [c for c in args.first_layer_configs.split(";") if c.strip()]:
         try:
-            cfg = {k.strip(): (v.strip() if k.strip() == "WGRAD_MASK" else int(v))
+            cfg = {k.strip(): (v.strip() if k.strip() in ("WGRAD_MASK", "WGRAD_SUM") else int(v))
                    for k, v in (kv.split("=", 1) for kv in spec.split(",") if kv.strip())}
             first_layer_mod.configure(**first_layer_mod.configure(**cfg))  # checked, then put back
         except ValueError as exc:

@@ -35,10 +35,12 @@ except ImportError:  # pragma: no cover - exercised where triton is absent
     tl = None
 
 __all__ = ["first_layer_relu", "reference_first_layer", "first_layer_available", "configure", "config",
-           "BM", "BD", "MAX_ROW_PROGRAMS", "FWD_WARPS", "WGRAD_WARPS", "WGRAD_MASK"]
+           "BM", "WGRAD_BM", "BD", "MAX_ROW_PROGRAMS", "FWD_WARPS", "WGRAD_WARPS", "WGRAD_MASK", "WGRAD_SUM"]
 
 BM = 64
-"""Rows (points) per tile of both kernels."""
+"""Rows (points) per tile of the forward kernel."""
+WGRAD_BM = 64
+"""Rows (points) per tile of the weight-gradient kernel."""
 BD = 128
 """Output channels per program of both kernels (``D`` must be a multiple)."""
 MAX_ROW_PROGRAMS = 1024
@@ -55,6 +57,12 @@ only the incoming gradient, 8.8 GB less at 8184 x 2112 in bf16). H100, session 4
 the defaults above: 9.8 ms per fwd+bwd against ~2.7 ms for one read of the gradient; the module
 attributes are what ``train/bench_compile_sizes.py --first-layer-configs`` sweeps."""
 WGRAD_MASKS = ("saved", "recompute")
+WGRAD_SUM = "dot"
+"""How the weight-gradient kernel sums ``dz^T x`` over a tile: ``"dot"`` (a ``[CP, BM] x [BM, BD]``
+tensor-core dot, which moves both operands through shared memory every tile) or ``"fma"`` (float32
+multiply-adds into a ``[CP, BM, BD]`` accumulator, reduced once at the end: no layout change in the
+loop; use a small ``WGRAD_BM``, 8 or 16, to bound its registers). Not timed yet."""
+WGRAD_SUMS = ("dot", "fma")
 
 
 def first_layer_available(device: torch.device | str) -> tuple[bool, str]:
@@ -99,7 +107,7 @@ if triton is not None:
     @triton.jit
     def _wgrad_kernel(x_ptr, w_ptr, b_ptr, h_ptr, dh_ptr, dw_ptr, db_ptr, N, C, D, rows_per_prog,
                       BM: tl.constexpr, BD: tl.constexpr, CP: tl.constexpr, DT: tl.constexpr,
-                      MASK_FROM_X: tl.constexpr):
+                      MASK_FROM_X: tl.constexpr, FMA: tl.constexpr):
         # thread-to-data: program (pg, pd) owns rows [pg*rpp, pg*rpp + rpp) and channels [pd*BD, pd*BD + BD);
         # it writes its partial dW^T [CP, BD] and db [BD] into slot pg of the partial buffers
         pg = tl.program_id(0).to(tl.int64)
@@ -107,6 +115,7 @@ if triton is not None:
         cols = pd * BD + tl.arange(0, BD)
         ch = tl.arange(0, CP)
         acc_w = tl.zeros([CP, BD], tl.float32)
+        acc_3 = tl.zeros([CP, BM, BD] if FMA else [1, 1, 1], tl.float32)  # FMA: per-row sums, reduced at the end
         acc_b = tl.zeros([BD], tl.float32)
         if MASK_FROM_X:  # the forward's W^T and bias, rounded as the forward rounds them
             wt = tl.load(w_ptr + cols[None, :] * C + ch[:, None], mask=ch[:, None] < C, other=0.0)
@@ -125,8 +134,14 @@ if triton is not None:
             else:  # h is 0 exactly where the ReLU cut
                 alive = tl.load(h_ptr + off, mask=rmask[:, None], other=0.0) > 0.0
             dz = tl.where(alive & rmask[:, None], dh, 0.0)  # [BM, BD]
-            acc_w += tl.dot(tl.trans(xt), dz.to(h_ptr.dtype.element_ty).to(DT))  # [CP, BD]
+            dz_r = dz.to(h_ptr.dtype.element_ty).to(tl.float32)  # rounded as the dot's operand would be
+            if FMA:  # no dot: float32 multiply-adds into [CP, BM, BD], no layout change per tile
+                acc_3 += tl.trans(xt.to(tl.float32))[:, :, None] * dz_r[None, :, :]
+            else:
+                acc_w += tl.dot(tl.trans(xt), dz_r.to(DT))  # [CP, BD]
             acc_b += tl.sum(dz, axis=0)
+        if FMA:
+            acc_w = tl.sum(acc_3, axis=1)
         tl.store(dw_ptr + pg * CP * D + ch[:, None] * D + cols[None, :], acc_w)
         tl.store(db_ptr + pg * D + cols, acc_b)
 
@@ -165,15 +180,16 @@ def _wgrad_triton(x2: torch.Tensor, w: torch.Tensor, b: torch.Tensor, h2: torch.
     N, C = x2.shape
     D = h2.shape[1]
     cp = _cp(C)
-    tiles = triton.cdiv(max(N, 1), BM)
+    tiles = triton.cdiv(max(N, 1), WGRAD_BM)
     progs = min(tiles, MAX_ROW_PROGRAMS)
-    rpp = triton.cdiv(tiles, progs) * BM  # rows per program, whole tiles
+    rpp = triton.cdiv(tiles, progs) * WGRAD_BM  # rows per program, whole tiles
     progs = triton.cdiv(max(N, 1), rpp)
     dw = torch.empty((progs, cp, D), device=x2.device, dtype=torch.float32)
     db = torch.empty((progs, D), device=x2.device, dtype=torch.float32)
     _wgrad_kernel[(progs, D // BD)](x2, w.contiguous(), b.contiguous(), h2, dh2.contiguous(), dw, db, N, C, D, rpp,
-                                    BM=BM, BD=BD, CP=cp, DT=_dot_dtype(h2.dtype, x2.device),
-                                    MASK_FROM_X=WGRAD_MASK == "recompute", num_warps=WGRAD_WARPS)
+                                    BM=WGRAD_BM, BD=BD, CP=cp, DT=_dot_dtype(h2.dtype, x2.device),
+                                    MASK_FROM_X=WGRAD_MASK == "recompute", FMA=WGRAD_SUM == "fma",
+                                    num_warps=WGRAD_WARPS)
     return dw.sum(0)[:C].t().contiguous(), db.sum(0)
 
 
@@ -226,30 +242,34 @@ def _backward(ctx, dh):
 
 def config() -> dict:
     """The kernels' launch settings now (the module attributes)."""
-    return dict(BM=BM, BD=BD, MAX_ROW_PROGRAMS=MAX_ROW_PROGRAMS, FWD_WARPS=FWD_WARPS, WGRAD_WARPS=WGRAD_WARPS,
-                WGRAD_MASK=WGRAD_MASK)
+    return dict(BM=BM, WGRAD_BM=WGRAD_BM, BD=BD, MAX_ROW_PROGRAMS=MAX_ROW_PROGRAMS, FWD_WARPS=FWD_WARPS, WGRAD_WARPS=WGRAD_WARPS,
+                WGRAD_MASK=WGRAD_MASK, WGRAD_SUM=WGRAD_SUM)
 
 
 def configure(**settings) -> dict:
-    """Set launch settings (``BM``, ``BD``, ``MAX_ROW_PROGRAMS``, ``FWD_WARPS``, ``WGRAD_WARPS``,
-    ``WGRAD_MASK``) and return the previous ones; ValueError naming a bad key or value. The same math
-    for every setting (the tile shapes change only the order of float32 sums)."""
-    g = globals()
-    bad = [k for k in settings if k not in config()]
-    if bad:
-        raise ValueError(f"first-layer kernels: unknown settings {bad}; known: {sorted(config())}")
-    for k, v in settings.items():
-        if k == "WGRAD_MASK":
-            if v not in WGRAD_MASKS:
-                raise ValueError(f"WGRAD_MASK={v!r}: give one of {WGRAD_MASKS}")
-        elif not (isinstance(v, int) and v >= 1):
-            raise ValueError(f"{k}={v!r}: give an integer >= 1")
-        elif k != "MAX_ROW_PROGRAMS" and v & (v - 1):
-            raise ValueError(f"{k}={v}: give a power of two")
-        elif k in ("BM", "BD") and v < 16:
-            raise ValueError(f"{k}={v}: the dots need tiles of at least 16")
+    """Set launch settings (``BM``, ``WGRAD_BM``, ``BD``, ``MAX_ROW_PROGRAMS``, ``FWD_WARPS``,
+    ``WGRAD_WARPS``, ``WGRAD_MASK``, ``WGRAD_SUM``) and return the previous ones; ValueError naming a
+    bad key or value. The same math for every setting (the tile shapes change only the order of
+    float32 sums)."""
     old = config()
-    g.update(settings)
+    bad = [k for k in settings if k not in old]
+    if bad:
+        raise ValueError(f"first-layer kernels: unknown settings {bad}; known: {sorted(old)}")
+    new = {**old, **settings}
+    for k, choices in (("WGRAD_MASK", WGRAD_MASKS), ("WGRAD_SUM", WGRAD_SUMS)):
+        if new[k] not in choices:
+            raise ValueError(f"{k}={new[k]!r}: give one of {choices}")
+    for k in ("BM", "WGRAD_BM", "BD", "MAX_ROW_PROGRAMS", "FWD_WARPS", "WGRAD_WARPS"):
+        v = new[k]
+        if not (isinstance(v, int) and v >= 1):
+            raise ValueError(f"{k}={v!r}: give an integer >= 1")
+        if k != "MAX_ROW_PROGRAMS" and v & (v - 1):
+            raise ValueError(f"{k}={v}: give a power of two")
+    least = {"BM": 16, "BD": 16, "WGRAD_BM": 16 if new["WGRAD_SUM"] == "dot" else 8}
+    for k, m in least.items():
+        if new[k] < m:
+            raise ValueError(f"{k}={new[k]}: the {'dots need' if m == 16 else 'fma sums need'} tiles of at least {m}")
+    globals().update(new)
     return old
 
 
