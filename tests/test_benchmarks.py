@@ -82,18 +82,13 @@ def test_bench_compile_sizes_times_both_max_backwards(tmp_path):
     assert len(list(tmp_path.glob("cs.prof_*_off_*_6.txt"))) == 4  # one kernel table per row
     check = got["grad_check"]
     assert check["cosine"] > 1 - 1e-6 and check["rel_err"] < 1e-5 and check["out_rel_err"] < 1e-5
-    res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
-                          "--max-backward", "dense,sparse"], cwd=ROOT, capture_output=True, text=True)
-    assert res.returncode != 0 and "--max-backward 'dense,sparse': give modes from" in res.stderr
-    res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
-                          "--compile-mode", "fastest"], cwd=ROOT, capture_output=True, text=True)
-    assert res.returncode != 0 and "--compile-mode 'fastest': give modes from" in res.stderr
-    res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
-                          "--first-layer-kernel", "maybe"], cwd=ROOT, capture_output=True, text=True)
-    assert res.returncode != 0 and "--first-layer-kernel 'maybe': give off, on or off,on" in res.stderr
-    res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
-                          "--first-layer-configs", "BM=48"], cwd=ROOT, capture_output=True, text=True)
-    assert res.returncode != 0 and "--first-layer-configs 'BM=48': BM=48: give a power of two" in res.stderr
+    for flag, bad, msg in (("--max-backward", "dense,sparse", "--max-backward 'dense,sparse': give modes from"),
+                           ("--compile-mode", "fastest", "--compile-mode 'fastest': give modes from"),
+                           ("--first-layer-kernel", "maybe", "--first-layer-kernel 'maybe': give off, on or off,on"),
+                           ("--first-layer-configs", "BM=48", "--first-layer-configs 'BM=48': BM=48: give a power of two")):
+        res = subprocess.run([sys.executable, os.path.join(ROOT, "train", "bench_compile_sizes.py"), "--device", "cpu",
+                              flag, bad], cwd=ROOT, capture_output=True, text=True)
+        assert res.returncode != 0 and msg in res.stderr, (flag, res.stderr[-500:])
 
 
 def test_bench_compile_sizes_sweeps_first_layer_configs(tmp_path):

@@ -23,9 +23,9 @@ run (a plain CPU tensor) the op is the torch reference, :func:`reference_first_l
 
 from __future__ import annotations
 
-import os
-
 import torch
+
+from warp_afford.models.fused_pointnet import _DOT_DTYPES, triton_runs_on
 
 try:
     import triton
@@ -67,12 +67,7 @@ WGRAD_SUMS = ("dot", "fma")
 
 def first_layer_available(device: torch.device | str) -> tuple[bool, str]:
     """Whether the Triton kernels can run for tensors on ``device``: (ok, reason when not)."""
-    device = torch.device(device)
-    if triton is None:
-        return False, "triton is not installed (CUDA builds of torch ship it)"
-    if device.type == "cuda" or os.environ.get("TRITON_INTERPRET") == "1":
-        return True, ""
-    return False, f"the first-layer kernels run on CUDA (or on the CPU under TRITON_INTERPRET=1), not on {device}"
+    return triton_runs_on(device, "the first-layer kernels run")
 
 
 def reference_first_layer(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
@@ -81,8 +76,8 @@ def reference_first_layer(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, out
 
 
 def _cp(c: int) -> int:
-    """Input channels padded for the dot (>= 16, a power of two)."""
-    return max(16, 1 << (int(c) - 1).bit_length())
+    """Input channels padded for the dot (>= 16, a power of two; as the fused kernels pad them)."""
+    return max(16, triton.next_power_of_2(int(c)))
 
 
 if triton is not None:
@@ -146,15 +141,10 @@ if triton is not None:
         tl.store(db_ptr + pg * D + cols, acc_b)
 
 
-_DOT = {}
-if triton is not None:
-    _DOT = {torch.bfloat16: tl.bfloat16, torch.float16: tl.float16, torch.float32: tl.float32}
-
-
 def _dot_dtype(dtype: torch.dtype, device: torch.device):
     if device.type != "cuda":  # the interpreter has no half-precision dot
         return tl.float32
-    return _DOT[dtype]
+    return _DOT_DTYPES[dtype]
 
 
 def _check(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> None:
@@ -242,8 +232,8 @@ def _backward(ctx, dh):
 
 def config() -> dict:
     """The kernels' launch settings now (the module attributes)."""
-    return dict(BM=BM, WGRAD_BM=WGRAD_BM, BD=BD, MAX_ROW_PROGRAMS=MAX_ROW_PROGRAMS, FWD_WARPS=FWD_WARPS, WGRAD_WARPS=WGRAD_WARPS,
-                WGRAD_MASK=WGRAD_MASK, WGRAD_SUM=WGRAD_SUM)
+    return dict(BM=BM, WGRAD_BM=WGRAD_BM, BD=BD, MAX_ROW_PROGRAMS=MAX_ROW_PROGRAMS, FWD_WARPS=FWD_WARPS,
+                WGRAD_WARPS=WGRAD_WARPS, WGRAD_MASK=WGRAD_MASK, WGRAD_SUM=WGRAD_SUM)
 
 
 def configure(**settings) -> dict:

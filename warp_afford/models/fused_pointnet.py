@@ -51,16 +51,20 @@ and ``train/run.py --gemm-chunk`` all take it from here; ``train/bench_fused.py 
 other sizes)."""
 
 
-def fused_available(device: torch.device | str) -> tuple[bool, str]:
-    """Whether the fused kernels can run on ``device``: (ok, reason when not)."""
+def triton_runs_on(device: torch.device | str, what: str) -> tuple[bool, str]:
+    """Whether this module's (or another's) Triton kernels can run for tensors on ``device``: (ok, reason
+    when not, starting with ``what``, e.g. ``"the fused PointNet runs"``)."""
     device = torch.device(device)
     if triton is None:
         return False, "triton is not installed (CUDA builds of torch ship it; `pip install triton`)"
-    if device.type == "cuda":
+    if device.type == "cuda" or os.environ.get("TRITON_INTERPRET") == "1":
         return True, ""
-    if os.environ.get("TRITON_INTERPRET") == "1":
-        return True, ""
-    return False, f"the fused PointNet runs on CUDA (or on the CPU under TRITON_INTERPRET=1), not on {device}"
+    return False, f"{what} on CUDA (or on the CPU under TRITON_INTERPRET=1), not on {device}"
+
+
+def fused_available(device: torch.device | str) -> tuple[bool, str]:
+    """Whether the fused kernels can run on ``device``: (ok, reason when not)."""
+    return triton_runs_on(device, "the fused PointNet runs")
 
 
 def fused_block_n(d1: int, d2: int, max_channels: int, widest: int = 64) -> int:

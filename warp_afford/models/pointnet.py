@@ -56,6 +56,11 @@ def _centre_xyz(points: torch.Tensor) -> torch.Tensor:
     return torch.cat([xyz - mean, points[..., 3:], mean.expand_as(xyz)], dim=-1)
 
 
+def _pool_halves(feat: torch.Tensor, k: int) -> torch.Tensor:
+    """``[B, P, D] -> [B, D]``: channels ``[:k]`` max-pooled over the points, the rest mean-pooled."""
+    return torch.cat([feat[..., :k].amax(dim=-2), feat[..., k:].mean(dim=-2)], dim=-1)
+
+
 def compile_bucket(batch: int) -> int:
     """The batch size a new compiled graph of the encoder is opened at for ``batch`` clouds: rounded up
     to a multiple of ``2 ** (floor(log2(batch)) - 6)`` (at most 1/64 extra rows; 8184 -> 8192,
@@ -296,9 +301,7 @@ class PointNetEncoder(nn.Module):
         if self.subtract_mean_coords:
             points = _centre_xyz(points)
         last, act = list(self.point_mlp)[-2:]
-        feat = act(last(_front(self, points, True)))  # [B, P, D]
-        k = self.max_channels
-        return torch.cat([feat[..., :k].amax(dim=-2), feat[..., k:].mean(dim=-2)], dim=-1)
+        return _pool_halves(act(last(_front(self, points, True))), self.max_channels)
 
     def _first_layer_on(self, points: torch.Tensor) -> bool:
         """Whether the first-layer kernels encode ``points`` (warns once where they are asked for and cannot)."""
@@ -485,9 +488,7 @@ class PlainPointNetEncoder(nn.Module):
         """``[B, P, C] -> [B, point_dims[-1]]``: per-point MLP, then max-pool / mean-pool halves."""
         if self.subtract_mean_coords:
             points = _centre_xyz(points)
-        feat = self.point_mlp(points)  # [B, P, D]
-        k = self.max_channels
-        return torch.cat([feat[..., :k].amax(dim=-2), feat[..., k:].mean(dim=-2)], dim=-1)
+        return _pool_halves(self.point_mlp(points), self.max_channels)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         return self.global_mlp(self.pooled(points))
