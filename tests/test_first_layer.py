@@ -92,4 +92,4 @@ def test_first_layer_configure_refuses_bad_settings():
     old = fl.configure(MAX_ROW_PROGRAMS=3, WGRAD_WARPS=8)
     assert fl.config()["MAX_ROW_PROGRAMS"] == 3 and fl.config()["WGRAD_WARPS"] == 8
     fl.configure(**old)
-    assert fl.config() == old and (old["WGRAD_MASK"], old["WGRAD_SUM"]) == ("saved", "dot")
+    assert fl.config() == old and (old["WGRAD_MASK"], old["WGRAD_SUM"]) == ("recompute", "dot")

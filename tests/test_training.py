@@ -874,14 +874,15 @@ def test_runner_cfg_per_device(monkeypatch):
     p = run.build_parser()
     monkeypatch.setattr(run, "triton_available", lambda: True)
     cfg, precision, comp = run.runner_cfg(p.parse_args([]), 4092, cpu=False)
-    # CUDA defaults: bf16 autocast, compiled encoder for the update, fused kernels for acting
-    assert (precision, comp) == ("bf16", "compile+fused-act")
+    # CUDA defaults: bf16 autocast, compiled encoder for the update (at 4092 envs' 8184-sample minibatches
+    # its max-pooled half through the argmax points, its first layer as Triton kernels), fused kernels for acting
+    assert (precision, comp) == ("bf16", "compile+critical-max+fl-kernel+fused-act")
     assert cfg["actor"]["pointnet_cfg"]["fused_inference"] and not cfg["actor"]["pointnet_cfg"]["fused"]
     _, _, comp = run.runner_cfg(p.parse_args(["--no-fused-act"]), 4092, cpu=False)
-    assert comp == "compile"
+    assert comp == "compile+critical-max+fl-kernel"
     monkeypatch.setattr(run, "triton_available", lambda: False)
     cfg, precision, comp = run.runner_cfg(p.parse_args([]), 4092, cpu=False)
-    assert comp == "compile"  # no Triton: the compiled encoder acts too
+    assert comp == "compile+critical-max"  # no Triton: the compiled encoder acts too, nn.Linear's first layer
     assert cfg["algorithm"]["num_mini_batches"] == 8  # 4092 x 16 samples, at most 8192 per minibatch
     assert cfg["actor"]["pointnet_cfg"] == cfg["critic"]["pointnet_cfg"]
     assert cfg["actor"]["pointnet_cfg"]["precision"] == "bf16" and cfg["actor"]["pointnet_cfg"]["compile"]
@@ -900,19 +901,19 @@ def test_runner_cfg_per_device(monkeypatch):
     assert comp == "fused" and cfg["actor"]["pointnet_cfg"]["fused"] and cfg["critic"]["pointnet_cfg"]["fused"]
     with pytest.raises(SystemExit, match="--fused-policy needs a CUDA device"):
         run.runner_cfg(p.parse_args(["--fused-policy"]), 4, cpu=True)
-    cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-act"]), 4092, cpu=False)
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-act"]), 352, cpu=False)
     assert comp == "compile+fused-act" and cfg["actor"]["pointnet_cfg"]["fused_inference"]
     assert not cfg["actor"]["pointnet_cfg"]["fused"] and cfg["critic"]["pointnet_cfg"]["fused_inference"]
     cfg, _, comp = run.runner_cfg(p.parse_args(["--fused-policy", "--fused-bwd-warps", "8"]), 4092, cpu=False)
     assert cfg["actor"]["pointnet_cfg"]["fused_bwd_warps"] == 8
     assert cfg["actor"]["pointnet_cfg"]["max_backward"] == "dense"
-    cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-max-backward", "critical"]), 4092, cpu=False)
-    assert comp == "compile+critical-max+fused-act"
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-max-backward", "critical"]), 352, cpu=False)
+    assert comp == "compile+critical-max+fused-act"  # asked for at 352 envs, where auto keeps dense
     assert cfg["actor"]["pointnet_cfg"]["max_backward"] == cfg["critic"]["pointnet_cfg"]["max_backward"] == "critical"
     cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-max-backward", "critical"]), 4, cpu=True)
     assert comp == "eager+critical-max" and cfg["actor"]["pointnet_cfg"]["max_backward"] == "critical"
     assert cfg["actor"]["pointnet_cfg"]["compile_mode"] is None  # inductor's default unless asked
-    cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-compile-mode", "max-autotune-no-cudagraphs"]), 4092, cpu=False)
+    cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-compile-mode", "max-autotune-no-cudagraphs"]), 352, cpu=False)
     assert comp == "compile+autotune+fused-act"
     assert cfg["actor"]["pointnet_cfg"]["compile_mode"] == cfg["critic"]["pointnet_cfg"]["compile_mode"] == (
         "max-autotune-no-cudagraphs")
@@ -920,9 +921,9 @@ def test_runner_cfg_per_device(monkeypatch):
         with pytest.raises(SystemExit, match="--policy-compile-mode max-autotune-no-cudagraphs: "):
             run.runner_cfg(p.parse_args(["--policy-compile-mode", "max-autotune-no-cudagraphs", *bad]), 4,
                            cpu=not bad)
-    assert cfg["actor"]["pointnet_cfg"]["first_layer_kernel"] is False  # off unless asked
+    assert cfg["actor"]["pointnet_cfg"]["first_layer_kernel"] is False  # off at 352 envs unless asked
     cfg, _, comp = run.runner_cfg(p.parse_args(["--policy-first-layer-kernel", "--policy-max-backward", "critical"]),
-                                  4092, cpu=False)
+                                  352, cpu=False)
     assert comp == "compile+critical-max+fl-kernel+fused-act"
     assert cfg["actor"]["pointnet_cfg"]["first_layer_kernel"] is cfg["critic"]["pointnet_cfg"]["first_layer_kernel"] is True
     with pytest.raises(SystemExit, match="--policy-first-layer-kernel needs a CUDA device"):
@@ -960,6 +961,44 @@ def test_runner_cfg_per_device(monkeypatch):
     assert tuple(action.choices) == BACKWARDS
     with pytest.raises(SystemExit, match="--fused-act needs a CUDA device"):
         run.runner_cfg(p.parse_args(["--fused-act"]), 4, cpu=True)
+
+
+def test_fast_update_is_the_cuda_default_from_its_minibatch_size(monkeypatch):
+    # --policy-max-backward auto and the first-layer kernels' default: session 47's fast PPO update
+    # (1.24-1.30x end to end at 4092 envs, H200) where a minibatch holds >= FAST_UPDATE_MINIBATCH
+    # samples, dense without the kernels below it (352 envs: 704, where it measured slower) and on the CPU.
+    import run
+
+    p = run.build_parser()
+    monkeypatch.setattr(run, "triton_available", lambda: True)
+
+    def update(argv, envs, cpu=False):
+        cfg, _, _ = run.runner_cfg(p.parse_args(argv), envs, cpu=cpu)
+        pc = cfg["actor"]["pointnet_cfg"]
+        assert pc == cfg["critic"]["pointnet_cfg"]
+        return pc["max_backward"], pc["first_layer_kernel"]
+
+    assert run.FAST_UPDATE_MINIBATCH == 4096
+    assert update([], 4092) == ("critical", True)  # 4092 x 16 / 8 = 8184 samples per minibatch
+    assert update([], 2048) == ("critical", True)  # 4096: exactly at the threshold
+    assert update([], 2047) == ("dense", False)  # 4094
+    assert update([], 352) == ("dense", False)
+    assert update(["--steps-per-env", "32"], 1024) == ("critical", True)  # 1024 x 32 / 8 = 4096
+    assert update(["--minibatch-envs", "4000"], 4092) == ("dense", False)  # 17 minibatches of 3851
+    assert update([], 4092, cpu=True) == ("dense", False)
+    assert update(["--fused-policy"], 4092) == ("dense", False)  # the fused kernels have their own backward
+    # each flag still decides alone where given
+    assert update(["--no-policy-first-layer-kernel"], 4092) == ("critical", False)
+    assert update(["--policy-max-backward", "dense"], 4092) == ("dense", True)
+    assert update(["--policy-max-backward", "critical"], 352) == ("critical", False)
+    assert update(["--policy-first-layer-kernel"], 352) == ("dense", True)
+    # the kernels' default needs a ReLU encoder and Triton; auto then leaves them off (no error)
+    assert update(["--encoder-activation", "elu"], 4092) == ("critical", False)
+    monkeypatch.setattr(run, "triton_available", lambda: False)
+    assert update([], 4092) == ("critical", False)
+    with pytest.raises(SystemExit, match="--policy-first-layer-kernel needs a CUDA device"):
+        update(["--policy-first-layer-kernel"], 4092, cpu=True)  # asked for: refused, as before
+    assert run.fast_update_for(8184 * 8, 8, cpu=False) and not run.fast_update_for(0, 8, cpu=False)
 
 
 def test_curves_joins_resumed_event_files(tmp_path, capsys):

@@ -94,22 +94,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="backward of --fused-policy: the Triton kernel, dense cuBLAS GEMMs per chunk of clouds "
                         "(warp_afford.models.fused_pointnet.gemm_backward), or those GEMMs replayed from a CUDA graph "
                         "(gemm_graph); train/bench_fused.py times them")
-    p.add_argument("--policy-max-backward", choices=("dense", "critical"), default="dense",
+    p.add_argument("--policy-max-backward", choices=("auto", "dense", "critical"), default="auto",
                    help="how the compiled / eager policy PointNet records the max-pooled half's gradient in the PPO "
                         "update: autograd through the whole [B, P, 128] block (dense) or through each channel's argmax "
                         "point only (critical: warp_afford.models.pointnet.pooled_critical; the same output and weight "
                         "gradients, one third fewer FLOPs in the last per-point layer; train/bench_compile_sizes.py "
-                        "--max-backward dense,critical times both)")
+                        "--max-backward dense,critical times both). auto (the default): critical on CUDA where a "
+                        f"minibatch holds at least {FAST_UPDATE_MINIBATCH} samples (4092 envs: 8184), dense otherwise "
+                        "(the CPU, and the 352-env minibatch of 704, where critical measured slower)")
     p.add_argument("--policy-compile-mode", choices=("default", "max-autotune-no-cudagraphs"), default="default",
                    help="torch.compile mode of the compiled policy PointNet: inductor's default, or its autotuned Triton "
                         "GEMM templates with the bias, activation and pooling work fused into their epilogues "
                         "(max-autotune-no-cudagraphs; the first call of each mini-batch size autotunes for minutes; "
                         "train/bench_compile_sizes.py --compile-mode times both)")
-    p.add_argument("--policy-first-layer-kernel", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--policy-first-layer-kernel", action=argparse.BooleanOptionalAction, default=None,
                    help="the compiled / eager policy PointNet's first per-point layer as two memory-bound Triton kernels "
                         "(warp_afford.models.first_layer: one pass forward, one for the weight gradient, where unfused "
                         "it is a K=9 GEMM plus a ReLU pass, and a threshold pass plus a split-K GEMM; CUDA and ReLU only; "
-                        "train/bench_compile_sizes.py --first-layer-kernel off,on times both; default off)")
+                        "train/bench_compile_sizes.py --first-layer-kernel off,on times both). Default: on at the "
+                        "minibatch sizes where --policy-max-backward auto picks critical, for a ReLU encoder with "
+                        "Triton installed (with critical, 1.24-1.30x end to end at 4092 envs on an H200, session 47), "
+                        "off otherwise; --no-policy-first-layer-kernel opts out")
     p.add_argument("--gemm-chunk", type=int, default=None,
                    help="clouds per chunk of the gemm / gemm_graph backward (default "
                         "warp_afford.models.fused_pointnet.GEMM_CHUNK, 1024; train/bench_fused.py --gemm-chunks)")
@@ -220,8 +225,9 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     ``policy_kernel`` is how the policy PointNet's per-point MLP + pooling runs: ``"fused"`` (the
     Triton kernels, ``--fused-policy``), ``"compile"`` (``torch.compile``) or ``"eager"``, with
     ``"+critical-max"`` when the update's max-pooled half goes through its argmax points only
-    (``--policy-max-backward critical``), ``"+autotune"`` with ``--policy-compile-mode
-    max-autotune-no-cudagraphs``, ``"+fl-kernel"`` with ``--policy-first-layer-kernel`` and
+    (``--policy-max-backward critical``, or ``auto`` at minibatches of :data:`FAST_UPDATE_MINIBATCH`
+    samples or more on CUDA), ``"+autotune"`` with ``--policy-compile-mode max-autotune-no-cudagraphs``,
+    ``"+fl-kernel"`` with ``--policy-first-layer-kernel`` (the default at those sizes too) and
     ``"+fused-act"`` when the fused kernels act and the other path trains (``--fused-act``).
 
     CPU: float32, eager encoder, 2 minibatches. CUDA: bf16 per-point MLP + TF32 (``--precision``),
@@ -288,11 +294,19 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     if cpu and (fused or fused_act):
         flag = "--fused-policy" if fused else "--fused-act"
         raise SystemExit(f"{flag} needs a CUDA device (the fused PointNet kernels are Triton GPU kernels)")
-    first_layer = bool(getattr(args, "policy_first_layer_kernel", False))
+    # Session 47's fast PPO update (critical + the first-layer kernels) where its minibatches are large
+    fast_update = fast_update_for(num_envs * args.steps_per_env, train_cfg["algorithm"]["num_mini_batches"],
+                                  cpu=cpu, fused=fused)
+    max_backward = getattr(args, "policy_max_backward", "auto") or "auto"
+    if max_backward == "auto":
+        max_backward = "critical" if fast_update else "dense"
+    first_layer = getattr(args, "policy_first_layer_kernel", None)
+    if first_layer is None:  # default: at the same minibatch sizes, where the kernels can run
+        first_layer = fast_update and activation == "relu" and triton_available()
+    first_layer = bool(first_layer)
     if first_layer and (cpu or activation != "relu"):
         why = "needs a CUDA device (Triton GPU kernels)" if cpu else f"implements ReLU only, not {activation}"
         raise SystemExit(f"--policy-first-layer-kernel {why} (leave the flag out: nn.Linear runs, same math)")
-    max_backward = getattr(args, "policy_max_backward", "dense")
     compile_mode = getattr(args, "policy_compile_mode", "default")
     if compile_mode != "default" and (fused or not compile_policy):
         why = "--fused-policy runs the Triton kernels" if fused else "the policy PointNet is not compiled"
@@ -319,6 +333,19 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     if first_layer and not fused:
         kernel += "+fl-kernel"
     return train_cfg, precision, kernel + ("+fused-act" if fused_act else "")
+
+
+FAST_UPDATE_MINIBATCH = 4096
+"""Samples per PPO minibatch from which ``--policy-max-backward auto`` picks ``critical`` (and with it the
+first-layer kernels) on CUDA. Measured: at 8184 (4092 envs) the encoder's fwd+bwd 1.51x (H100, session 46)
+and the iteration 1.24-1.30x (H200, session 47); at 704 (352 envs) critical 0.83x and critical + kernels
+0.95x (H100, session 46). Sizes in between are not measured: 4096 keeps auto near the measured gain."""
+
+
+def fast_update_for(samples: int, num_mini_batches: int, cpu: bool, fused: bool = False) -> bool:
+    """Whether ``--policy-max-backward auto`` runs the fast PPO update: CUDA, the compiled / eager encoder
+    (not ``--fused-policy``) and minibatches of at least :data:`FAST_UPDATE_MINIBATCH` of ``samples``."""
+    return not cpu and not fused and samples // max(1, num_mini_batches) >= FAST_UPDATE_MINIBATCH
 
 
 # run_info key -> argparse dest: the settings a resumed run takes from its checkpoint

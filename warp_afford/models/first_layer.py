@@ -50,11 +50,12 @@ FWD_WARPS = 4
 """Warps per program of the forward kernel."""
 WGRAD_WARPS = 4
 """Warps per program of the weight-gradient kernel."""
-WGRAD_MASK = "saved"
+WGRAD_MASK = "recompute"
 """Where the weight-gradient kernel takes the ReLU's mask from: ``"saved"`` (reads the forward's
 activation ``h``) or ``"recompute"`` (recomputes ``x W^T + b`` from ``x``, as the forward does: reads
-only the incoming gradient, 8.8 GB less at 8184 x 2112 in bf16). H100, session 46, ``"saved"`` with
-the defaults above: 9.8 ms per fwd+bwd against ~2.7 ms for one read of the gradient; the module
+only the incoming gradient, 8.8 GB less at 8184 x 2112 in bf16). H200, session 47, the encoder's
+critical fwd+bwd at 8184 x 2112: 30.6 ms ``"recompute"`` against 31.4 ms ``"saved"``; 8 weight-gradient
+warps 35.9 ms, ``MAX_ROW_PROGRAMS=4096`` 30.6 ms, ``WGRAD_SUM="fma"`` 55.8-73.8 ms. The module
 attributes are what ``train/bench_compile_sizes.py --first-layer-configs`` sweeps."""
 WGRAD_MASKS = ("saved", "recompute")
 WGRAD_SUM = "dot"
