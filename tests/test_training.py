@@ -826,6 +826,29 @@ def test_profile_writes_stage_times(tmp_path):
     assert perf["iterations_timed"] == 1 and perf["env_steps_per_s"] > 0
     assert set(ms) == {"act", "env_step", "storage", "returns", "ppo_update", "cp_update"}
     assert all(v >= 0 for v in ms.values())
+    assert not os.path.exists(os.path.join(str(tmp_path), "torch_profile.txt"))  # only where asked
+
+
+def test_torch_profile_records_one_iteration_with_its_stages(tmp_path):
+    import run
+
+    from warp_afford.timing import STAGES, IterationProfile
+
+    runner = make_runner(tmp_path, "--variant", "ours")
+    runner.torch_profile_iteration = 1  # the second iteration of this learn() call
+    runner.learn(2)
+    text = open(os.path.join(str(tmp_path), "torch_profile.txt")).read()
+    assert text.startswith("iteration 1 (2 envs x 4 steps, device cpu)")
+    assert "== by self cpu time" in text and "== by total cpu time" in text
+    for name in STAGES:  # every stage's label is in the table, with the operators that ran inside it
+        assert f"\n{name} " in text or f" {name} " in text, name
+    assert "aten::" in text
+    with pytest.raises(ValueError, match="unknown stage 'update'"):
+        IterationProfile.stage(object(), "update")
+    with pytest.raises(SystemExit, match=r"--torch-profile 2: give an iteration of this run, 0 to 1 \(it runs 2"):
+        run.main(["--device", "cpu", "--num-objects", "2", "--replicas", "1", "--steps-per-env", "2",
+                  "--num-points", "128", "--no-progress", "--log-dir", str(tmp_path / "r"), "--max-iterations", "2",
+                  "--torch-profile", "2"])
 
 
 def test_bench_policy_smoke():

@@ -161,6 +161,7 @@ case "$stage" in
         --no-progress --profile --checkpoint-every 100 ${FLAGS:-} --overwrite --log-dir /tmp/smoke_$v > "$out/smoke_$v.log" 2>&1 \
         || echo "smoke $v failed: $?" >> "$out/failures.txt"
       cp /tmp/smoke_$v/perf.json "$out/smoke_perf_$v.json" 2>/dev/null
+      cp /tmp/smoke_$v/torch_profile.txt "$out/smoke_torch_profile_$v.txt" 2>/dev/null  # FLAGS="... --torch-profile N"
     done
     # the eval scores the first variant's checkpoint (SMOKE_EVAL=0 skips it: a throughput A/B)
     [ "${SMOKE_EVAL:-1}" = 1 ] && { timeout 60 python train/eval.py --checkpoint /tmp/smoke_${variants%% *}/latest.pt --num-objects 4 --episodes 1 --splits test \

@@ -186,6 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "that a rollout holds all phases of an episode)")
     p.add_argument("--profile", action="store_true",
                    help="time act / env step / PPO update / CP update per iteration (CUDA events) -> LOG_DIR/perf.json")
+    p.add_argument("--torch-profile", type=int, default=None, metavar="N",
+                   help="record the N-th iteration of this run (0: its first, which holds the compiles and captures; "
+                        "1 or later: a steady one) with torch.profiler, its stages labelled -> LOG_DIR/torch_profile.txt "
+                        "(kernels by self and by total device time); the other iterations run unprofiled")
     p.add_argument("--distributed", action="store_true",
                    help="one process per GPU under torchrun (also detected from WORLD_SIZE > 1)")
     return p
@@ -642,6 +646,11 @@ def main(argv=None):
                           checkpoint_every=args.checkpoint_every, run_info=info, progress=not args.no_progress,
                           max_seconds=None if args.max_minutes is None else 60.0 * args.max_minutes)
     runner.profile = args.profile
+    if args.torch_profile is not None:
+        if not 0 <= args.torch_profile < iters:
+            raise SystemExit(f"--torch-profile {args.torch_profile}: give an iteration of this run, 0 to "
+                             f"{iters - 1} (it runs {iters} iterations: --max-iterations)")
+        runner.torch_profile_iteration = args.torch_profile
     if two_stage:
         _two_stage_finetune_init(runner, env, pretrained)
     if args.resume:

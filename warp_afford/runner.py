@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from rsl_rl.runners import OnPolicyRunner
 
-from .timing import StageTimer
+from .timing import IterationProfile, StageTimer
 
 
 def _rng_state(device: torch.device) -> dict:
@@ -126,6 +126,9 @@ class AffordRunner(OnPolicyRunner):
         self.last_stats: dict = {}
         self.profile = False
         """Time the stages of each iteration (CUDA events: one sync per iteration) into ``perf``."""
+        self.torch_profile_iteration: int | None = None
+        """Record this iteration of a ``learn()`` call (0: its first, which holds the captures and module
+        loads) with ``torch.profiler`` into ``LOG_DIR/torch_profile.txt`` (:class:`IterationProfile`); None: none."""
         self.perf: dict = {}
         self._ep_pending: list = []
         """Per step of the current rollout: float32 [3, E] (done, episode return, episode length) on device."""
@@ -194,13 +197,18 @@ class AffordRunner(OnPolicyRunner):
             if hasattr(env, "reset_log_window"):
                 env.reset_log_window()
             timer = StageTimer(self.device) if self.profile else _NoTimer()
+            prof = (IterationProfile(self.device) if it - start_it == self.torch_profile_iteration
+                    and self.save_dir is not None and self.gpu_global_rank == 0 else None)
+            stage = IterationProfile.stage
             with torch.inference_mode():
                 nan_seen = None
                 for _ in range(cfg["num_steps_per_env"]):
                     timer.mark("storage")
-                    actions = self.alg.act(obs)
+                    with stage(prof, "act"):
+                        actions = self.alg.act(obs)
                     timer.mark("act")
-                    obs, rewards, dones, extras = env.step(actions.to(env.device))
+                    with stage(prof, "env_step"):
+                        obs, rewards, dones, extras = env.step(actions.to(env.device))
                     timer.mark("env_step")
                     if cfg.get("check_for_nan", True):
                         nan_seen = _nan_flags(obs, rewards, nan_seen)  # on device: no per-step host sync
@@ -219,21 +227,30 @@ class AffordRunner(OnPolicyRunner):
                 self._episode_stats_flush()
                 collect_time = time.time() - t0
                 t1 = time.time()
-                self.alg.compute_returns(obs)
+                with stage(prof, "returns"):
+                    self.alg.compute_returns(obs)
             timer.mark("returns")
             if self.loop is not None:  # success rates, DGT snapshot; overlapped: the CP starts training beside PPO
-                self.loop.begin_update(it)
+                with stage(prof, "cp_update"):
+                    self.loop.begin_update(it)
                 timer.mark("cp_update")  # stages of one name add up: the CP's two halves are one stage
-            loss_dict = self.alg.update()
+            with stage(prof, "ppo_update"):
+                loss_dict = self.alg.update()
             timer.mark("ppo_update")
             stats = {}
             if self.loop is not None:
-                stats = self.loop.finish_update()  # overlapped: "cp_update" is the part PPO did not hide
+                with stage(prof, "cp_update"):
+                    stats = self.loop.finish_update()  # overlapped: "cp_update" is the part PPO did not hide
                 timer.mark("cp_update")
                 # The CP update changed the affordance maps: the next rollout starts from fresh observations.
                 with torch.inference_mode():
                     obs = env.get_observations().to(self.device)
             learn_time = time.time() - t1
+            if prof is not None:
+                prof.write(os.path.join(self.save_dir, "torch_profile.txt"),
+                           header=f"iteration {it} ({env.num_envs} envs x {cfg['num_steps_per_env']} steps, "
+                                  f"device {self.device}): torch.profiler over the whole iteration; the stage "
+                                  "labels (act, env_step, returns, cp_update, ppo_update) total what ran inside them")
             if self.profile:
                 self._add_perf(timer.totals(), env.num_envs * cfg["num_steps_per_env"], collect_time + learn_time)
             self.current_learning_iteration = it

@@ -39,3 +39,53 @@ class StageTimer:
     def count(self, name: str) -> int:
         """How many marks carry ``name``."""
         return sum(1 for n, _ in self.marks if n == name)
+
+
+STAGES = ("act", "env_step", "returns", "cp_update", "ppo_update")
+"""The stages of one training iteration that :class:`IterationProfile` labels (``torch.profiler.record_function``)."""
+
+
+class IterationProfile:
+    """``torch.profiler`` over one whole training iteration, its stages labelled (:data:`STAGES`).
+
+    ``stage(name)`` is a context: the label while the profile runs, a no-op otherwise (the other
+    iterations pay nothing). ``write(path)`` writes two tables: the kernels / operators by their own
+    device time (CUDA) or host time (CPU), and by their total, where the stage labels add up what ran
+    inside them."""
+
+    def __init__(self, device, rows: int = 60):
+        from torch.profiler import ProfilerActivity, profile
+
+        self.cuda = str(device).startswith("cuda")
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if self.cuda else [])
+        self.rows = int(rows)
+        self.prof = profile(activities=acts)
+        self.prof.start()
+
+    @staticmethod
+    def stage(profile: "IterationProfile | None", name: str):
+        """``record_function(name)`` while ``profile`` runs, else a no-op context."""
+        if profile is None:
+            import contextlib
+
+            return contextlib.nullcontext()
+        if name not in STAGES:
+            raise ValueError(f"unknown stage {name!r}: one of {STAGES}")
+        return torch.profiler.record_function(name)
+
+    def write(self, path: str, header: str = "") -> None:
+        """Stop the profile (synchronising the device first) and write its tables to ``path``."""
+        if self.cuda:
+            torch.cuda.synchronize()
+        self.prof.stop()
+        avg = self.prof.key_averages()
+        dev = "cuda" if self.cuda else "cpu"
+        parts = [header] if header else []
+        for what, key in ((f"by self {dev} time", f"self_{dev}_time_total"), (f"by total {dev} time", f"{dev}_time_total")):
+            parts.append(f"== {what}\n" + avg.table(sort_by=key, row_limit=self.rows, max_name_column_width=90))
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            f.write("\n".join(parts) + "\n")
+        import os
+
+        os.replace(tmp, path)
