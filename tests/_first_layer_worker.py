@@ -52,10 +52,12 @@ def main() -> None:
     fl.configure(MAX_ROW_PROGRAMS=2)  # each weight-gradient program walks several tiles, the last one partial
     case("several tiles per program", 5 * fl.BM + 7)
     case("several tiles per program, dead", 4 * fl.BM, dead=True)
-    fl.configure(WGRAD_MASK="recompute")  # the mask from x W^T + b instead of the saved activation
-    case("mask recomputed", 5 * fl.BM + 7)
-    case("mask recomputed, dead", 4 * fl.BM, dead=True)
-    case("mask recomputed, one point", 1)
+    assert fl.WGRAD_MASK == "recompute"  # the default above: the mask from x W^T + b
+    fl.configure(WGRAD_MASK="saved")  # the mask from the forward's saved activation instead
+    case("mask saved", 5 * fl.BM + 7)
+    case("mask saved, dead", 4 * fl.BM, dead=True)
+    case("mask saved, one point", 1)
+    case("mask saved, no points", 0)
     fl.configure(BM=16, WGRAD_BM=16, BD=256, MAX_ROW_PROGRAMS=3, WGRAD_MASK="saved")  # other tiles: the same math
     case("16-row tiles, 256 channels a program", 70)
     fl.configure(BM=64, WGRAD_BM=8, BD=128, MAX_ROW_PROGRAMS=3, WGRAD_SUM="fma")  # multiply-adds instead of the dot
@@ -63,8 +65,8 @@ def main() -> None:
     fl.configure(WGRAD_MASK="recompute")
     case("fma sums, dead, mask recomputed", 4 * 8 + 5, dead=True)
     case("fma sums, 17 input channels", 40, c=17)
-    fl.configure(BM=64, WGRAD_BM=64, BD=128, MAX_ROW_PROGRAMS=1024, WGRAD_MASK="saved", WGRAD_SUM="dot")
-    # the encoder: the kernels give the plain path's output and weight gradients, dense and critical
+    fl.configure(BM=64, WGRAD_BM=64, BD=128, MAX_ROW_PROGRAMS=1024, WGRAD_MASK="recompute", WGRAD_SUM="dot")
+    # the encoder (at the defaults): the kernels give the plain path's output and weight gradients, dense and critical
     torch.manual_seed(0)
     x = torch.randn(3, 40, 6)
     x[1, 20:] = x[1, :20]

@@ -97,12 +97,12 @@ def test_bench_compile_sizes_sweeps_first_layer_configs(tmp_path):
     out = tmp_path / "cs.json"
     _run("bench_compile_sizes.py", "--device", "cpu", "--backend", "eager", "--sizes", "4", "--points", "16",
          "--reps", "1", "--first-layer-kernel", "off,on", "--first-layer-configs",
-         "WGRAD_MASK=recompute;WGRAD_WARPS=8,MAX_ROW_PROGRAMS=4096", "--out", str(out))
+         "WGRAD_MASK=saved;WGRAD_WARPS=8,MAX_ROW_PROGRAMS=4096", "--out", str(out))
     rows = json.loads(out.read_text())
     assert [r["first_layer_kernel"] for r in rows] == ["off", "on", "on"]
     assert rows[0]["first_layer_config"] is None
-    assert rows[1]["first_layer_config"]["WGRAD_MASK"] == "recompute" and rows[1]["first_layer_config"]["WGRAD_WARPS"] == 4
-    assert rows[2]["first_layer_config"]["WGRAD_MASK"] == "saved"
+    assert rows[1]["first_layer_config"]["WGRAD_MASK"] == "saved" and rows[1]["first_layer_config"]["WGRAD_WARPS"] == 4
+    assert rows[2]["first_layer_config"]["WGRAD_MASK"] == "recompute"  # the default again: each row from the defaults
     assert (rows[2]["first_layer_config"]["WGRAD_WARPS"], rows[2]["first_layer_config"]["MAX_ROW_PROGRAMS"]) == (8, 4096)
 
 
