@@ -129,7 +129,9 @@ class PointNetEncoder(nn.Module):
             memory pass forward and one for the weight gradient, where unfused it is a ``K = C`` GEMM plus
             a ReLU pass forward and a threshold pass plus a split-K GEMM backward. Needs ReLU, a first
             width that is a multiple of 128 and CUDA (a warning says once where it cannot run, and
-            ``nn.Linear`` runs: same math). Off by default.
+            ``nn.Linear`` runs: same math). Off by default here; ``train/run.py`` turns it on, with
+            ``max_backward="critical"``, on CUDA at minibatches of its ``FAST_UPDATE_MINIBATCH`` samples or
+            more (1.24-1.30x per training iteration at 4092 envs, H200, session 47).
         fused_inference: use the fused kernels only where no gradient is recorded (acting, values
             for the returns: rsl-rl runs them under ``torch.inference_mode``), and ``compile`` /
             eager for the PPO update. The fused forward is 1.5-2x faster than the compiled one
