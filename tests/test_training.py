@@ -1010,6 +1010,10 @@ def test_fast_update_is_the_cuda_default_from_its_minibatch_size(monkeypatch):
     assert update(["--minibatch-envs", "4000"], 4092) == ("dense", False)  # 17 minibatches of 3851
     assert update([], 4092, cpu=True) == ("dense", False)
     assert update(["--fused-policy"], 4092) == ("dense", False)  # the fused kernels have their own backward
+    args = p.parse_args([])
+    args.resume_num_mini_batches = 16  # a resumed run keeps its minibatches: 4092 samples each, below the threshold
+    cfg, _, comp = run.runner_cfg(args, 4092, cpu=False)
+    assert cfg["algorithm"]["num_mini_batches"] == 16 and comp == "compile+fused-act"
     # each flag still decides alone where given
     assert update(["--no-policy-first-layer-kernel"], 4092) == ("critical", False)
     assert update(["--policy-max-backward", "dense"], 4092) == ("dense", True)

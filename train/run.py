@@ -284,6 +284,8 @@ def runner_cfg(args, num_envs: int, cpu: bool):
         samples = num_envs * args.steps_per_env
         nmb = max(train_cfg["algorithm"]["num_mini_batches"], -(-samples // max(1, args.minibatch_envs)))
         train_cfg["algorithm"]["num_mini_batches"] = nmb
+    if getattr(args, "resume_num_mini_batches", None):  # as the run had them (not recomputed for this card)
+        train_cfg["algorithm"]["num_mini_batches"] = args.resume_num_mini_batches
     compile_policy = (not cpu) if args.compile_policy is None else bool(args.compile_policy)
     fused = bool(args.fused_policy)
     activation = getattr(args, "encoder_activation", "relu") or "relu"
@@ -575,8 +577,6 @@ def build(args):
     loop = AffordanceLoop(env, acfg, seed=args.seed)
     torch.manual_seed(args.seed + 7919 * rank)  # the policy's initial weights; decorrelated action noise across ranks
     train_cfg, precision, policy_kernel = runner_cfg(args, num_envs, cpu)
-    if getattr(args, "resume_num_mini_batches", None):  # as the run had them (not recomputed for this card)
-        train_cfg["algorithm"]["num_mini_batches"] = args.resume_num_mini_batches
     info = dict(task=args.task, variant=args.variant, seed=args.seed, num_envs=num_envs, device=device, world_size=world,
                 objects=[o.name for o in objs], num_points=num_points, cloud_mode=args.cloud_mode, cp_small=acfg.cp_small,
                 cp_precision=acfg.cp_precision, buffer_capacity=acfg.buffer_capacity, success_gate=acfg.success_gate,
