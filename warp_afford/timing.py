@@ -3,6 +3,8 @@ host clock on the CPU. Used by the env's per-step profile and the runner's per-i
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 
 import torch
@@ -66,8 +68,6 @@ class IterationProfile:
     def stage(profile: "IterationProfile | None", name: str):
         """``record_function(name)`` while ``profile`` runs, else a no-op context."""
         if profile is None:
-            import contextlib
-
             return contextlib.nullcontext()
         if name not in STAGES:
             raise ValueError(f"unknown stage {name!r}: one of {STAGES}")
@@ -86,6 +86,4 @@ class IterationProfile:
         tmp = path + ".tmp"
         with open(tmp, "w") as f:
             f.write("\n".join(parts) + "\n")
-        import os
-
         os.replace(tmp, path)

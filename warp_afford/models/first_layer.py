@@ -11,8 +11,9 @@ activation, writes the pre-activation's gradient) and a split-K GEMM that reads 
 
 - forward: one pass that reads ``x`` and writes ``h = relu(x @ W^T + b)`` (``[N, D]``, the output
   dtype: bf16 under autocast);
-- weight gradient: one pass that reads the incoming gradient ``dh`` and ``h`` (for the ReLU mask)
-  and accumulates ``dW = (dh * (h > 0))^T x`` and ``db`` per program (partials summed by torch:
+- weight gradient: one pass that reads the incoming gradient ``dh`` and ``x`` (the ReLU mask
+  recomputed from ``x W^T + b``, the default, or read from the saved ``h``: :data:`WGRAD_MASK`) and
+  accumulates ``dW = (dh * (z > 0))^T x`` and ``db`` per program (partials summed by torch:
   deterministic, no atomics). ``x`` gets no gradient: it is an observation.
 
 The dot products run on the tensor cores in the dot dtype (``DT``: the output dtype on CUDA, so bf16
@@ -62,7 +63,8 @@ WGRAD_SUM = "dot"
 """How the weight-gradient kernel sums ``dz^T x`` over a tile: ``"dot"`` (a ``[CP, BM] x [BM, BD]``
 tensor-core dot, which moves both operands through shared memory every tile) or ``"fma"`` (float32
 multiply-adds into a ``[CP, BM, BD]`` accumulator, reduced once at the end: no layout change in the
-loop; use a small ``WGRAD_BM``, 8 or 16, to bound its registers). Not timed yet."""
+loop; use a small ``WGRAD_BM``, 8 or 16, to bound its registers). ``"fma"`` was 1.8-2.4x slower than
+``"dot"`` (H200, session 47, see :data:`WGRAD_MASK`): an option, not the default."""
 WGRAD_SUMS = ("dot", "fma")
 
 
