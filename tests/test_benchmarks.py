@@ -66,6 +66,19 @@ def test_bench_compile_sizes_reuses_a_compiled_size(tmp_path):
     assert all(r["rel_err_vs_eager"] < 1e-5 and r["gemm_bound_ms"] > 0 and r["card"] == "cpu" for r in rows)
 
 
+def test_bench_compile_sizes_compiles_every_row_past_dynamos_recompile_limit(tmp_path):
+    """Ten rows of one function (more than Dynamo's default recompile_limit of 8, after which it runs
+    eagerly with only a warning, as session 48's 16-row GPU sweep did): each row opens its own graph."""
+    out = tmp_path / "cs.json"
+    sizes = [3, 5, 7, 9, 11, 13, 15, 17, 19, 21]
+    _run("bench_compile_sizes.py", "--device", "cpu", "--backend", "eager", "--sizes", ",".join(map(str, sizes)),
+         "--points", "8", "--reps", "1", "--out", str(out))
+    rows = json.loads(out.read_text())
+    assert [r["ran_at"] for r in rows] == sizes
+    graphs = [r["unique_graphs"] for r in rows]
+    assert all(b > a for a, b in zip(graphs, graphs[1:])), graphs
+
+
 def test_bench_compile_sizes_times_both_max_backwards(tmp_path):
     """``--max-backward dense,critical``: one row per mode and size, and the critical path's weight
     gradients checked against the dense path's (they agree to float32 rounding); ``--compile-mode``

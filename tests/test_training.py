@@ -989,7 +989,8 @@ def test_runner_cfg_per_device(monkeypatch):
 def test_fast_update_is_the_cuda_default_from_its_minibatch_size(monkeypatch):
     # --policy-max-backward auto and the first-layer kernels' default: session 47's fast PPO update
     # (1.24-1.30x end to end at 4092 envs, H200) where a minibatch holds >= FAST_UPDATE_MINIBATCH
-    # samples, dense without the kernels below it (352 envs: 704, where it measured slower) and on the CPU.
+    # samples (1408: the smallest size where it measured faster, H200, session 48), dense without the
+    # kernels below it (352 envs: 704, where it measured slower) and on the CPU.
     import run
 
     p = run.build_parser()
@@ -1001,19 +1002,19 @@ def test_fast_update_is_the_cuda_default_from_its_minibatch_size(monkeypatch):
         assert pc == cfg["critic"]["pointnet_cfg"]
         return pc["max_backward"], pc["first_layer_kernel"]
 
-    assert run.FAST_UPDATE_MINIBATCH == 4096
+    assert run.FAST_UPDATE_MINIBATCH == 1408
     assert update([], 4092) == ("critical", True)  # 4092 x 16 / 8 = 8184 samples per minibatch
-    assert update([], 2048) == ("critical", True)  # 4096: exactly at the threshold
-    assert update([], 2047) == ("dense", False)  # 4094
+    assert update([], 704) == ("critical", True)  # 1408: exactly at the threshold
+    assert update([], 703) == ("dense", False)  # 1406
     assert update([], 352) == ("dense", False)
-    assert update(["--steps-per-env", "32"], 1024) == ("critical", True)  # 1024 x 32 / 8 = 4096
-    assert update(["--minibatch-envs", "4000"], 4092) == ("dense", False)  # 17 minibatches of 3851
+    assert update(["--steps-per-env", "32"], 352) == ("critical", True)  # 352 x 32 / 8 = 1408
+    assert update(["--minibatch-envs", "1000"], 704) == ("dense", False)  # 12 minibatches of 938
     assert update([], 4092, cpu=True) == ("dense", False)
     assert update(["--fused-policy"], 4092) == ("dense", False)  # the fused kernels have their own backward
     args = p.parse_args([])
-    args.resume_num_mini_batches = 16  # a resumed run keeps its minibatches: 4092 samples each, below the threshold
+    args.resume_num_mini_batches = 64  # a resumed run keeps its minibatches: 1023 samples each, below the threshold
     cfg, _, comp = run.runner_cfg(args, 4092, cpu=False)
-    assert cfg["algorithm"]["num_mini_batches"] == 16 and comp == "compile+fused-act"
+    assert cfg["algorithm"]["num_mini_batches"] == 64 and comp == "compile+fused-act"
     # each flag still decides alone where given
     assert update(["--no-policy-first-layer-kernel"], 4092) == ("critical", False)
     assert update(["--policy-max-backward", "dense"], 4092) == ("dense", True)

@@ -166,14 +166,27 @@ def main() -> None:
     defaults = first_layer_mod.config()
     grid = [(c, f, k, m, int(s)) for c in cmodes for f in fls
             for k in (range(len(fl_configs)) if f == "on" else [0]) for m in modes for s in args.sizes.split(",")]
+    # Every encoder compiles the same function (PointNetEncoder._pooled_eager), and Dynamo keeps at most
+    # recompile_limit (8) graphs per function, then runs it eagerly with only a logged warning: session 48's
+    # 16-row sweep timed its last 8 rows uncompiled. Room for every row, and a hit fails loudly.
+    dyn = torch._dynamo.config
+    dyn.recompile_limit = max(dyn.recompile_limit, len(grid) + 8)
+    dyn.fail_on_recompile_limit_hit = True
+    compiled_at = {key: set() for key in encs}
     for cmode, fl, ki, mode, B in grid:
         enc = encs[cmode, fl, mode]
+        graphs_before = int(counters["stats"]["unique_graphs"])
+        new_size = enc.compiled_size(B) not in compiled_at[cmode, fl, mode]
         first_layer_mod.configure(**{**defaults, **(fl_configs[ki] if fl == "on" else {})})
         x = torch.randn(B, args.points, 6, device=dev, generator=torch.Generator(dev).manual_seed(B))
         t0 = time.perf_counter()
         enc(x).sum().backward()
         sync()
         first_s = time.perf_counter() - t0
+        if new_size and int(counters["stats"]["unique_graphs"]) == graphs_before:
+            raise SystemExit(f"bench_compile_sizes: {mode} / first-layer kernel {fl} / {cmode} at batch {B} ran "
+                             "without compiling a graph (Dynamo fell back to eager); its timing would be eager's")
+        compiled_at[cmode, fl, mode].add(enc.compiled_size(B))
         times = []
         for _ in range(args.reps):
             sync()

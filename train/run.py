@@ -100,8 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "point only (critical: warp_afford.models.pointnet.pooled_critical; the same output and weight "
                         "gradients, one third fewer FLOPs in the last per-point layer; train/bench_compile_sizes.py "
                         "--max-backward dense,critical times both). auto (the default): critical on CUDA where a "
-                        f"minibatch holds at least {FAST_UPDATE_MINIBATCH} samples (4092 envs: 8184), dense otherwise "
-                        "(the CPU, and the 352-env minibatch of 704, where critical measured slower)")
+                        f"minibatch holds at least {FAST_UPDATE_MINIBATCH} samples (704 envs x 16 steps / 8; 4092 envs: 8184), "
+                        "dense otherwise (the CPU, and the 352-env minibatch of 704, where critical measured slower)")
     p.add_argument("--policy-compile-mode", choices=("default", "max-autotune-no-cudagraphs"), default="default",
                    help="torch.compile mode of the compiled policy PointNet: inductor's default, or its autotuned Triton "
                         "GEMM templates with the bias, activation and pooling work fused into their epilogues "
@@ -341,11 +341,12 @@ def runner_cfg(args, num_envs: int, cpu: bool):
     return train_cfg, precision, kernel + ("+fused-act" if fused_act else "")
 
 
-FAST_UPDATE_MINIBATCH = 4096
+FAST_UPDATE_MINIBATCH = 1408
 """Samples per PPO minibatch from which ``--policy-max-backward auto`` picks ``critical`` (and with it the
-first-layer kernels) on CUDA. Measured: at 8184 (4092 envs) the encoder's fwd+bwd 1.51x (H100, session 46)
-and the iteration 1.24-1.30x (H200, session 47); at 704 (352 envs) critical 0.83x and critical + kernels
-0.95x (H100, session 46). Sizes in between are not measured: 4096 keeps auto near the measured gain."""
+first-layer kernels) on CUDA: the smallest measured size where critical + kernels beat dense. The encoder's
+fwd+bwd, critical + kernels over dense: 1.27x at 1408, 1.45x at 2816, 1.46x at 4096 and 8184 (H200, session
+48, ``docs/results/raw/session48/encoder``), 1.51x at 8184 and 0.95x at 704 (352 envs; H100, session 46).
+The iteration at 8184 (4092 envs): 1.24-1.30x (H200, session 47). Between 704 and 1408 nothing is measured."""
 
 
 def fast_update_for(samples: int, num_mini_batches: int, cpu: bool, fused: bool = False) -> bool:
