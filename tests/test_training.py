@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import glob
 import os
 import sys
@@ -2248,3 +2249,131 @@ def test_set_handle_weight_reaches_the_env_task_and_run_info(tmp_path):
     r.learn(1)  # trains on the reward without the hand-to-handle term
     assert r.completed_iterations == 1
 
+
+
+def _update_state(runner):
+    """Everything an update reads or writes: the policy's and critic's weights, the optimiser, the rates,
+    the storage's tensors and the RNG (a copy, for :func:`_restore_update_state`)."""
+    alg = runner.alg
+    st = {k: (v.clone() if torch.is_tensor(v) or hasattr(v, "clone") else
+              tuple(x.clone() for x in v) if isinstance(v, tuple) else copy.deepcopy(v))
+          for k, v in vars(alg.storage).items() if k != "device"}
+    return dict(actor=copy.deepcopy(alg.actor.state_dict()), critic=copy.deepcopy(alg.critic.state_dict()),
+                opt=copy.deepcopy(alg.optimizer.state_dict()), lr=alg.learning_rate, storage=st,
+                rng=torch.get_rng_state())
+
+
+def _restore_update_state(runner, s):
+    alg = runner.alg
+    alg.actor.load_state_dict(s["actor"])
+    alg.critic.load_state_dict(s["critic"])
+    alg.optimizer.load_state_dict(copy.deepcopy(s["opt"]))
+    alg.learning_rate = s["lr"]
+    alg._set_group_lr(alg.learning_rate)
+    for k, v in s["storage"].items():
+        setattr(alg.storage, k, v.clone() if hasattr(v, "clone") else
+                tuple(x.clone() for x in v) if isinstance(v, tuple) else copy.deepcopy(v))
+    torch.set_rng_state(s["rng"])
+
+
+class _HostReads:
+    """Counts the device -> host reads (``item``, ``tolist``, ``bool``, ``float``, ``int`` of a tensor)
+    made while it is entered, but those of ``optimizer``'s step counters (the non-fused Adam keeps them
+    on the host, also on CUDA, and reads one per parameter per step)."""
+
+    NAMES = ("item", "tolist", "__bool__", "__float__", "__int__")
+
+    def __init__(self, monkeypatch, optimizer):
+        self.count, self.mp, self.opt = 0, monkeypatch, optimizer
+
+    def __enter__(self):
+        steps = {id(st["step"]) for st in self.opt.state.values() if torch.is_tensor(st.get("step"))}
+        for name in self.NAMES:
+            orig = getattr(torch.Tensor, name)
+
+            def counted(t, *a, _orig=orig, **k):
+                self.count += id(t) not in steps
+                return _orig(t, *a, **k)
+
+            self.mp.setattr(torch.Tensor, name, counted)
+        return self
+
+    def __exit__(self, *exc):
+        self.mp.undo()
+
+
+@pytest.mark.parametrize("flags,desired_kl", [
+    ((), None),  # the schedule as it comes (its first mini-batch's KL is 0: no change, then it adapts)
+    (("--lr-min", "1e-6", "--lr-max", "4e-4", "--log-std-lr", "1e-2", "--bounds-loss-coef", "0.1",
+      "--value-norm"), 1e-12),  # every KL too large: the rate falls to the scaled floor; hooks, groups, value norm
+    (("--kl-schedule", "update", "--lr-max", "3e-4"), 1e12),  # one rate per update, adapted after it
+    (("fused",), 1e12),  # the fused Adam (CUDA's path; here on the CPU): every KL too small, the rate climbs
+])
+def test_sync_free_update_reproduces_rsl_rls_update_with_a_fixed_number_of_host_reads(tmp_path, monkeypatch,
+                                                                                       flags, desired_kl):
+    """``--sync-free-update``: from the same weights, optimiser, rollout and RNG, the sync-free loop gives
+    the same weights, optimiser state, rates and logged losses as rsl-rl's update, bit for bit on the CPU,
+    over several updates; its host reads do not grow with the mini-batch count (rsl-rl's: 5 more per
+    mini-batch: the schedule's KL tests and three loss reads)."""
+    import run
+
+    fused = flags == ("fused",)
+    r = make_runner(tmp_path / "r", "--task", "close_door", "--variant", "rl", *(() if fused else flags))
+    alg = r.alg
+    if fused:
+        collect_rollout(r)
+        alg.update()  # Adam's step counters exist, on the host
+        alg._fused_for_tensor_rate(devices=("cpu",))
+        assert all(g["fused"] and not g["foreach"] for g in alg.optimizer.param_groups)
+        assert all(st["step"].dtype == torch.float32 for st in alg.optimizer.state.values())
+    assert alg.sync_free is False and run.runner_cfg(args_for(tmp_path, "--sync-free-update"), 2, True)[0][
+        "algorithm"]["sync_free"] is True
+    if desired_kl is not None:
+        alg.desired_kl = desired_kl
+    reads = {}
+    for it in range(3):
+        collect_rollout(r)
+        start = _update_state(r)
+        outs, states = [], []
+        for sync_free in (False, True):
+            _restore_update_state(r, start)
+            alg.sync_free = sync_free
+            with _HostReads(monkeypatch, alg.optimizer) as h:
+                outs.append(alg.update())
+            reads.setdefault(sync_free, []).append(h.count)
+            states.append(_update_state(r))
+        assert outs[0] == outs[1], it
+        a, b = states
+        assert a["lr"] == b["lr"]
+        for part in ("actor", "critic"):
+            for k in a[part]:
+                assert torch.equal(a[part][k], b[part][k]), (it, part, k)
+        for i, sa in a["opt"]["state"].items():
+            for k, v in sa.items():
+                assert torch.equal(v, b["opt"]["state"][i][k]), (it, i, k)
+        assert a["opt"]["param_groups"] == b["opt"]["param_groups"]  # float rates again between updates
+        assert all(isinstance(g["lr"], float) for g in alg.optimizer.param_groups)
+    if desired_kl == 1e-12:
+        assert alg.step_learning_rate < 3e-4  # the schedule moved, on the device
+    if not flags:  # the flag reaches AffordPPO through the runner's algorithm cfg, and a run trains with it
+        on = make_runner(tmp_path / "on", "--task", "close_door", "--variant", "rl", "--sync-free-update")
+        assert on.alg.sync_free is True
+        on.learn(1)
+        assert on.completed_iterations == 1 and os.path.isfile(tmp_path / "on" / "latest.pt")
+    # more mini-batches: rsl-rl reads 5 more times per mini-batch (adaptive), the sync-free loop no more
+    alg.num_mini_batches *= 2
+    collect_rollout(r)
+    start = _update_state(r)
+    more = {}
+    for sync_free in (False, True):
+        _restore_update_state(r, start)
+        alg.sync_free = sync_free
+        with _HostReads(monkeypatch, alg.optimizer) as h:
+            alg.update()
+        more[sync_free] = h.count
+    assert more[True] == reads[True][-1] <= 8, (more, reads)  # the rate, the losses and the figures of AffordPPO.update
+    added = alg.num_learning_epochs * alg.num_mini_batches // 2
+    if alg.schedule == "adaptive":  # 3 loss reads, and 1-2 KL tests (rsl-rl's comparisons stop at the first false)
+        assert more[False] - reads[False][-1] >= 4 * added, (more, reads)
+    else:
+        assert more[False] - reads[False][-1] == 3 * added, (more, reads)

@@ -161,6 +161,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "schedule's 1e-5..1e-4 the std barely leaves 1 in a 10-minute run (warp_afford.ppo). A "
                         "resumed run keeps its own unless this is given (0 turns it off; the optimiser state is "
                         "regrouped either way)")
+    p.add_argument("--sync-free-update", action=argparse.BooleanOptionalAction, default=None,
+                   help="run the PPO update's mini-batch loop without device -> host reads (warp_afford.ppo: the "
+                        "adaptive rate kept on the device, the losses summed there, one read per update; rsl-rl's loop "
+                        "reads five times per mini-batch, each a wait for the card to drain). The same losses and "
+                        "schedule: on the CPU it reproduces rsl-rl's update exactly; on CUDA the optimiser runs fused "
+                        "(the kernel that takes a rate tensor). Off by default until timed on a GPU; not kept on resume")
     p.add_argument("--kl-schedule", choices=("minibatch", "update"), default=None,
                    help="when the adaptive learning rate changes: after every mini-batch (rsl-rl's, the default) or "
                         "once per PPO update on the whole update's KL (warp_afford.ppo). A resumed run keeps its own "
@@ -268,6 +274,8 @@ def runner_cfg(args, num_envs: int, cpu: bool):
             train_cfg["algorithm"][dest] = float(v)
     if getattr(args, "kl_schedule", None) is not None:
         train_cfg["algorithm"]["kl_schedule"] = args.kl_schedule
+    if getattr(args, "sync_free_update", None):
+        train_cfg["algorithm"]["sync_free"] = True
     if getattr(args, "value_norm", None):
         train_cfg["critic"]["value_normalization"] = value_norm_mode(args.value_norm)
     precision = "fp32" if cpu else (args.precision or "bf16")

@@ -80,6 +80,19 @@ moved 11-33 % of that); their policies still need their noise to succeed. The sc
 KL of the std's change. Group 0 stays the schedule's (rsl-rl reads its rate back on load). A run
 resumed with or without the flag converts the optimiser's state between one group and two
 (:meth:`AffordPPO.load`), each parameter keeping its Adam moments. Off by default (the reference has one rate).
+
+With ``sync_free`` (``train/run.py --sync-free-update``) the update runs its own mini-batch loop,
+:meth:`AffordPPO._update_sync_free`, in place of rsl-rl's ``PPO.update``: the same losses, clipping,
+gradient clipping and adaptive schedule in the same order, with nothing read back to the host until the
+update ends. rsl-rl's loop reads the device five times per mini-batch (the schedule's two KL comparisons
+between the forward and the backward pass, three loss ``.item()``s after the step): each read waits for
+the card to drain, which then waits for the host to launch the next work (80 waits per 16-mini-batch
+update). Here the schedule's rate lives on the device (a float64 schedule value; every optimiser group
+but the std's fixed one steps with it as a tensor rate, float32 on CUDA where only the fused Adam takes a
+tensor rate, so the optimiser runs fused there) and the losses add up on the device; one read at the end
+puts the rate back into ``learning_rate`` and the groups (plain floats again, so checkpoints do not
+change). On the CPU it reproduces rsl-rl's update exactly (a test). Feed-forward policies without RND or
+symmetry only; a mini-batch generator that drops broken transitions still reads the device (rare).
 """
 
 from __future__ import annotations
@@ -128,7 +141,7 @@ class AffordPPO(PPO):
 
     def __init__(self, *args, learning_rate_min: float = RSL_LR_MIN, learning_rate_max: float | None = None,
                  kl_schedule: str = "minibatch", bounds_loss_coef: float = 0.0, log_std_lr: float | None = None,
-                 **kwargs):
+                 sync_free: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
         self.log_std_lr = None
         """The fixed rate of the actor's std parameter (its own optimiser group), or None: the schedule's rate."""
@@ -144,6 +157,14 @@ class AffordPPO(PPO):
             self.optimizer = type(opt)([{"params": others}, {"params": [std], "lr": rate, "fixed_lr": True}],
                                        **opt.defaults)
             self.optimizer.register_step_pre_hook(self._fixed_rates)
+        self.sync_free = bool(sync_free)
+        """Run the update's mini-batch loop without host reads (:meth:`_update_sync_free`)."""
+        if self.sync_free:
+            if self.rnd or self.symmetry:
+                raise ValueError("sync_free: the sync-free update has no RND or symmetry terms; leave "
+                                 "--sync-free-update out (rsl-rl's update runs them)")
+            self._fused_for_tensor_rate()
+        self._device_lr: torch.Tensor | None = None  # the schedule's value during a sync-free update (float64 [])
         if not (math.isfinite(bounds_loss_coef) and bounds_loss_coef >= 0):
             raise ValueError(f"bounds_loss_coef={bounds_loss_coef!r}: give a coefficient >= 0 (0: no bounds loss)")
         self.bounds_loss_coef = float(bounds_loss_coef)
@@ -236,11 +257,16 @@ class AffordPPO(PPO):
 
     def _before_step(self, optimizer, args, kwargs) -> None:
         """Optimiser step pre-hook: the ceiling, then the scaled rate for this step (returns None: a
-        value would replace the step's arguments)."""
+        value would replace the step's arguments). A sync-free update sets its groups' rates itself."""
+        if self._device_lr is not None:
+            return
         self._cap_schedule()
         self._set_group_lr(self.step_learning_rate)
 
-    def _set_group_lr(self, lr: float) -> None:
+    def _set_group_lr(self, lr) -> None:
+        """Every group's rate but the std's fixed one (``lr``: a float, or a tensor in a sync-free update)."""
+        if self._device_lr is not None and not isinstance(lr, torch.Tensor):
+            return  # the post-step hook of a sync-free update: the groups keep their tensor rate
         for g in self.optimizer.param_groups:
             if not g.get("fixed_lr"):
                 g["lr"] = lr
@@ -334,6 +360,8 @@ class AffordPPO(PPO):
                 and len(osd.get("param_groups", ())) != len(self.optimizer.param_groups)):
             loaded_dict = dict(loaded_dict, optimizer_state_dict=self._regroup_optimizer_state(osd))
         out = super().load(loaded_dict, load_cfg, strict)
+        if self.sync_free:  # a checkpoint's groups and step counters as the tensor rate needs them
+            self._fused_for_tensor_rate()
         if self.value_norm_converted:
             vn.preserve_next = True
         return out
@@ -440,8 +468,9 @@ class AffordPPO(PPO):
         return float(kl)
 
     def _update(self) -> dict:
+        loop = self._update_sync_free if self.sync_free else super().update
         if not self._has_invalid:
-            return super().update()
+            return loop()
         if self.actor.is_recurrent or self.critic.is_recurrent:
             raise NotImplementedError("AffordPPO drops broken transitions from feed-forward mini-batches only")
         st = self.storage
@@ -459,7 +488,110 @@ class AffordPPO(PPO):
 
         st.mini_batch_generator = valid_batches  # this update only (an instance attribute)
         try:
-            return super().update()
+            return loop()
         finally:
             del st.mini_batch_generator
             self._has_invalid = False
+
+    def _fused_for_tensor_rate(self, devices: tuple[str, ...] = ("cuda",)) -> None:
+        """On CUDA (``devices``), switch the optimiser's groups to the fused kernel (the one that steps
+        with a tensor rate; foreach refuses one) and its step counters onto the device, as the fused kernel
+        keeps them. Called at construction and after a checkpoint's optimiser state is loaded. Nothing on
+        the CPU, where the single-tensor Adam takes a tensor rate (a test passes ``("cpu",)``)."""
+        params = [q for g in self.optimizer.param_groups for q in g["params"]]
+        if not params or params[0].device.type not in devices:
+            return
+        if "fused" not in self.optimizer.defaults:
+            raise ValueError(f"sync_free: {type(self.optimizer).__name__} has no fused CUDA kernel to step with a "
+                             "rate kept on the device; use Adam, or leave --sync-free-update out")
+        for g in self.optimizer.param_groups:
+            g["fused"], g["foreach"] = True, False
+        for q, st in self.optimizer.state.items():
+            if torch.is_tensor(st.get("step")):
+                st["step"] = st["step"].to(device=q.device, dtype=torch.float32)
+
+    def _adapt_on_device(self, kl_mean: torch.Tensor) -> None:
+        """rsl-rl's per mini-batch rule on the device schedule value: / 1.5 (floor 1e-5) above 2 x desired_kl,
+        x 1.5 (ceiling 1e-2) below desired_kl / 2 when the KL is > 0; then the ceiling ``learning_rate_max``
+        and the scaled rate into every group but the std's fixed one."""
+        lr, kl = self._device_lr, kl_mean  # compared in the KL's own dtype, as rsl-rl compares it
+        lower = torch.clamp(lr / 1.5, min=RSL_LR_MIN)
+        higher = torch.clamp(lr * 1.5, max=RSL_LR_MAX)
+        lr = torch.where(kl > self.desired_kl * 2.0, lower, torch.where((kl < self.desired_kl / 2.0) & (kl > 0.0), higher, lr))
+        self._device_lr = lr
+        self._device_step_lr()
+
+    def _device_step_lr(self) -> None:
+        """The rate the groups step with, from the device schedule value: capped, scaled, in the dtype the
+        optimiser reads (float32 for CUDA's fused Adam)."""
+        if self._lr_cap is not None:
+            self._device_lr = torch.clamp(self._device_lr, max=self._lr_cap)
+        step = self._device_lr * self.lr_scale
+        for g in self.optimizer.param_groups:
+            if not g.get("fixed_lr"):
+                g["lr"] = step.to(torch.float32) if step.device.type == "cuda" else step
+
+    def _update_sync_free(self) -> dict:
+        """One PPO update (rsl-rl's losses, in its order) with no device -> host read inside the mini-batch
+        loop: the adaptive schedule on the device, the losses summed on the device, one read at the end."""
+        if self.actor.is_recurrent or self.critic.is_recurrent:
+            raise NotImplementedError("sync_free: feed-forward policies only; leave --sync-free-update out")
+        adaptive = self.desired_kl is not None and self.schedule == "adaptive"
+        dev = self.storage.rewards.device
+        if adaptive:
+            self._device_lr = torch.tensor(self.learning_rate, dtype=torch.float64, device=dev)
+            if self.log_std_lr is not None:
+                self._fixed_rates(self.optimizer, (), {})
+        sums = torch.zeros(3, dtype=torch.float64, device=dev)  # value loss, surrogate loss, entropy
+        clip = self.clip_param
+        try:
+            for batch in self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs):
+                adv = batch.advantages
+                if self.normalize_advantage_per_mini_batch and adv.numel() > 1:
+                    with torch.no_grad():
+                        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+                with torch.amp.autocast(device_type=dev.type, enabled=self.use_mixed_precision, dtype=torch.bfloat16):
+                    self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0],
+                               stochastic_output=True)
+                    log_prob = self.actor.get_output_log_prob(batch.actions)
+                    values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+                    params_now = tuple(self.actor.output_distribution_params)
+                    entropy = self.actor.output_entropy
+                    if adaptive:
+                        with torch.inference_mode():
+                            kl_mean = self.actor.get_kl_divergence(batch.old_distribution_params, params_now).mean()
+                            if self.is_multi_gpu:  # every process then takes the same step: no broadcast
+                                torch.distributed.all_reduce(kl_mean, op=torch.distributed.ReduceOp.SUM)
+                                kl_mean = kl_mean / self.gpu_world_size
+                        with torch.no_grad():  # a normal tensor: the optimiser reads it outside inference mode
+                            self._adapt_on_device(kl_mean)
+                    a = adv.squeeze(-1)
+                    ratio = torch.exp(log_prob - batch.old_actions_log_prob.squeeze(-1))
+                    surrogate = torch.max(-a * ratio, -a * torch.clamp(ratio, 1.0 - clip, 1.0 + clip)).mean()
+                    if self.use_clipped_value_loss:
+                        v_clipped = batch.values + (values - batch.values).clamp(-clip, clip)
+                        value_loss = torch.max((values - batch.returns).pow(2), (v_clipped - batch.returns).pow(2)).mean()
+                    else:
+                        value_loss = (batch.returns - values).pow(2).mean()
+                    entropy_mean = entropy.mean()
+                    loss = surrogate + self.value_loss_coef * value_loss - self.entropy_coef * entropy_mean
+                self.optimizer.zero_grad()
+                loss.backward()
+                if self.is_multi_gpu:
+                    self.reduce_parameters()
+                torch.nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
+                torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
+                self.optimizer.step()
+                sums += torch.stack([x.detach().double() for x in (value_loss, surrogate, entropy_mean)])
+        finally:
+            lr, self._device_lr = self._device_lr, None
+            if lr is not None:  # the one read: the schedule's value back into the float rates
+                self.learning_rate = float(lr)
+                self._set_group_lr(self.learning_rate)
+        obs = self.storage.observations.flatten(0, 1)
+        self.actor.update_normalization(obs)
+        self.critic.update_normalization(obs)
+        n = self.num_learning_epochs * self.num_mini_batches
+        value, surrogate, entropy = (sums / n).tolist()
+        self.storage.clear()
+        return {"value": value, "surrogate": surrogate, "entropy": entropy}
