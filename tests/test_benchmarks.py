@@ -214,7 +214,11 @@ def test_gpu_evidence_background_stage_outlives_its_call_and_is_waited_for(tmp_p
                           text=True, cwd=ROOT, timeout=30)
     assert proc.returncode == 0 and (tmp_path / "s2" / "bg_status.txt").read_text().startswith("running after 0 s")
 
+    (tmp_path / "b4").mkdir()
+    (tmp_path / "b4" / "eval_open_door_ours_s5").mkdir()  # left on a reused machine by another session
     for args, why in ((["bg-wait", str(tmp_path / "s3"), str(tmp_path / "none"), "5"], "no bg.pid"),
+                      (["bg", str(tmp_path / "b4"), "eval-runs", "pull_drawer", str(tmp_path / "no_runs")],
+                       "already holds files of an earlier run (eval_open_door_ours_s5"),
                       (["bg", str(tmp_path / "b2")], "no STAGE given"),
                       (["bg", str(tmp_path / "b3"), "bg-wait"], "cannot run in the background")):
         proc = subprocess.run(["bash", script, *args], capture_output=True, text=True, cwd=ROOT, timeout=30)

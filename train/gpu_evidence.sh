@@ -346,6 +346,11 @@ PY
     command -v setsid > /dev/null || { echo "bg needs setsid (util-linux), not found on PATH"; exit 2; }
     [ $# -ge 1 ] || { echo "bg BG_DIR STAGE ARGS...: no STAGE given"; exit 2; }
     case "$1" in bg|bg-wait) echo "bg: stage $1 cannot run in the background"; exit 2 ;; esac
+    # A device machine can be reused by other sessions: session 48's BG_DIR (/tmp/t1) already held another
+    # session's eval folders, and bg-wait packed them with its own. A BG_DIR with anything but bg.* / src
+    # of an earlier bg is refused; pick a fresh one (e.g. named after the session).
+    stale=$(ls -A "$out" 2>/dev/null | grep -v -e '^src$' -e '^bg\.' | head -3 | tr '\n' ' ')
+    [ -z "$stale" ] || [ "${BG_REUSE:-0}" = 1 ] || { echo "bg: $out already holds files of an earlier run ($stale...): give a fresh BG_DIR (or BG_REUSE=1 to add to it)"; exit 2; }
     rm -f "$out/bg.rc" "$out/bg.pid"
     # The stage runs from a copy of the project in BG_DIR/src (the device copies the working tree over
     # at every call; a script or module read mid-run must not change or vanish under it).
