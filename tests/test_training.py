@@ -844,12 +844,50 @@ def test_torch_profile_records_one_iteration_with_its_stages(tmp_path):
     for name in STAGES:  # every stage's label is in the table, with the operators that ran inside it
         assert f"\n{name} " in text or f" {name} " in text, name
     assert "aten::" in text
+    assert "(no device kernels recorded: a CPU run)" in text  # the busy-time section needs CUDA events
     with pytest.raises(ValueError, match="unknown stage 'update'"):
         IterationProfile.stage(object(), "update")
     with pytest.raises(SystemExit, match=r"--torch-profile 2: give an iteration of this run, 0 to 1 \(it runs 2"):
         run.main(["--device", "cpu", "--num-objects", "2", "--replicas", "1", "--steps-per-env", "2",
                   "--num-points", "128", "--no-progress", "--log-dir", str(tmp_path / "r"), "--max-iterations", "2",
                   "--torch-profile", "2"])
+
+
+def test_device_busy_is_the_kernels_union_within_each_stages_spans():
+    """``covered`` against a brute-force count on an integer grid (random intervals, nested, touching,
+    outside the windows, empty); ``device_busy`` on hand-made profiler events: a stage's spans merged,
+    annotations not counted as work, kernels of any stream counted once where they overlap."""
+    import random
+    from types import SimpleNamespace
+
+    import numpy as np
+    from torch.autograd import DeviceType
+
+    from warp_afford.timing import covered, device_busy, merged
+
+    rng = random.Random(0)
+    for _ in range(200):
+        wins = [tuple(sorted(rng.sample(range(100), 2))) for _ in range(rng.randint(0, 3))]
+        ivs = [tuple(sorted(rng.sample(range(100), 2))) for _ in range(rng.randint(0, 8))]
+        grid_w, grid_i = np.zeros(100, bool), np.zeros(100, bool)
+        for a, b in wins:
+            grid_w[a:b] = True
+        for a, b in ivs:
+            grid_i[a:b] = True
+        assert covered(wins, ivs) == float(np.sum(grid_w & grid_i)), (wins, ivs)
+    assert merged([(0, 2), (2, 3), (5, 4), (1, 1)]) == [(0.0, 3.0)]  # touching joined, reversed / empty dropped
+    assert covered([], [(0, 5)]) == 0.0 and covered([(0, 5)], []) == 0.0
+
+    def ev(name, a, b, dev=DeviceType.CUDA, note=False):
+        return SimpleNamespace(name=name, time_range=SimpleNamespace(start=a, end=b), device_type=dev,
+                               is_user_annotation=note)
+
+    events = [ev("ppo_update", 0, 100, note=True), ev("ppo_update", 50, 150, note=True),  # two spans: 0-150
+              ev("k1", 10, 40), ev("k2", 30, 60), ev("k3", 140, 200),  # busy 10-60 and 140-150 inside it
+              ev("act", 300, 310, note=True), ev("k4", 300, 305),
+              ev("ppo_update", 0, 1000, dev=DeviceType.CPU)]  # the host-side range: not a device span
+    assert device_busy(events, ("act", "ppo_update", "returns")) == {"ppo_update": (150.0, 60.0), "act": (10.0, 5.0)}
+    assert device_busy([ev("ppo_update", 0, 9, dev=DeviceType.CPU)], ("ppo_update",)) == {}
 
 
 def test_bench_policy_smoke():

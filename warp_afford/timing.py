@@ -47,13 +47,53 @@ STAGES = ("act", "env_step", "returns", "cp_update", "ppo_update")
 """The stages of one training iteration that :class:`IterationProfile` labels (``torch.profiler.record_function``)."""
 
 
+def merged(intervals) -> list[tuple[float, float]]:
+    """The union of ``intervals`` ((start, end) pairs; empty and reversed ones dropped) as sorted,
+    disjoint (start, end) pairs."""
+    out: list[list[float]] = []
+    for a, b in sorted((float(a), float(b)) for a, b in intervals if b > a):
+        if out and a <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return [(a, b) for a, b in out]
+
+
+def covered(windows, intervals) -> float:
+    """How much of the union of ``windows`` the union of ``intervals`` covers (same unit as theirs)."""
+    total = 0.0
+    ivs = merged(intervals)
+    for lo, hi in merged(windows):
+        total += sum(min(b, hi) - max(a, lo) for a, b in ivs if b > lo and a < hi)
+    return total
+
+
+def device_busy(events, stages) -> dict:
+    """Per stage name: ``(span_us, busy_us)``: the union of the stage's device-side ranges (the
+    profiler's GPU annotation of ``record_function``: first kernel start to last kernel end) and how much
+    of it had at least one kernel or copy running (any thread's or stream's). ``events``: the profiler's
+    ``FunctionEvent`` list. Empty where no device events were recorded (a CPU run)."""
+    from torch.autograd import DeviceType
+
+    dev = [e for e in events if e.device_type == DeviceType.CUDA]
+    work = [(e.time_range.start, e.time_range.end) for e in dev
+            if e.name not in stages and not getattr(e, "is_user_annotation", False)]
+    out = {}
+    for name in stages:
+        spans = [(e.time_range.start, e.time_range.end) for e in dev if e.name == name]
+        if spans:
+            out[name] = (covered(spans, spans), covered(spans, work))
+    return out
+
+
 class IterationProfile:
     """``torch.profiler`` over one whole training iteration, its stages labelled (:data:`STAGES`).
 
     ``stage(name)`` is a context: the label while the profile runs, a no-op otherwise (the other
     iterations pay nothing). ``write(path)`` writes two tables: the kernels / operators by their own
     device time (CUDA) or host time (CPU), and by their total, where the stage labels add up what ran
-    inside them."""
+    inside them; on CUDA then each stage's device span and how much of it the card was busy
+    (:func:`device_busy`: the rest it waited for the host)."""
 
     def __init__(self, device, rows: int = 60):
         from torch.profiler import ProfilerActivity, profile
@@ -83,6 +123,15 @@ class IterationProfile:
         parts = [header] if header else []
         for what, key in ((f"by self {dev} time", f"self_{dev}_time_total"), (f"by total {dev} time", f"{dev}_time_total")):
             parts.append(f"== {what}\n" + avg.table(sort_by=key, row_limit=self.rows, max_name_column_width=90))
+        busy = device_busy(self.prof.events(), STAGES) if self.cuda else {}
+        lines = ["== the card's busy time within each stage's device span (kernels and copies of any thread or "
+                 "stream; the rest of the span it waited)"]
+        for name, (span, work) in busy.items():
+            lines.append(f"{name:12s} span {span / 1e3:9.1f} ms  busy {work / 1e3:9.1f} ms  "
+                         f"({100 * work / max(span, 1e-9):5.1f} %)")
+        if not busy:
+            lines.append("(no device kernels recorded: a CPU run)")
+        parts.append("\n".join(lines))
         tmp = path + ".tmp"
         with open(tmp, "w") as f:
             f.write("\n".join(parts) + "\n")
