@@ -164,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sync-free-update", action=argparse.BooleanOptionalAction, default=None,
                    help="run the PPO update's mini-batch loop without device -> host reads (warp_afford.ppo: the "
                         "adaptive rate kept on the device, the losses summed there, one read per update; rsl-rl's loop "
-                        "reads five times per mini-batch, each a wait for the card to drain). The same losses and "
+                        "reads four or five times per mini-batch, each a wait for the card to drain). The same losses and "
                         "schedule: on the CPU it reproduces rsl-rl's update exactly; on CUDA the optimiser runs fused "
                         "(the kernel that takes a rate tensor). Off by default until timed on a GPU; not kept on resume")
     p.add_argument("--kl-schedule", choices=("minibatch", "update"), default=None,

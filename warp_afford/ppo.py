@@ -84,10 +84,10 @@ resumed with or without the flag converts the optimiser's state between one grou
 With ``sync_free`` (``train/run.py --sync-free-update``) the update runs its own mini-batch loop,
 :meth:`AffordPPO._update_sync_free`, in place of rsl-rl's ``PPO.update``: the same losses, clipping,
 gradient clipping and adaptive schedule in the same order, with nothing read back to the host until the
-update ends. rsl-rl's loop reads the device five times per mini-batch (the schedule's two KL comparisons
-between the forward and the backward pass, three loss ``.item()``s after the step): each read waits for
-the card to drain, which then waits for the host to launch the next work (80 waits per 16-mini-batch
-update). Here the schedule's rate lives on the device (a float64 schedule value; every optimiser group
+update ends. rsl-rl's loop reads the device four or five times per mini-batch (the schedule's one or two
+KL comparisons between the forward and the backward pass, three loss ``.item()``s after the step): each
+read waits for the card to drain, which then waits for the host to launch the next work (64-80 waits per
+16-mini-batch update; session 48's profile at 4092 envs: the update's kernels ~500 ms of its 673-749). Here the schedule's rate lives on the device (a float64 schedule value; every optimiser group
 but the std's fixed one steps with it as a tensor rate, float32 on CUDA where only the fused Adam takes a
 tensor rate, so the optimiser runs fused there) and the losses add up on the device; one read at the end
 puts the rate back into ``learning_rate`` and the groups (plain floats again, so checkpoints do not

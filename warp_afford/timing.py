@@ -123,14 +123,20 @@ class IterationProfile:
         parts = [header] if header else []
         for what, key in ((f"by self {dev} time", f"self_{dev}_time_total"), (f"by total {dev} time", f"{dev}_time_total")):
             parts.append(f"== {what}\n" + avg.table(sort_by=key, row_limit=self.rows, max_name_column_width=90))
-        busy = device_busy(self.prof.events(), STAGES) if self.cuda else {}
         lines = ["== the card's busy time within each stage's device span (kernels and copies of any thread or "
                  "stream; the rest of the span it waited)"]
+        try:
+            busy = device_busy(self.prof.events(), STAGES) if self.cuda else {}
+        except (AttributeError, TypeError) as exc:  # a torch whose events lack a field: the tables above still stand
+            busy = {}
+            lines.append(f"(not computed: {type(exc).__name__}: {exc})")
         for name, (span, work) in busy.items():
             lines.append(f"{name:12s} span {span / 1e3:9.1f} ms  busy {work / 1e3:9.1f} ms  "
                          f"({100 * work / max(span, 1e-9):5.1f} %)")
-        if not busy:
+        if not busy and not self.cuda:
             lines.append("(no device kernels recorded: a CPU run)")
+        elif not busy and len(lines) == 1:
+            lines.append("(no device span of a stage recorded)")
         parts.append("\n".join(lines))
         tmp = path + ".tmp"
         with open(tmp, "w") as f:
