@@ -628,6 +628,8 @@ def main(argv=None):
     from warp_afford.runner import AffordRunner
 
     check_args(args)  # before the env build: a resumed run's settings, conflicting flags, missing files
+    if args.torch_profile is not None and args.max_iterations is not None:
+        _check_torch_profile(args.torch_profile, args.max_iterations)  # the default length needs the device
     log_dir = args.log_dir or os.path.join("runs", f"{args.task}_{args.variant}_s{args.seed}")
     if args.resume is None and os.path.isfile(os.path.join(log_dir, "latest.pt")):
         if not args.overwrite:
@@ -656,9 +658,7 @@ def main(argv=None):
                           max_seconds=None if args.max_minutes is None else 60.0 * args.max_minutes)
     runner.profile = args.profile
     if args.torch_profile is not None:
-        if not 0 <= args.torch_profile < iters:
-            raise SystemExit(f"--torch-profile {args.torch_profile}: give an iteration of this run, 0 to "
-                             f"{iters - 1} (it runs {iters} iterations: --max-iterations)")
+        _check_torch_profile(args.torch_profile, iters)
         runner.torch_profile_iteration = args.torch_profile
     if two_stage:
         _two_stage_finetune_init(runner, env, pretrained)
@@ -669,6 +669,12 @@ def main(argv=None):
     runner.learn(iters, init_at_random_ep_len=args.resume is None and not args.sync_episodes)
     print(f"[warp-afford] done: {runner.completed_iterations} iterations; checkpoints and logs in {log_dir}")
     return runner
+
+
+def _check_torch_profile(n: int, iters: int) -> None:
+    if not 0 <= n < iters:
+        raise SystemExit(f"--torch-profile {n}: give an iteration of this run, 0 to {iters - 1} (it runs {iters} "
+                         "iterations: --max-iterations)")
 
 
 def _load_pretrained(path, task: str, device: str, value_norm: str | None = None) -> dict:
