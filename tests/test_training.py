@@ -992,8 +992,10 @@ def test_runner_cfg_per_device(monkeypatch):
         run.runner_cfg(p.parse_args(["--policy-first-layer-kernel"]), 4, cpu=True)
     with pytest.raises(SystemExit, match="--policy-first-layer-kernel implements ReLU only, not elu"):
         run.runner_cfg(p.parse_args(["--policy-first-layer-kernel", "--encoder-activation", "elu"]), 4092, cpu=False)
-    from warp_afford.models.pointnet import COMPILE_MODES, PointNetEncoder
+    from warp_afford.models.pointnet import COMPILE_MODES, MAX_BACKWARDS, PointNetEncoder
 
+    choices = next(a.choices for a in p._actions if a.dest == "policy_max_backward")
+    assert tuple(choices) == ("auto", *MAX_BACKWARDS)  # spelled out in run.py as well
     with pytest.raises(ValueError, match="compile_mode must be one of .*got 'max-autotune'"):
         PointNetEncoder(6, compile_mode="max-autotune")
     choices = next(a.choices for a in p._actions if a.dest == "policy_compile_mode")
