@@ -949,7 +949,7 @@ def test_runner_cfg_per_device(monkeypatch):
     assert cfg["actor"]["pointnet_cfg"] == cfg["critic"]["pointnet_cfg"]
     assert cfg["actor"]["pointnet_cfg"]["precision"] == "bf16" and cfg["actor"]["pointnet_cfg"]["compile"]
     cfg, _, comp = run.runner_cfg(p.parse_args(["--minibatch-envs", "4096", "--no-compile-policy"]), 4092, cpu=False)
-    assert cfg["algorithm"]["num_mini_batches"] == 16 and comp == "eager"
+    assert cfg["algorithm"]["num_mini_batches"] == 16 and comp == "eager+critical-max"  # 4092 per minibatch >= 1408
     monkeypatch.setattr(run, "triton_available", lambda: True)
     assert cfg["actor"]["pointnet_cfg"]["compile"] is False
     cfg, precision, comp = run.runner_cfg(p.parse_args(["--precision", "tf32"]), 352, cpu=False)
