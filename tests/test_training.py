@@ -1301,12 +1301,24 @@ def test_broken_transitions_never_train(tmp_path):
         return forward(obs, *a, **k)
 
     alg.actor.forward = spy
+    start = _update_state(r)
     losses = alg.update()
     del alg.actor.forward
     epochs = alg.num_learning_epochs
     assert sum(rows) == epochs * (T * E - 1), rows  # every valid transition once per epoch, the broken one never
     assert all(torch.isfinite(torch.tensor(float(v))) for v in losses.values())
     assert "mini_batch_generator" not in vars(st)  # the filter was for that update only
+    # --sync-free-update drops the same rows and ends at the same weights (bit for bit on the CPU)
+    after = _update_state(r)
+    _restore_update_state(r, start)
+    alg._has_invalid, alg.sync_free, seen = True, True, list(rows)
+    rows.clear()
+    alg.actor.forward = spy
+    assert alg.update() == losses and rows == seen
+    del alg.actor.forward
+    now = _update_state(r)
+    assert all(torch.equal(after["actor"][k], now["actor"][k]) for k in after["actor"])
+    assert "mini_batch_generator" not in vars(st)
 
 
 def test_broken_episode_is_not_a_finished_episode(tmp_path):
