@@ -63,3 +63,16 @@ def test_value_norm_statistics_are_shared_across_processes(tmp_path):
         torch.testing.assert_close(r0["critic"][k], r1["critic"][k], rtol=0, atol=0, msg=f"critic.{k}")
     assert float(r0["critic"]["value_normalizer.count"]) == 2 * (r0["num_samples"] + r1["num_samples"])
     assert float(r0["critic"]["value_normalizer.var"]) > 0.0
+
+
+def test_sync_free_update_across_processes(tmp_path):
+    """``--sync-free-update`` under two processes: every rank takes the same step from the all-reduced KL
+    (no broadcast of the rate), so the ranks stay identical, and the weights match rsl-rl's update (which
+    broadcasts its rate through a float32 tensor every mini-batch: equal up to that rounding)."""
+    torchrun(tmp_path / "rsl", 2)
+    torchrun(tmp_path / "sf", 2, "-", "--sync-free-update")
+    a0 = torch.load(tmp_path / "rsl" / "rank0.pt", weights_only=False)
+    b0, b1 = (torch.load(tmp_path / "sf" / f"rank{i}.pt", weights_only=False) for i in (0, 1))
+    for k in b0["actor"]:
+        torch.testing.assert_close(b0["actor"][k], b1["actor"][k], rtol=0, atol=0, msg=f"ranks: actor.{k}")
+        torch.testing.assert_close(b0["actor"][k], a0["actor"][k], rtol=1e-4, atol=1e-6, msg=f"vs rsl-rl: actor.{k}")
